@@ -1,0 +1,1 @@
+"""Calibration files: camera intrinsics, hand-eye, plate geometry."""

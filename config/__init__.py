@@ -1,0 +1,1 @@
+"""Configuration files shipped with rigd (sim.toml is the embedded default)."""

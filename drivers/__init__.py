@@ -1,0 +1,1 @@
+"""Real device drivers, one module per bus (imported lazily by the backend registry)."""

@@ -1,0 +1,1 @@
+"""Emulated devices, protocol emulators and the simulated world."""

@@ -1,0 +1,463 @@
+"""Device interfaces of the rig, their value types and the lazy backend registry.
+
+Every device is an ABC with ``async`` methods and is used with ``async with``. Backends are
+named in config (``driver = "mock"``, ``"dynamixel"``, ...); :data:`REGISTRY` maps a
+(family, driver) pair to ``"module:Class"`` and imports the module only when that backend is
+asked for, so a missing optional SDK breaks only its own backend.
+
+Units are SI throughout: metres, radians, seconds. Times are ``time.monotonic()`` seconds.
+Every reading carries the time it was taken; :meth:`Stamped.check_age` turns a reading older
+than its limit into a :class:`~rigd.errors.StaleReading` fault.
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+import importlib
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any, ClassVar, Self
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from rigd.errors import BackendUnavailable, StaleReading
+
+
+class StopCategory(enum.IntEnum):
+    """Stop categories after IEC 60204-1 §9.2.2, as far as software can give them.
+
+    rigd's stops are not a safety function: the station needs a hard-wired emergency stop.
+    """
+
+    #: Remove drive power at once (torque off / disable voltage). The arm may drop what it holds.
+    UNCONTROLLED = 0
+    #: Controlled stop (quick stop ramp), then remove power.
+    CONTROLLED_OFF = 1
+    #: Controlled stop, power stays on and the device holds its position.
+    CONTROLLED_HOLD = 2
+
+
+class DeviceSettings(BaseModel):
+    """Settings every device section has; backends extend this model with their own keys."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    driver: str
+    #: Bound on every call to the device.
+    timeout_s: float = Field(default=0.5, gt=0, le=30)
+    #: What ``estop`` does to this device (0 torque off, 1 quick stop then off, 2 stop and hold).
+    estop_category: StopCategory = StopCategory.CONTROLLED_HOLD
+    #: A reading older than this is a fault.
+    max_age_s: float = Field(default=0.5, gt=0, le=60)
+
+
+@dataclass(frozen=True, slots=True)
+class Stamped:
+    """Base of every reading: ``t`` is the ``time.monotonic()`` second it was taken."""
+
+    t: float
+
+    def age(self, now: float | None = None) -> float:
+        """Seconds since the reading was taken."""
+        return (time.monotonic() if now is None else now) - self.t
+
+    def check_age(self, device: str, limit_s: float) -> Self:
+        """Return self, or raise :class:`StaleReading` if older than ``limit_s`` seconds."""
+        age = self.age()
+        if age > limit_s:
+            raise StaleReading(device, f"reading is {age:.3f} s old (limit {limit_s:.3f} s)")
+        return self
+
+
+@dataclass(frozen=True, slots=True)
+class Health(Stamped):
+    """What a device says of itself. ``ok`` false means the device is faulty, with a reason."""
+
+    ok: bool = True
+    reason: str | None = None
+    detail: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class JointState(Stamped):
+    """Joint positions (rad, or m for prismatic joints), velocities (per s), efforts (A or N·m)."""
+
+    positions: tuple[float, ...] = ()
+    velocities: tuple[float, ...] = ()
+    efforts: tuple[float, ...] = ()
+    moving: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class GripperState(Stamped):
+    """Gripper opening (m between fingers), whether it holds an object, whether it moves."""
+
+    opening_m: float = 0.0
+    grasped: bool = False
+    moving: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Odometry(Stamped):
+    """Planar pose of the mobile base in its odometry frame (m, m, rad) and its twist."""
+
+    x_m: float = 0.0
+    y_m: float = 0.0
+    theta_rad: float = 0.0
+    v_m_s: float = 0.0
+    omega_rad_s: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class DriveStatus(Stamped):
+    """Status of a position drive (servo drive or linear axis)."""
+
+    position_m: float = 0.0
+    velocity_m_s: float = 0.0
+    moving: bool = False
+    in_position: bool = False
+    enabled: bool = False
+    #: Vendor alarm / error code, ``None`` when clear.
+    alarm: int | None = None
+    #: A readable state name (CiA 402 state for a linear axis).
+    state: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class Displacement(Stamped):
+    """One displacement-sensor reading in metres."""
+
+    value_m: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class ChargerStatus(Stamped):
+    """Charger state: whether power flows, whether the charge has ended, energy so far (J)."""
+
+    charging: bool = False
+    complete: bool = False
+    energy_j: float = 0.0
+    fault: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics with plumb_bob distortion, as a ROS ``camera_info`` gives them."""
+
+    width: int
+    height: int
+    K: np.ndarray  # 3×3
+    D: np.ndarray  # k1 k2 p1 p2 k3
+    distortion_model: str = "plumb_bob"
+
+
+@dataclass(frozen=True, slots=True)
+class Frame(Stamped):
+    """One camera frame: BGR colour (H×W×3 uint8), optional aligned depth (H×W, metres).
+
+    ``meta`` carries backend extras; the simulated camera puts its ground truth there
+    (``meta["T_camera_plate"]``), which only the simulation's mock localiser may read.
+    """
+
+    seq: int = 0
+    color: np.ndarray | None = None
+    depth_m: np.ndarray | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class PoseEstimate(Stamped):
+    """A localised plate: ``T_camera_plate`` (4×4, metres) and its quality."""
+
+    T_camera_plate: np.ndarray = field(default_factory=lambda: np.eye(4))
+    reprojection_rms_px: float = 0.0
+    centres_px: tuple[tuple[float, float], ...] = ()
+    frame_seq: int = 0
+
+
+class Device(abc.ABC):
+    """Base of every device.
+
+    A device is built from its config section's settings and, when the section says so, the
+    simulated world; nothing touches hardware before :meth:`open`. Used as an async context
+    manager, it opens on entry and on exit stops with its configured category and closes.
+    """
+
+    family: ClassVar[str] = "device"
+    Settings: ClassVar[type[DeviceSettings]] = DeviceSettings
+
+    def __init__(self, name: str, settings: DeviceSettings, context: Any = None) -> None:
+        self.name = name
+        self.settings = settings
+        self.context = context
+
+    @abc.abstractmethod
+    async def open(self) -> None:
+        """Connect and configure the device. Raises DeviceError subclasses."""
+
+    @abc.abstractmethod
+    async def close(self) -> None:
+        """Release the device. Safe to call twice and after a failed open."""
+
+    @abc.abstractmethod
+    async def stop(self, category: StopCategory) -> None:
+        """Stop all motion of the device now (see :class:`StopCategory`)."""
+
+    @abc.abstractmethod
+    async def health(self) -> Health:
+        """Ask the device how it is. Raises DeviceTimeout/Disconnected if it cannot be asked."""
+
+    async def clear_fault(self) -> None:  # noqa: B027 - optional hook with a safe default
+        """Clear a latched device fault without starting any motion (``reset``)."""
+
+    async def __aenter__(self) -> Self:
+        await self.open()
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        try:
+            await self.stop(self.settings.estop_category)
+        finally:
+            await self.close()
+
+
+class Arm(Device):
+    """A serial arm driven joint by joint."""
+
+    family = "arm"
+
+    @property
+    @abc.abstractmethod
+    def joint_names(self) -> tuple[str, ...]:
+        """Names of the joints, in the order of every joint vector."""
+
+    @abc.abstractmethod
+    async def read_joints(self) -> JointState:
+        """Present joint positions, velocities, efforts."""
+
+    @abc.abstractmethod
+    async def move_joints(
+        self, positions: Sequence[float], velocities: Sequence[float] | None = None
+    ) -> None:
+        """Set joint goals (rad); ``velocities`` (rad/s, > 0) cap each joint's speed.
+
+        Goals outside the joint limits are clamped by the backend to the limits."""
+
+    @abc.abstractmethod
+    async def set_torque(self, enabled: bool) -> None:
+        """Switch holding torque on or off for every joint."""
+
+
+class Gripper(Device):
+    """A gripper holding the charging plug."""
+
+    family = "gripper"
+
+    @abc.abstractmethod
+    async def grip(self) -> None:
+        """Start closing on the object (the state reports ``grasped`` once it holds)."""
+
+    @abc.abstractmethod
+    async def release(self) -> None:
+        """Start opening."""
+
+    @abc.abstractmethod
+    async def read(self) -> GripperState:
+        """Present opening and grasp state."""
+
+
+class MobileBase(Device):
+    """A differential-drive base."""
+
+    family = "base"
+
+    @abc.abstractmethod
+    async def command(self, v_m_s: float, omega_rad_s: float) -> None:
+        """Set linear (m/s) and angular (rad/s) velocity, clipped to the configured limits."""
+
+    @abc.abstractmethod
+    async def odometry(self) -> Odometry:
+        """Integrated planar pose and present twist."""
+
+
+class ServoDrive(Device):
+    """A position drive of the alignment platform (Modbus servo drive)."""
+
+    family = "servo_drive"
+
+    @abc.abstractmethod
+    async def move_to(self, position_m: float, speed_m_s: float) -> None:
+        """Start a move to ``position_m`` at ``speed_m_s`` (> 0)."""
+
+    @abc.abstractmethod
+    async def status(self) -> DriveStatus:
+        """Position, motion and alarm state."""
+
+
+class LinearAxis(Device):
+    """A CiA 402 linear motor: enable, profile-position moves, quick stop, homing."""
+
+    family = "linear_axis"
+
+    @abc.abstractmethod
+    async def enable(self) -> None:
+        """Run the power state machine to OPERATION ENABLED."""
+
+    @abc.abstractmethod
+    async def disable(self) -> None:
+        """Leave OPERATION ENABLED (switch on disabled); the axis is not held."""
+
+    @abc.abstractmethod
+    async def move_to(self, position_m: float, speed_m_s: float) -> None:
+        """Start a profile-position move to ``position_m`` at ``speed_m_s``."""
+
+    @abc.abstractmethod
+    async def home(self) -> None:
+        """Run the homing procedure; the position is zero afterwards."""
+
+    @abc.abstractmethod
+    async def status(self) -> DriveStatus:
+        """Position, CiA 402 state, target reached, fault."""
+
+
+class DisplacementSensor(Device):
+    """The sensor measuring the gap between plug carriage and socket."""
+
+    family = "displacement"
+
+    @abc.abstractmethod
+    async def read(self) -> Displacement:
+        """One reading in metres; out-of-range or frozen readings raise DeviceFault."""
+
+
+class Charger(Device):
+    """The charger whose power flows once the plug is seated."""
+
+    family = "charger"
+
+    @abc.abstractmethod
+    async def start_charge(self) -> None:
+        """Start delivering power."""
+
+    @abc.abstractmethod
+    async def stop_charge(self) -> None:
+        """Stop delivering power (idempotent)."""
+
+    @abc.abstractmethod
+    async def status(self) -> ChargerStatus:
+        """Present charging state."""
+
+
+class Camera(Device):
+    """A colour camera with optional aligned depth."""
+
+    family = "camera"
+
+    @abc.abstractmethod
+    def intrinsics(self) -> CameraIntrinsics:
+        """Intrinsics of the colour stream (known after :meth:`open`)."""
+
+    @abc.abstractmethod
+    async def capture(self) -> Frame:
+        """The next frame, with its capture time."""
+
+
+class Localiser(Device):
+    """The vision stage: finds the plate in a frame (coarse) and refines its pose (fine).
+
+    Not hardware, but built, configured and opened like a device so that config selects its
+    backend the same way.
+    """
+
+    family = "localiser"
+
+    @abc.abstractmethod
+    async def detect(self, frame: Frame, intrinsics: CameraIntrinsics) -> int:
+        """Coarse stage: the number of targets seen in ``frame``. Raises LocaliseError."""
+
+    @abc.abstractmethod
+    async def localise(self, frame: Frame, intrinsics: CameraIntrinsics) -> PoseEstimate:
+        """Fine stage: the plate pose in ``frame``. Raises LocaliseError with the reason."""
+
+    async def stop(self, category: StopCategory) -> None:
+        """Nothing moves in a localiser."""
+
+    async def health(self) -> Health:
+        """A localiser is healthy once opened."""
+        return Health(t=time.monotonic())
+
+
+#: (family, driver) → "module:Class". Imported only when asked for.
+REGISTRY: dict[tuple[str, str], str] = {
+    ("arm", "mock"): "rigd.mocks.devices:MockArm",
+    ("gripper", "mock"): "rigd.mocks.devices:MockGripper",
+    ("base", "mock"): "rigd.mocks.devices:MockBase",
+    ("servo_drive", "mock"): "rigd.mocks.devices:MockServoDrive",
+    ("linear_axis", "mock"): "rigd.mocks.devices:MockLinearAxis",
+    ("displacement", "mock"): "rigd.mocks.devices:MockDisplacementSensor",
+    ("charger", "mock"): "rigd.mocks.devices:MockCharger",
+    ("camera", "mock"): "rigd.mocks.devices:MockCamera",
+    ("localiser", "mock"): "rigd.mocks.devices:TruthLocaliser",
+}
+
+FAMILIES: dict[str, type[Device]] = {
+    c.family: c
+    for c in (
+        Arm,
+        Gripper,
+        MobileBase,
+        ServoDrive,
+        LinearAxis,
+        DisplacementSensor,
+        Charger,
+        Camera,
+        Localiser,
+    )
+}
+
+
+def register(family: str, driver: str, target: str) -> None:
+    """Add a backend: ``target`` is ``"module:Class"``; the module is imported lazily."""
+    if family not in FAMILIES:
+        raise BackendUnavailable(f"unknown device family {family!r}")
+    REGISTRY[(family, driver)] = target
+
+
+def backend_class(family: str, driver: str) -> type[Device]:
+    """Import and return the class of a backend.
+
+    Raises BackendUnavailable naming the backend, the choices and the missing module."""
+    try:
+        target = REGISTRY[(family, driver)]
+    except KeyError:
+        choices = sorted(d for f, d in REGISTRY if f == family)
+        raise BackendUnavailable(
+            f"no {family} backend called {driver!r} (choices: {', '.join(choices)})"
+        ) from None
+    module_name, _, class_name = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise BackendUnavailable(
+            f"{family} backend {driver!r} needs module {exc.name or module_name!r}, "
+            f"which is not installed ({exc})"
+        ) from exc
+    cls = getattr(module, class_name)
+    expected = FAMILIES[family]
+    if not (isinstance(cls, type) and issubclass(cls, expected)):
+        raise BackendUnavailable(f"{target} is not a {expected.__name__}")
+    return cls
+
+
+def create(family: str, driver: str, name: str, settings: DeviceSettings, context: Any) -> Device:
+    """Build (not open) a device of ``family`` with backend ``driver``."""
+    return backend_class(family, driver)(name, settings, context)

@@ -1,0 +1,105 @@
+"""The one error tree of rigd.
+
+Every error rigd raises is a :class:`RigError`; each member also inherits the matching
+built-in exception, so ``except TimeoutError`` still catches a :class:`DeviceTimeout`.
+"""
+
+from __future__ import annotations
+
+
+class RigError(Exception):
+    """Base of every rigd error. ``code`` is the short machine-readable name used on the socket."""
+
+    code = "error"
+
+
+class ConfigError(RigError, ValueError):
+    """The configuration is invalid: the message names the file, the key and what was expected."""
+
+    code = "config"
+
+
+class DeviceError(RigError):
+    """A device failed. ``device`` names the config section of the device (e.g. ``"arm"``)."""
+
+    code = "device"
+
+    def __init__(self, device: str, message: str) -> None:
+        super().__init__(f"{device}: {message}")
+        self.device = device
+        self.reason = message
+
+
+class DeviceTimeout(DeviceError, TimeoutError):
+    """A device did not answer within its timeout."""
+
+    code = "device_timeout"
+
+
+class Disconnected(DeviceError, ConnectionError):
+    """A device or its bus went away (port closed, USB unplugged, bus-off)."""
+
+    code = "disconnected"
+
+
+class DeviceFault(DeviceError):
+    """A device reports a fault of its own (alarm, hardware error status, EMCY)."""
+
+    code = "device_fault"
+
+
+class StaleReading(DeviceError):
+    """A reading is older than its limit: a fault, never a value."""
+
+    code = "stale"
+
+
+class ProtocolError(DeviceError):
+    """A reply broke the wire protocol (bad CRC, wrong length, unexpected id)."""
+
+    code = "protocol"
+
+
+class BackendUnavailable(RigError, ImportError):
+    """A backend's optional SDK is not installed, or the backend name is unknown."""
+
+    code = "backend"
+
+
+class CycleError(RigError):
+    """A state of the charge cycle could not be completed (target lost, unreachable, timeout)."""
+
+    code = "cycle"
+
+    def __init__(self, state: str, message: str) -> None:
+        super().__init__(f"{state}: {message}")
+        self.state = state
+        self.reason = message
+
+
+class LocaliseError(RigError, ValueError):
+    """The vision stage found no valid pose: the message says why."""
+
+    code = "localise"
+
+
+class JournalError(RigError, OSError):
+    """The journal cannot be opened, is corrupt or cannot be written."""
+
+    code = "journal"
+
+
+class CommandError(RigError):
+    """A socket command was refused; ``code`` is sent to the client."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+        self.message = message
+
+
+class Latched(CommandError):
+    """A command needs the rig unlatched (``reset`` first)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__("latched", message)

@@ -1,0 +1,1 @@
+"""Vision: coarse detection, sub-pixel refinement, pose."""
