@@ -1,0 +1,748 @@
+"""``driver = "mock"`` backends: devices that act directly on the simulated world.
+
+These are the in-process emulated devices of the rig. Protocol-level emulators (Dynamixel,
+Modbus, CANopen) live in their own modules and are driven through the real drivers; these mocks
+serve where no protocol is involved, and as the reference backend of every contract test.
+
+Every mock takes fault injection, from its config section (``fault_kind``, ``fault_op``,
+``fault_after_s``) or from tests (:meth:`MockDevice.inject`):
+
+- ``timeout``: the call hangs for the device's ``timeout_s`` and raises DeviceTimeout;
+- ``disconnect``: this and every later call raises Disconnected;
+- ``error``: the device reports a fault of its own (health not ok, commands raise DeviceFault);
+- ``stale``: readings carry a time 10 s in the past.
+
+``TruthLocaliser`` reports the world's true plate pose plus configured noise: it stands in for
+the vision stage in the simulation and reads the simulated camera's ground truth, which a real
+localiser never sees.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field, model_validator
+from rigd.mocks.world import World
+from scipy.spatial.transform import Rotation
+
+from rigd import devices as dev
+from rigd.errors import (
+    BackendUnavailable,
+    DeviceFault,
+    DeviceTimeout,
+    Disconnected,
+    LocaliseError,
+)
+
+FaultKind = Literal["none", "timeout", "disconnect", "error", "stale"]
+
+
+class MockSettings(dev.DeviceSettings):
+    """Keys every mock device has: optional fault injection from config."""
+
+    fault_kind: FaultKind = "none"
+    #: Method the fault applies to ("any" for every call).
+    fault_op: str = "any"
+    #: Seconds after open before the fault starts.
+    fault_after_s: float = Field(default=0.0, ge=0)
+    fault_reason: str = "injected fault"
+
+
+class MockDevice:
+    """Fault injection and stop bookkeeping shared by the mock backends (a mixin)."""
+
+    name: str
+    settings: dev.DeviceSettings
+    context: Any
+
+    def _mock_init(self) -> None:
+        s = self.settings
+        assert isinstance(s, MockSettings)
+        self.fault_kind: str = s.fault_kind
+        self.fault_op: str = s.fault_op
+        self.fault_reason: str = s.fault_reason
+        self._fault_at = math.inf
+        self._fault_after = s.fault_after_s
+        self.opened = False
+        self.disconnected = False
+        #: time.monotonic() of every stop() received, for tests and the e-stop benchmark.
+        self.stops: list[tuple[float, dev.StopCategory]] = []
+        self.calls: list[str] = []
+
+    @property
+    def world(self) -> World:
+        """The simulated world this mock acts on."""
+        if not isinstance(self.context, World):
+            raise BackendUnavailable(f"{self.name}: mock devices need a [sim] table in the config")
+        return self.context
+
+    def inject(self, kind: str, op: str = "any", after_s: float = 0.0,
+               reason: str = "injected fault") -> None:
+        """Start a fault ``after_s`` seconds from now on ``op`` (or every call)."""
+        self.fault_kind, self.fault_op, self.fault_reason = kind, op, reason
+        self._fault_at = time.monotonic() + after_s
+
+    def clear_injection(self) -> None:
+        """Remove the injected fault (the device recovers, as after a repair)."""
+        self.fault_kind = "none"
+        self.disconnected = False
+        self._fault_at = math.inf
+
+    def _active(self, op: str) -> str | None:
+        if self.fault_kind == "none" or time.monotonic() < self._fault_at:
+            return None
+        if self.fault_op not in ("any", op):
+            return None
+        return self.fault_kind
+
+    async def _call(self, op: str) -> None:
+        """Enter a device call: apply the injected fault, if any."""
+        self.calls.append(op)
+        if self.disconnected:
+            raise Disconnected(self.name, "device disconnected")
+        if not self.opened and op not in ("open", "close"):
+            raise Disconnected(self.name, "device is not open")
+        kind = self._active(op)
+        if kind == "timeout":
+            await asyncio.sleep(self.settings.timeout_s)
+            raise DeviceTimeout(self.name, f"{op}: no answer within {self.settings.timeout_s} s")
+        if kind == "disconnect":
+            self.disconnected = True
+            raise Disconnected(self.name, f"{op}: {self.fault_reason}")
+        if kind == "error" and op not in ("health", "stop", "close", "clear_fault"):
+            raise DeviceFault(self.name, f"{op}: {self.fault_reason}")
+
+    def _stamp(self) -> float:
+        """Time for a reading: 10 s in the past while a ``stale`` fault is active."""
+        now = time.monotonic()
+        return now - 10.0 if self._active("read") == "stale" else now
+
+    async def _open(self) -> None:
+        await self._call("open")
+        self.opened = True
+        self.disconnected = False
+        if self.fault_kind != "none" and self._fault_at == math.inf:
+            self._fault_at = time.monotonic() + self._fault_after
+
+    async def _close(self) -> None:
+        self.opened = False
+
+    async def _stop(self, category: dev.StopCategory) -> None:
+        self.stops.append((time.monotonic(), category))
+        await self._call("stop")
+
+    async def _health(self, **detail: Any) -> dev.Health:
+        await self._call("health")
+        last_stop = self.stops[-1][0] if self.stops else None
+        detail = {"last_stop_t": last_stop, **detail}
+        if self._active("health") == "error":
+            return dev.Health(t=self._stamp(), ok=False, reason=self.fault_reason, detail=detail)
+        return dev.Health(t=self._stamp(), ok=True, detail=detail)
+
+    async def clear_fault(self) -> None:
+        """Clear the device's own fault report; an injected fault that persists stays."""
+        await self._call("clear_fault")
+
+
+# ---------------------------------------------------------------------------------------
+class MockArmSettings(MockSettings):
+    """A joint-space arm in the simulated world."""
+
+    joints: tuple[str, ...] = Field(min_length=1)
+    home_rad: tuple[float, ...]
+    lower_rad: tuple[float, ...]
+    upper_rad: tuple[float, ...]
+    max_velocity_rad_s: tuple[float, ...]
+
+    @model_validator(mode="after")
+    def _lengths(self) -> MockArmSettings:
+        n = len(self.joints)
+        for key in ("home_rad", "lower_rad", "upper_rad", "max_velocity_rad_s"):
+            if len(getattr(self, key)) != n:
+                raise ValueError(f"{key} needs {n} values, one per joint")
+        for lo, hi, h in zip(self.lower_rad, self.upper_rad, self.home_rad, strict=True):
+            if not lo <= h <= hi:
+                raise ValueError("home_rad must lie within lower_rad..upper_rad")
+        return self
+
+
+class MockArm(MockDevice, dev.Arm):
+    """An arm whose joints are the world's joints, moving at limited speed to their goals."""
+
+    Settings = MockArmSettings
+
+    def __init__(self, name: str, settings: dev.DeviceSettings, context: Any = None) -> None:
+        super().__init__(name, settings, context)
+        self._mock_init()
+        self.torque = True
+
+    @property
+    def s(self) -> MockArmSettings:
+        """Typed settings."""
+        assert isinstance(self.settings, MockArmSettings)
+        return self.settings
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        """Joint names from config."""
+        return self.s.joints
+
+    async def open(self) -> None:
+        """Attach to the world's joints (created at home if new)."""
+        await self._open()
+        self._axes = self.world.add_joints(self.s.joints, self.s.home_rad, self.s.lower_rad,
+                                           self.s.upper_rad)
+
+    async def close(self) -> None:
+        """Detach."""
+        await self._close()
+
+    async def stop(self, category: dev.StopCategory) -> None:
+        """Hold every joint where it is; category 0 also removes torque."""
+        await self._stop(category)
+        for a in self._axes:
+            a.hold()
+        if category == dev.StopCategory.UNCONTROLLED:
+            self.torque = False
+
+    async def health(self) -> dev.Health:
+        """Healthy unless a fault is injected."""
+        return await self._health(torque=self.torque)
+
+    async def read_joints(self) -> dev.JointState:
+        """Joint positions and velocities of the world's joints."""
+        await self._call("read_joints")
+        t = self._stamp()
+        now = time.monotonic()
+        pos = tuple(a.position(now) for a in self._axes)
+        vel = tuple(a.velocity(now) for a in self._axes)
+        return dev.JointState(t=t, positions=pos, velocities=vel, efforts=(0.0,) * len(pos),
+                              moving=any(a.moving(now) for a in self._axes))
+
+    async def move_joints(self, positions: Sequence[float],
+                          velocities: Sequence[float] | None = None) -> None:
+        """Set joint goals, clamped to the limits; speed capped by config and ``velocities``."""
+        await self._call("move_joints")
+        if len(positions) != len(self._axes):
+            raise ValueError(
+                f"{self.name}: {len(positions)} positions for {len(self._axes)} joints")
+        if not self.torque:
+            raise DeviceFault(self.name, "torque is off")
+        caps = velocities or self.s.max_velocity_rad_s
+        for a, p, v, vmax in zip(self._axes, positions, caps, self.s.max_velocity_rad_s,
+                                 strict=True):
+            a.move(p, min(abs(v), vmax))
+
+    async def set_torque(self, enabled: bool) -> None:
+        """Torque on holds the present position; off lets the joints go limp (held in sim)."""
+        await self._call("set_torque")
+        for a in self._axes:
+            a.hold()
+        self.torque = enabled
+
+
+class MockGripperSettings(MockSettings):
+    """A parallel gripper in the simulated world."""
+
+    open_m: float = Field(default=0.06, gt=0, le=0.5)
+    closed_m: float = Field(default=0.02, ge=0, le=0.5)
+    speed_m_s: float = Field(default=0.1, gt=0, le=5)
+
+
+class MockGripper(MockDevice, dev.Gripper):
+    """A gripper that takes and leaves the world's plug."""
+
+    Settings = MockGripperSettings
+
+    def __init__(self, name: str, settings: dev.DeviceSettings, context: Any = None) -> None:
+        super().__init__(name, settings, context)
+        self._mock_init()
+
+    @property
+    def s(self) -> MockGripperSettings:
+        """Typed settings."""
+        assert isinstance(self.settings, MockGripperSettings)
+        return self.settings
+
+    async def open(self) -> None:
+        """Attach to the world's gripper."""
+        await self._open()
+        g = self.world.gripper
+        g.lower, g.upper = self.s.closed_m, self.s.open_m
+        if self.world.plug_in_gripper():
+            g.set_position(self.s.closed_m)
+
+    async def close(self) -> None:
+        """Detach."""
+        await self._close()
+
+    async def stop(self, category: dev.StopCategory) -> None:
+        """Hold the fingers where they are (the plug stays gripped)."""
+        await self._stop(category)
+        self.world.gripper.hold()
+
+    async def health(self) -> dev.Health:
+        """Healthy unless a fault is injected."""
+        return await self._health()
+
+    async def grip(self) -> None:
+        """Close the fingers; the world hands over the plug if it lies under them."""
+        await self._call("grip")
+        self.world.gripper.move(self.s.closed_m, self.s.speed_m_s)
+        self.world.gripper_grip()
+
+    async def release(self) -> None:
+        """Open the fingers; a held plug lands on the platform (or drops)."""
+        await self._call("release")
+        self.world.gripper.move(self.s.open_m, self.s.speed_m_s)
+        self.world.gripper_release()
+
+    async def read(self) -> dev.GripperState:
+        """Opening and whether the plug is held."""
+        await self._call("read")
+        g = self.world.gripper
+        return dev.GripperState(t=self._stamp(), opening_m=g.position(),
+                                grasped=self.world.plug_in_gripper() and not g.moving()
+                                and g.goal <= self.s.closed_m,
+                                moving=g.moving())
+
+
+class MockBaseSettings(MockSettings):
+    """A differential-drive base in the simulated world."""
+
+    max_v_m_s: float = Field(default=0.2, gt=0, le=5)
+    max_omega_rad_s: float = Field(default=1.0, gt=0, le=20)
+
+
+class MockBase(MockDevice, dev.MobileBase):
+    """A base moving the world's base pose."""
+
+    Settings = MockBaseSettings
+
+    def __init__(self, name: str, settings: dev.DeviceSettings, context: Any = None) -> None:
+        super().__init__(name, settings, context)
+        self._mock_init()
+
+    @property
+    def s(self) -> MockBaseSettings:
+        """Typed settings."""
+        assert isinstance(self.settings, MockBaseSettings)
+        return self.settings
+
+    async def open(self) -> None:
+        """Attach to the world."""
+        await self._open()
+
+    async def close(self) -> None:
+        """Detach (the base is stopped first by the context manager)."""
+        await self._close()
+
+    async def stop(self, category: dev.StopCategory) -> None:
+        """Zero velocity."""
+        await self._stop(category)
+        self.world.base_command(0.0, 0.0)
+
+    async def health(self) -> dev.Health:
+        """Healthy unless a fault is injected."""
+        return await self._health()
+
+    async def command(self, v_m_s: float, omega_rad_s: float) -> None:
+        """Set the twist, clipped to the configured limits."""
+        await self._call("command")
+        v = max(-self.s.max_v_m_s, min(self.s.max_v_m_s, v_m_s))
+        w = max(-self.s.max_omega_rad_s, min(self.s.max_omega_rad_s, omega_rad_s))
+        self.world.base_command(v, w)
+
+    async def odometry(self) -> dev.Odometry:
+        """The world's base pose (a perfect odometry)."""
+        await self._call("odometry")
+        p = self.world.base_pose()
+        return dev.Odometry(t=self._stamp(), x_m=p.x, y_m=p.y, theta_rad=p.theta, v_m_s=p.v,
+                            omega_rad_s=p.omega)
+
+
+class MockServoDriveSettings(MockSettings):
+    """A platform servo drive in the simulated world."""
+
+    lower_m: float = -0.5
+    upper_m: float = 0.5
+    max_speed_m_s: float = Field(default=0.2, gt=0, le=10)
+    in_position_m: float = Field(default=0.0002, gt=0)
+
+
+class MockServoDrive(MockDevice, dev.ServoDrive):
+    """A servo drive moving one of the world's platform axes."""
+
+    Settings = MockServoDriveSettings
+
+    def __init__(self, name: str, settings: dev.DeviceSettings, context: Any = None) -> None:
+        super().__init__(name, settings, context)
+        self._mock_init()
+
+    @property
+    def s(self) -> MockServoDriveSettings:
+        """Typed settings."""
+        assert isinstance(self.settings, MockServoDriveSettings)
+        return self.settings
+
+    async def open(self) -> None:
+        """Attach to (or create) the world's axis of this name."""
+        await self._open()
+        self._axis = self.world.add_drive(self.name, 0.0, self.s.lower_m, self.s.upper_m)
+
+    async def close(self) -> None:
+        """Detach."""
+        await self._close()
+
+    async def stop(self, category: dev.StopCategory) -> None:
+        """Stop where it is."""
+        await self._stop(category)
+        self._axis.hold()
+
+    async def health(self) -> dev.Health:
+        """Healthy unless a fault is injected."""
+        return await self._health()
+
+    async def move_to(self, position_m: float, speed_m_s: float) -> None:
+        """Start a move (speed capped by config; outside the limits is an alarm)."""
+        await self._call("move_to")
+        if not self.s.lower_m <= position_m <= self.s.upper_m:
+            raise DeviceFault(self.name, f"target {position_m:.4f} m outside "
+                              f"{self.s.lower_m}..{self.s.upper_m} m")
+        self._axis.move(position_m, min(speed_m_s, self.s.max_speed_m_s))
+
+    async def status(self) -> dev.DriveStatus:
+        """Position and motion."""
+        await self._call("status")
+        a = self._axis
+        p = a.position()
+        return dev.DriveStatus(t=self._stamp(), position_m=p, velocity_m_s=a.velocity(),
+                               moving=a.moving(), enabled=True,
+                               in_position=abs(p - a.goal) <= self.s.in_position_m,
+                               alarm=1 if self._active("status") == "error" else None,
+                               state="moving" if a.moving() else "ready")
+
+
+class MockLinearAxisSettings(MockSettings):
+    """The platform's linear motor in the simulated world."""
+
+    lower_m: float = 0.0
+    upper_m: float = 0.1
+    max_speed_m_s: float = Field(default=0.05, gt=0, le=10)
+    in_position_m: float = Field(default=0.0001, gt=0)
+
+
+class MockLinearAxis(MockDevice, dev.LinearAxis):
+    """A linear axis with a CiA 402-like state, blocked by the socket when pushed too far."""
+
+    Settings = MockLinearAxisSettings
+
+    def __init__(self, name: str, settings: dev.DeviceSettings, context: Any = None) -> None:
+        super().__init__(name, settings, context)
+        self._mock_init()
+        self.state = "SWITCH ON DISABLED"
+        self.fault: str | None = None
+
+    @property
+    def s(self) -> MockLinearAxisSettings:
+        """Typed settings."""
+        assert isinstance(self.settings, MockLinearAxisSettings)
+        return self.settings
+
+    async def open(self) -> None:
+        """Attach to the world's linear axis."""
+        await self._open()
+        a = self.world.linear_axis
+        a.lower, a.upper = self.s.lower_m, self.s.upper_m
+
+    async def close(self) -> None:
+        """Detach."""
+        await self._close()
+
+    def _check_blocked(self) -> None:
+        if self.world.blocked():
+            self.world.linear_axis.hold()
+            self.fault = "following error: axis blocked"
+            self.state = "FAULT"
+
+    async def stop(self, category: dev.StopCategory) -> None:
+        """Quick stop; category 0 and 1 end with the drive disabled."""
+        await self._stop(category)
+        self.world.linear_axis.hold()
+        if self.state == "OPERATION ENABLED":
+            self.state = ("QUICK STOP ACTIVE" if category == dev.StopCategory.CONTROLLED_HOLD
+                          else "SWITCH ON DISABLED")
+
+    async def health(self) -> dev.Health:
+        """Not ok while the drive is in FAULT."""
+        self._check_blocked()
+        h = await self._health(state=self.state)
+        if h.ok and self.fault:
+            return dev.Health(t=h.t, ok=False, reason=self.fault, detail=h.detail)
+        return h
+
+    async def clear_fault(self) -> None:
+        """Fault reset: FAULT → SWITCH ON DISABLED (never moves)."""
+        await self._call("clear_fault")
+        if self.fault and not self.world.blocked():
+            self.fault = None
+            self.state = "SWITCH ON DISABLED"
+        elif self.state == "QUICK STOP ACTIVE":
+            self.state = "SWITCH ON DISABLED"
+
+    async def enable(self) -> None:
+        """To OPERATION ENABLED."""
+        await self._call("enable")
+        if self.fault:
+            raise DeviceFault(self.name, f"cannot enable: {self.fault}")
+        self.state = "OPERATION ENABLED"
+
+    async def disable(self) -> None:
+        """To SWITCH ON DISABLED."""
+        await self._call("disable")
+        self.world.linear_axis.hold()
+        if not self.fault:
+            self.state = "SWITCH ON DISABLED"
+
+    async def move_to(self, position_m: float, speed_m_s: float) -> None:
+        """Profile-position move (only in OPERATION ENABLED, within the limits)."""
+        await self._call("move_to")
+        if self.state != "OPERATION ENABLED":
+            raise DeviceFault(self.name, f"move refused in state {self.state}")
+        if not self.s.lower_m <= position_m <= self.s.upper_m:
+            raise DeviceFault(self.name, f"target {position_m:.4f} m outside "
+                              f"{self.s.lower_m}..{self.s.upper_m} m")
+        self.world.linear_axis.move(position_m, min(speed_m_s, self.s.max_speed_m_s))
+
+    async def home(self) -> None:
+        """Homing on the current position (the sim axis is referenced at zero)."""
+        await self._call("home")
+        if self.state != "OPERATION ENABLED":
+            raise DeviceFault(self.name, f"homing refused in state {self.state}")
+        self.world.linear_axis.move(0.0, self.s.max_speed_m_s)
+
+    async def status(self) -> dev.DriveStatus:
+        """Position, state, target reached."""
+        await self._call("status")
+        self._check_blocked()
+        a = self.world.linear_axis
+        p = a.position()
+        return dev.DriveStatus(t=self._stamp(), position_m=p, velocity_m_s=a.velocity(),
+                               moving=a.moving(), enabled=self.state == "OPERATION ENABLED",
+                               in_position=abs(p - a.goal) <= self.s.in_position_m,
+                               alarm=1 if self.fault else None, state=self.state)
+
+
+class MockDisplacementSettings(MockSettings):
+    """The displacement sensor: it measures the gap from the carriage to the socket face."""
+
+    range_min_m: float = -0.01
+    range_max_m: float = 0.2
+    noise_m: float = Field(default=0.00002, ge=0)
+
+
+class MockDisplacementSensor(MockDevice, dev.DisplacementSensor):
+    """Reads the world's plug-to-socket gap, with noise; outside its range it is a fault."""
+
+    Settings = MockDisplacementSettings
+
+    def __init__(self, name: str, settings: dev.DeviceSettings, context: Any = None) -> None:
+        super().__init__(name, settings, context)
+        self._mock_init()
+
+    @property
+    def s(self) -> MockDisplacementSettings:
+        """Typed settings."""
+        assert isinstance(self.settings, MockDisplacementSettings)
+        return self.settings
+
+    async def open(self) -> None:
+        """Attach to the world."""
+        await self._open()
+
+    async def close(self) -> None:
+        """Detach."""
+        await self._close()
+
+    async def stop(self, category: dev.StopCategory) -> None:
+        """Nothing moves in a sensor; the stop is recorded."""
+        await self._stop(category)
+
+    async def health(self) -> dev.Health:
+        """Healthy unless a fault is injected."""
+        return await self._health()
+
+    async def read(self) -> dev.Displacement:
+        """The gap in metres; out of range raises DeviceFault."""
+        await self._call("read")
+        w = self.world
+        value = w.gap() + float(w.rng.normal(0.0, self.s.noise_m)) if self.s.noise_m else w.gap()
+        if not self.s.range_min_m <= value <= self.s.range_max_m:
+            raise DeviceFault(self.name, f"reading {value * 1e3:.2f} mm outside the range "
+                              f"{self.s.range_min_m * 1e3:.1f}..{self.s.range_max_m * 1e3:.1f} mm")
+        return dev.Displacement(t=self._stamp(), value_m=value)
+
+
+class MockCharger(MockDevice, dev.Charger):
+    """A charger that finishes after the world's ``charge_time_s``."""
+
+    Settings = MockSettings
+
+    def __init__(self, name: str, settings: dev.DeviceSettings, context: Any = None) -> None:
+        super().__init__(name, settings, context)
+        self._mock_init()
+
+    async def open(self) -> None:
+        """Attach to the world."""
+        await self._open()
+
+    async def close(self) -> None:
+        """Detach."""
+        await self._close()
+
+    async def stop(self, category: dev.StopCategory) -> None:
+        """Any stop cuts the charging power."""
+        await self._stop(category)
+        self.world.charger_stop()
+
+    async def health(self) -> dev.Health:
+        """Healthy unless a fault is injected."""
+        return await self._health(charging=self.world.charging)
+
+    async def start_charge(self) -> None:
+        """Start; refused with DeviceFault when no plug is seated."""
+        await self._call("start_charge")
+        if not self.world.charger_start():
+            raise DeviceFault(self.name, "no plug detected in the socket")
+
+    async def stop_charge(self) -> None:
+        """Stop delivering power."""
+        await self._call("stop_charge")
+        self.world.charger_stop()
+
+    async def status(self) -> dev.ChargerStatus:
+        """Charging, complete, energy."""
+        await self._call("status")
+        w = self.world
+        return dev.ChargerStatus(t=self._stamp(), charging=w.charging,
+                                 complete=w.charge_complete(), energy_j=w.charge_energy())
+
+
+class MockCameraSettings(MockSettings):
+    """The simulated camera: its intrinsics file and frame rate."""
+
+    camera_file: str | None = None
+    fps: float = Field(default=15.0, gt=0, le=240)
+    width: int = Field(default=1280, gt=0)
+    height: int = Field(default=720, gt=0)
+    fx: float = Field(default=910.0, gt=0)
+    fy: float = Field(default=910.0, gt=0)
+    render: bool = False
+
+
+class MockCamera(MockDevice, dev.Camera):
+    """A camera looking at the world's plate; each frame carries the true plate pose in meta."""
+
+    Settings = MockCameraSettings
+
+    def __init__(self, name: str, settings: dev.DeviceSettings, context: Any = None) -> None:
+        super().__init__(name, settings, context)
+        self._mock_init()
+        self._seq = 0
+        self._next_t = 0.0
+        s = self.s
+        K = np.array([[s.fx, 0, (s.width - 1) / 2], [0, s.fy, (s.height - 1) / 2], [0, 0, 1.0]])
+        self._intr = dev.CameraIntrinsics(s.width, s.height, K, np.zeros(5))
+
+    @property
+    def s(self) -> MockCameraSettings:
+        """Typed settings."""
+        assert isinstance(self.settings, MockCameraSettings)
+        return self.settings
+
+    async def open(self) -> None:
+        """Start the stream."""
+        await self._open()
+
+    async def close(self) -> None:
+        """Stop the stream."""
+        await self._close()
+
+    async def stop(self, category: dev.StopCategory) -> None:
+        """Nothing moves in a camera; the stop is recorded."""
+        await self._stop(category)
+
+    async def health(self) -> dev.Health:
+        """Healthy unless a fault is injected."""
+        return await self._health(seq=self._seq)
+
+    def intrinsics(self) -> dev.CameraIntrinsics:
+        """Intrinsics of the simulated lens."""
+        return self._intr
+
+    async def capture(self) -> dev.Frame:
+        """Wait for the next frame time and return the frame with the world's truth."""
+        await self._call("capture")
+        period = 1.0 / self.s.fps
+        now = time.monotonic()
+        if now < self._next_t:
+            await asyncio.sleep(self._next_t - now)
+        t = time.monotonic()
+        self._next_t = t + period
+        self._seq += 1
+        T = self.world.plate_pose(t)
+        return dev.Frame(t=self._stamp(), seq=self._seq, color=None,
+                         meta={"T_camera_plate": T, "sim": True})
+
+
+class TruthLocaliserSettings(dev.DeviceSettings):
+    """The simulation's stand-in localiser."""
+
+    targets: int = Field(default=4, ge=1)
+
+
+class TruthLocaliser(dev.Localiser):
+    """Reports the simulated camera's true plate pose plus the world's configured noise.
+
+    Simulation only: it reads ground truth from ``frame.meta`` and refuses any other frame.
+    """
+
+    Settings = TruthLocaliserSettings
+
+    async def open(self) -> None:
+        """Nothing to load."""
+        if not isinstance(self.context, World):
+            raise BackendUnavailable(f"{self.name}: the truth localiser needs a [sim] table")
+        self._world = self.context
+
+    async def close(self) -> None:
+        """Nothing to release."""
+
+    def _truth(self, frame: dev.Frame) -> np.ndarray:
+        T = frame.meta.get("T_camera_plate")
+        if T is None:
+            raise LocaliseError("no targets found (the truth localiser needs simulated frames)")
+        return np.asarray(T)
+
+    async def detect(self, frame: dev.Frame, intrinsics: dev.CameraIntrinsics) -> int:
+        """All targets are seen in a simulated frame."""
+        self._truth(frame)
+        assert isinstance(self.settings, TruthLocaliserSettings)
+        return self.settings.targets
+
+    async def localise(self, frame: dev.Frame, intrinsics: dev.CameraIntrinsics
+                       ) -> dev.PoseEstimate:
+        """The true pose, disturbed by Gaussian noise of the world's configured size."""
+        T = self._truth(frame).copy()
+        s = self._world.settings
+        rng = self._world.rng
+        T[:3, 3] += rng.normal(0.0, s.localiser_noise_m, 3)
+        dR = Rotation.from_rotvec(rng.normal(0.0, s.localiser_noise_rad, 3))
+        T[:3, :3] = (dR * Rotation.from_matrix(T[:3, :3])).as_matrix()
+        return dev.PoseEstimate(t=frame.t, T_camera_plate=T, reprojection_rms_px=0.0,
+                                frame_seq=frame.seq)
