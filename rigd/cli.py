@@ -1,0 +1,318 @@
+"""Command line: ``rigd run | demo | localise | probe`` and ``rigctl``.
+
+Exit codes: 0 done; 1 the daemon refused the command, or the cycle did not complete;
+2 bad usage or an invalid config; 3 the daemon cannot be reached.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from rigd import __version__
+from rigd.client import DEFAULT_SOCKET, ClientError, RigClient
+from rigd.errors import CommandError, ConfigError, RigError
+
+EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_CONNECT = 0, 1, 2, 3
+
+
+class LogfmtFormatter(logging.Formatter):
+    """``level=info logger=rigd.cycle msg="..."`` lines; journald adds the time stamps."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        msg = record.getMessage().replace("\\", "\\\\").replace('"', '\\"')
+        out = f'level={record.levelname.lower()} logger={record.name} msg="{msg}"'
+        if record.exc_info:
+            out += " exc=" + json.dumps(self.formatException(record.exc_info))
+        return out
+
+
+def setup_logging(level: str) -> None:
+    """Structured logs to stderr."""
+    h = logging.StreamHandler(sys.stderr)
+    h.setFormatter(LogfmtFormatter())
+    root = logging.getLogger()
+    root.handlers[:] = [h]
+    root.setLevel(level.upper())
+
+
+# -- rigd run ----------------------------------------------------------------------------
+def _load_config(path: str | None) -> Any:
+    from rigd import config as cfgmod
+
+    return cfgmod.load(path) if path else cfgmod.load(cfgmod.embedded_path("sim.toml"))
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``rigd run``: the daemon."""
+    try:
+        cfg = _load_config(args.config).with_overrides(args.socket, args.state_dir)
+    except ConfigError as exc:
+        print(f"rigd: invalid config:\n{exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if args.check_config:
+        print(f"{cfg.path}: ok ({len(cfg.devices)} devices: {', '.join(cfg.devices)})")
+        return EXIT_OK
+    setup_logging(args.log_level or cfg.daemon.log_level)
+    from rigd.daemon import Daemon
+
+    try:
+        asyncio.run(Daemon(cfg).run())
+    except RigError as exc:
+        logging.getLogger("rigd").error("cannot start: %s", exc)
+        print(f"rigd: cannot start: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    return EXIT_OK
+
+
+# -- rigd demo ---------------------------------------------------------------------------
+async def _demo(config_path: str | None, quiet: bool) -> int:
+    from rigd.daemon import Daemon
+
+    cfg_file = config_path
+    with tempfile.TemporaryDirectory(prefix="rigd-demo-") as tmp:
+        cfg = _load_config(cfg_file).with_overrides(os.path.join(tmp, "rigd.sock"), tmp)
+        print(f"rigd demo: daemon on {cfg.path} (every device emulated), run dir {tmp}")
+        daemon = Daemon(cfg)
+        ready = asyncio.Event()
+        task = asyncio.create_task(daemon.run(ready))
+        waiter = asyncio.create_task(ready.wait())
+        await asyncio.wait({task, waiter}, return_when=asyncio.FIRST_COMPLETED)
+        if task.done():
+            waiter.cancel()
+            task.result()
+            return EXIT_REFUSED
+        outcome = "?"
+        try:
+            async with RigClient(cfg.daemon.socket_path) as c:
+                await c.call("subscribe")
+                started = await c.call("start")
+                t0 = time.monotonic()
+                print(f"cycle {started['cycle']} started")
+                while True:
+                    ev = await c.next_event(120.0)
+                    if ev["event"] == "state":
+                        print(f"  {time.monotonic() - t0:7.2f} s  {ev['state']:<9} "
+                              f"{'' if ev.get('reason') == 'done' else ev.get('reason', '')}")
+                    elif ev["event"] == "progress" and not quiet and ev["state"] == "CHARGING":
+                        pass
+                    elif ev["event"] == "cycle":
+                        outcome = ev["outcome"]
+                        print(f"cycle {ev['cycle']} {outcome} in {ev['duration_s']:.2f} s"
+                              + (f": {ev['reason']}" if ev.get("reason") else ""))
+                        break
+                hist = await c.call("history", {"limit": 1})
+                last = hist["cycles"][0]
+                per = ", ".join(f"{k} {v:.2f}" for k, v in last["durations_s"].items())
+                print(f"time per state (s): {per}")
+        finally:
+            daemon.request_stop("demo done")
+            await task
+    return EXIT_OK if outcome == "completed" else EXIT_REFUSED
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """``rigd demo``: one full simulated charge cycle through the socket."""
+    setup_logging("warning")
+    try:
+        return asyncio.run(_demo(args.config, args.quiet))
+    except (RigError, OSError) as exc:
+        print(f"rigd demo: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
+
+
+def cmd_localise(args: argparse.Namespace, rest: list[str]) -> int:
+    """``rigd localise``: delegated to the vision stage's CLI."""
+    try:
+        from rigd.vision.cli import localise_main
+    except ImportError as exc:
+        print(f"rigd localise: the vision stage is not available: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    return localise_main(rest)
+
+
+def cmd_probe(args: argparse.Namespace, rest: list[str]) -> int:
+    """``rigd probe BUS ...``: delegated to the bus's driver."""
+    targets = {
+        "dynamixel": ("rigd.drivers.dynamixel", "probe_main"),
+        "modbus": ("rigd.drivers.modbus", "modbus_probe_main"),
+        "canopen": ("rigd.drivers.canopen402", "canopen_probe_main"),
+    }
+    if args.bus not in targets:
+        print(f"rigd probe: unknown bus {args.bus!r} (choices: {', '.join(targets)})",
+              file=sys.stderr)
+        return EXIT_USAGE
+    import importlib
+
+    module, fn = targets[args.bus]
+    try:
+        main = getattr(importlib.import_module(module), fn)
+    except (ImportError, AttributeError) as exc:
+        print(f"rigd probe {args.bus}: not available: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    result: int = main(rest)
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``rigd``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    p = argparse.ArgumentParser(prog="rigd", description="Controller daemon of a robotic "
+                                "charging station.")
+    p.add_argument("--version", action="version", version=f"rigd {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run the daemon (what systemd starts)")
+    r.add_argument("--config", help="config file (default: the embedded sim.toml)")
+    r.add_argument("--socket", help="command socket path (overrides [daemon] socket_path)")
+    r.add_argument("--state-dir", help="journal folder (overrides [daemon] state_dir)")
+    r.add_argument("--check-config", action="store_true", help="validate the config and exit")
+    r.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
+    d = sub.add_parser("demo", help="run one full simulated charge cycle")
+    d.add_argument("--config", help="simulation config (default: the embedded sim.toml)")
+    d.add_argument("--quiet", action="store_true")
+    sub.add_parser("localise", help="localise the plate in images", add_help=False)
+    pr = sub.add_parser("probe", help="scan a bus and list what answers", add_help=False)
+    pr.add_argument("bus", nargs="?", default="")
+    if argv[:1] == ["localise"]:
+        return cmd_localise(argparse.Namespace(), argv[1:])
+    if argv[:1] == ["probe"]:
+        if len(argv) < 2 or argv[1].startswith("-"):
+            print("usage: rigd probe dynamixel|modbus|canopen ...", file=sys.stderr)
+            return EXIT_USAGE
+        return cmd_probe(argparse.Namespace(bus=argv[1]), argv[2:])
+    args = p.parse_args(argv)
+    if args.command == "run":
+        return cmd_run(args)
+    if args.command == "demo":
+        return cmd_demo(args)
+    p.error(f"unknown command {args.command}")
+    return EXIT_USAGE
+
+
+# -- rigctl ------------------------------------------------------------------------------
+def _fmt_status(s: dict[str, Any]) -> str:
+    lines = [f"state   {s['state']}" + (" (held: abort to bring the rig home)"
+                                          if s.get("held") and s["state"] not in
+                                          ("ESTOPPED", "FAULT") else "")]
+    lines.append(f"cycle   {s['cycle'] if s['cycle'] is not None else '-'}"
+                 + (f"  {s['elapsed_s']:.1f} s" if s.get("elapsed_s") is not None else ""))
+    lat = s.get("latched")
+    if lat:
+        where = f" in {lat['state']}" if lat.get("state") else ""
+        dev = f" [{lat['device']}]" if lat.get("device") else ""
+        lines.append(f"latched {lat['kind']}{dev}{where}: {lat['reason']}")
+    if s.get("progress"):
+        lines.append("progress " + " ".join(f"{k}={v}" for k, v in s["progress"].items()))
+    lines.append("devices")
+    for name, d in s.get("devices", {}).items():
+        ok = "ok" if d.get("ok") else ("FAULT " + str(d.get("reason")) if "ok" in d else "?")
+        lines.append(f"  {name:<18} {d['family']}/{d['driver']:<10} {ok}")
+    return "\n".join(lines)
+
+
+async def _rigctl(args: argparse.Namespace) -> int:
+    try:
+        c = await RigClient(args.socket).connect()
+    except ClientError as exc:
+        print(f"rigctl: {exc}", file=sys.stderr)
+        return EXIT_CONNECT
+    try:
+        cmd = args.command
+        if cmd == "watch":
+            await c.call("subscribe")
+            st = await c.call("status")
+            print(f"state {st['state']}" + (f", cycle {st['cycle']}" if st["cycle"] else ""))
+            t0 = time.monotonic()
+            while True:
+                ev = await c.events.get()
+                if ev["event"] == "closed":
+                    print("rigctl: daemon closed the connection", file=sys.stderr)
+                    return EXIT_CONNECT
+                if args.json:
+                    print(json.dumps(ev), flush=True)
+                elif ev["event"] == "state":
+                    el = ev.get("elapsed_s")
+                    el_s = f"{el:8.2f} s" if el is not None else f"{time.monotonic() - t0:8.2f} s"
+                    reason = "" if ev.get("reason") == "done" else f"  ({ev.get('reason')})"
+                    print(f"{el_s}  cycle {ev.get('cycle') or '-'}  {ev['state']}{reason}",
+                          flush=True)
+                elif ev["event"] == "cycle":
+                    print(f"cycle {ev['cycle']} {ev['outcome']} after {ev['duration_s']:.2f} s"
+                          + (f": {ev['reason']}" if ev.get("reason") else ""), flush=True)
+                    if args.once:
+                        return EXIT_OK if ev["outcome"] == "completed" else EXIT_REFUSED
+        margs: dict[str, Any] = {}
+        if cmd == "start" and args.profile:
+            margs["profile"] = args.profile
+        if cmd == "history":
+            margs["limit"] = args.limit
+        result = await c.call(cmd, margs, timeout_s=args.timeout)
+        if args.json:
+            print(json.dumps(result))
+        elif cmd == "status":
+            print(_fmt_status(result))
+        elif cmd == "history":
+            for cy in result["cycles"]:
+                t = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(cy["started"]))
+                dur = (f"{cy['ended'] - cy['started']:7.1f} s" if cy.get("ended") else "      -")
+                print(f"{cy['cycle']:>5}  {t}  {dur}  {cy['outcome']:<9} {cy['reason']}")
+        elif cmd == "start":
+            print(f"cycle {result['cycle']} started")
+        elif cmd == "estop":
+            print(f"ESTOPPED: every device stopped in {result['stop_ms']:.1f} ms "
+                  "(software stop; the hard-wired e-stop is the safety function)")
+        elif cmd == "reset":
+            print(f"state {result['state']}" + (f" (held in {result['held']}: abort to bring "
+                                                "the rig home)" if result.get("held") else ""))
+        else:
+            print(json.dumps(result))
+        return EXIT_OK
+    except CommandError as exc:
+        if args.json:
+            print(json.dumps({"ok": False, "error": {"code": exc.code, "message": exc.message}}))
+        print(f"rigctl {args.command}: {exc.code}: {exc.message}", file=sys.stderr)
+        return EXIT_REFUSED
+    except ClientError as exc:
+        print(f"rigctl: {exc}", file=sys.stderr)
+        return EXIT_CONNECT
+    finally:
+        await c.close()
+
+
+def rigctl_main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``rigctl``."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--socket", default=os.environ.get("RIGD_SOCKET", DEFAULT_SOCKET),
+                        help=f"daemon socket (default $RIGD_SOCKET or {DEFAULT_SOCKET})")
+    common.add_argument("--json", action="store_true", help="print JSON for scripts")
+    common.add_argument("--timeout", type=float, default=15.0, help="reply timeout (s)")
+    p = argparse.ArgumentParser(prog="rigctl", description="Drive a rigd daemon.",
+                                parents=[common])
+    sub = p.add_subparsers(dest="command", required=True)
+    for name, text in [("status", "state, latch and devices"), ("abort", "undo the cycle"),
+                       ("estop", "stop every device now (software stop)"),
+                       ("reset", "clear a latch (never moves anything)")]:
+        sub.add_parser(name, help=text, parents=[common])
+    s = sub.add_parser("start", help="start a charge cycle", parents=[common])
+    s.add_argument("--profile")
+    w = sub.add_parser("watch", help="live progress, one line per transition", parents=[common])
+    w.add_argument("--once", action="store_true", help="exit when a cycle ends")
+    h = sub.add_parser("history", help="recent cycles", parents=[common])
+    h.add_argument("--limit", type=int, default=20)
+    args = p.parse_args(list(sys.argv[1:] if argv is None else argv))
+    try:
+        return asyncio.run(_rigctl(args))
+    except KeyboardInterrupt:
+        return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,664 @@
+"""The charge cycle: a state machine given as a table, and the work done in each state.
+
+Forward path (ship profile, paper 000)::
+
+    IDLE → ACQUIRE → LOCALISE → PLAN → APPROACH → PLACE → RELEASE → RETRACT → INSERT
+         → CHARGING → WITHDRAW → RETRIEVE → STOW → IDLE
+
+``abort`` runs the undo path from where the rig is (:data:`UNDO`): nothing to undo before
+APPROACH; with the plug still in the gripper the arm stows it; with the plug on the platform
+the arm takes it back; with the platform forward it withdraws first. A state that fails for a
+reason of its own (target lost, pose rejected) runs the same undo path. A device error, or a
+state that overruns its timeout, latches FAULT: every device is stopped, and ``reset`` then
+``abort`` (from the held state) undoes the cycle. ``estop`` latches ESTOPPED the same way.
+
+Every transition is journalled before the new state's work starts, and published as an event.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import logging
+import time
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from rigd import devices as dev
+from rigd.config import Config
+from rigd.errors import (
+    CommandError,
+    CycleError,
+    DeviceError,
+    DeviceFault,
+    DeviceTimeout,
+    Latched,
+    LocaliseError,
+    RigError,
+)
+from rigd.journal import Journal
+from rigd.safety import Latch, Safety
+
+log = logging.getLogger("rigd.cycle")
+T = TypeVar("T")
+
+IDLE, ACQUIRE, LOCALISE, PLAN, APPROACH, PLACE, RELEASE, RETRACT = (
+    "IDLE", "ACQUIRE", "LOCALISE", "PLAN", "APPROACH", "PLACE", "RELEASE", "RETRACT")
+INSERT, CHARGING, WITHDRAW, RETRIEVE, STOW = ("INSERT", "CHARGING", "WITHDRAW", "RETRIEVE",
+                                               "STOW")
+ESTOPPED, FAULT = "ESTOPPED", "FAULT"
+
+#: Forward transitions: state → next state when its work is done.
+NEXT: dict[str, str] = {
+    ACQUIRE: LOCALISE, LOCALISE: PLAN, PLAN: APPROACH, APPROACH: PLACE, PLACE: RELEASE,
+    RELEASE: RETRACT, RETRACT: INSERT, INSERT: CHARGING, CHARGING: WITHDRAW,
+    WITHDRAW: RETRIEVE, RETRIEVE: STOW, STOW: IDLE,
+}
+
+#: On abort (or a state's own failure) in a state: the first state of the undo path, by where
+#: the rig is. Nothing moved before APPROACH; the plug is in the gripper until RELEASE; on the
+#: platform after it; the platform is forward from INSERT to WITHDRAW. The undo path then
+#: follows NEXT (WITHDRAW → RETRIEVE → STOW → IDLE).
+UNDO: dict[str, str] = {
+    ACQUIRE: IDLE, LOCALISE: IDLE, PLAN: IDLE,
+    APPROACH: STOW, PLACE: STOW,
+    RELEASE: RETRIEVE, RETRACT: RETRIEVE,
+    INSERT: WITHDRAW, CHARGING: WITHDRAW, WITHDRAW: WITHDRAW,
+    RETRIEVE: RETRIEVE, STOW: STOW,
+}
+
+#: States of the undo path: abort there changes nothing (the rig is already going home).
+UNDO_PATH = frozenset({WITHDRAW, RETRIEVE, STOW})
+
+STATES = (IDLE, *NEXT.keys(), ESTOPPED, FAULT)
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One row of the transition table."""
+
+    source: str
+    event: str
+    target: str
+
+
+def transition_table() -> list[Transition]:
+    """The whole state machine as rows (documentation and tests read it)."""
+    rows = [Transition(IDLE, "start", ACQUIRE)]
+    rows += [Transition(s, "done", n) for s, n in NEXT.items()]
+    rows += [Transition(s, "abort", u) for s, u in UNDO.items()]
+    rows += [Transition(s, "fail", u) for s, u in UNDO.items()]
+    for s in (IDLE, *NEXT):
+        rows.append(Transition(s, "estop", ESTOPPED))
+        rows.append(Transition(s, "fault", FAULT))
+    rows.append(Transition(FAULT, "estop", ESTOPPED))
+    rows.append(Transition(ESTOPPED, "reset", "IDLE or the held state"))
+    rows.append(Transition(FAULT, "reset", "IDLE or the held state"))
+    return rows
+
+
+@dataclass
+class CycleRecord:
+    """Bookkeeping of the cycle in progress."""
+
+    cycle: int
+    profile: str
+    t_start: float
+    recovery: bool = False
+    state_t: float = 0.0
+    durations: dict[str, float] = field(default_factory=dict)
+    faults: list[str] = field(default_factory=list)
+    plan: dict[str, Any] = field(default_factory=dict)
+
+
+class EventBus:
+    """Fan-out of events to subscribers (bounded queues; a subscriber that lags is dropped)."""
+
+    def __init__(self, maxsize: int = 1000) -> None:
+        self._subs: set[asyncio.Queue[dict[str, Any] | None]] = set()
+        self.maxsize = maxsize
+
+    def subscribe(self) -> asyncio.Queue[dict[str, Any] | None]:
+        """A new queue receiving every later event; ``None`` means it was dropped."""
+        q: asyncio.Queue[dict[str, Any] | None] = asyncio.Queue(self.maxsize)
+        self._subs.add(q)
+        return q
+
+    def unsubscribe(self, q: asyncio.Queue[dict[str, Any] | None]) -> None:
+        """Stop sending to ``q``."""
+        self._subs.discard(q)
+
+    def publish(self, event: dict[str, Any]) -> None:
+        """Send ``event`` to every subscriber now."""
+        for q in list(self._subs):
+            try:
+                q.put_nowait(event)
+            except asyncio.QueueFull:
+                self._subs.discard(q)
+                q.get_nowait()
+                q.put_nowait(None)
+
+
+class Rig:
+    """The devices of the rig as the cycle uses them: every call bounded, motion gated.
+
+    Every call is bounded by the device's ``timeout_s`` (a second bound around the driver's
+    own); a reading older than the device's ``max_age_s`` is a StaleReading fault; a motion
+    command while a latch holds raises Latched.
+    """
+
+    def __init__(self, devices: dict[str, dev.Device], safety: Safety) -> None:
+        self.devices = devices
+        self.safety = safety
+
+    def get(self, name: str, kind: type[T]) -> T:
+        """The device ``name``, checked to be of ``kind``."""
+        d = self.devices.get(name)
+        if not isinstance(d, kind):
+            raise CycleError("CONFIG", f"device {name} missing or not a {kind.__name__}")
+        return d
+
+    def drives(self) -> dict[str, dev.ServoDrive]:
+        """Servo drives by their short name (``feed`` for ``[servo_drives.feed]``)."""
+        return {n.split(".", 1)[1]: d for n, d in self.devices.items()
+                if n.startswith("servo_drives.") and isinstance(d, dev.ServoDrive)}
+
+    async def call(self, d: dev.Device, fn: Callable[[], Awaitable[T]], motion: bool = False,
+                   timeout_s: float | None = None) -> T:
+        """Run one device call with its bound; ``motion`` calls are refused while latched."""
+        if motion:
+            self.safety.check_motion()
+        limit = timeout_s if timeout_s is not None else d.settings.timeout_s
+        try:
+            async with asyncio.timeout(limit):
+                result = await fn()
+        except TimeoutError:
+            raise DeviceTimeout(d.name, f"no answer within {limit:.3f} s") from None
+        if isinstance(result, dev.Stamped):
+            result.check_age(d.name, d.settings.max_age_s)
+        if motion:
+            self.safety.check_motion()
+        return result
+
+
+class Cycle:
+    """Runs charge cycles on a :class:`Rig`; reports through the journal and the event bus."""
+
+    def __init__(self, config: Config, devices: dict[str, dev.Device], safety: Safety,
+                 journal: Journal, events: EventBus) -> None:
+        self.config = config
+        self.cfg = config.cycle
+        self.rig = Rig(devices, safety)
+        self.safety = safety
+        self.journal = journal
+        self.events = events
+        self.state = IDLE
+        #: The state a latched or restarted rig stopped in, waiting for ``abort``.
+        self.held: str | None = None
+        self.record: CycleRecord | None = None
+        self.last_cycle: int | None = None
+        self.task: asyncio.Task[None] | None = None
+        self.undoing = False
+        self.progress: dict[str, Any] = {}
+        safety.on_latch.append(self._on_latch)
+        self._plan: dict[str, tuple[float, ...]] = {}
+        self.pose: dev.PoseEstimate | None = None
+
+    # -- commands -------------------------------------------------------------------------
+    @property
+    def shown_state(self) -> str:
+        """The state as the socket reports it (ESTOPPED/FAULT while latched)."""
+        if self.safety.latch is not None:
+            return ESTOPPED if self.safety.latch.kind == "estop" else FAULT
+        return self.state
+
+    @property
+    def running(self) -> bool:
+        """Whether a cycle task is running."""
+        return self.task is not None and not self.task.done()
+
+    async def start(self, profile: str) -> int:
+        """Start a cycle. Raises CommandError (busy, latched, not home, bad profile)."""
+        if self.safety.latch is not None:
+            raise Latched(f"{self.safety.latch.kind} latched ({self.safety.latch.reason}): "
+                          "reset first")
+        if self.held is not None:
+            raise CommandError("not_home", f"the rig stopped in {self.held}: abort first to "
+                               "bring it home")
+        if self.running or self.state != IDLE:
+            raise CommandError("busy", f"a cycle is running (state {self.state})")
+        if profile != self.cfg.profile:
+            raise CommandError("bad_args", f"profile {profile!r} is not configured "
+                               f"(this station runs {self.cfg.profile!r})")
+        cycle = await self.journal.begin_cycle(profile)
+        self.record = CycleRecord(cycle, profile, time.monotonic())
+        self.undoing = False
+        self.task = asyncio.create_task(self._run(ACQUIRE, "start command"),
+                                        name=f"cycle-{cycle}")
+        return cycle
+
+    async def abort(self, reason: str = "abort command") -> dict[str, Any]:
+        """Run the undo path from where the rig is. Raises CommandError if latched."""
+        if self.safety.latch is not None:
+            raise Latched(f"{self.safety.latch.kind} latched: reset first, then abort")
+        if self.held is not None:
+            held = self.held
+            self.held = None
+            cycle = await self.journal.begin_cycle(f"{self.cfg.profile}:recovery")
+            self.record = CycleRecord(cycle, f"{self.cfg.profile}:recovery", time.monotonic(),
+                                      recovery=True)
+            self.undoing = True
+            self.state = held
+            self.task = asyncio.create_task(self._run(UNDO[held], f"{reason} (from held {held})"),
+                                            name=f"recovery-{cycle}")
+            return {"undo_from": held, "cycle": cycle}
+        if not self.running:
+            return {"undo_from": None, "note": "no cycle is running"}
+        if self.undoing:
+            return {"undo_from": self.state, "note": "already returning home"}
+        await self._switch_to_undo(reason)
+        return {"undo_from": self.state}
+
+    async def _switch_to_undo(self, reason: str) -> None:
+        state = self.state
+        assert self.task is not None
+        self.task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self.task
+        if self.safety.latch is not None:
+            return
+        self.undoing = True
+        if self.record is not None:
+            self.record.faults.append(f"abort in {state}: {reason}")
+        self.task = asyncio.create_task(self._run(UNDO[state], f"{reason} in {state}"),
+                                        name=f"undo-{self.record.cycle if self.record else 0}")
+
+    def _on_latch(self, latch: Latch) -> None:
+        """A latch set: cancel the work at once (devices are being stopped by Safety)."""
+        if self.task is not None and not self.task.done():
+            self.task.cancel()
+        if self.state != IDLE:
+            self.held = self.state
+        kind = ESTOPPED if latch.kind == "estop" else FAULT
+        self._emit(kind, latch.reason, prev=self.state)
+        rec = self.record
+        if rec is not None:
+            self.record = None
+            self._finish_nowait(rec, "estopped" if latch.kind == "estop" else "fault",
+                                latch.reason)
+        self._journal_state_nowait()
+
+    def after_reset(self) -> None:
+        """Latch cleared: back to IDLE, or held where the cycle stopped."""
+        if self.held is not None:
+            self.state = self.held
+        else:
+            self.state = IDLE
+        self._emit(self.state, "reset", prev=FAULT, held=self.held is not None)
+        self._journal_state_nowait()
+
+    # -- the runner -----------------------------------------------------------------------
+    async def _run(self, first: str, reason: str) -> None:
+        state = first
+        why = reason
+        try:
+            while state != IDLE:
+                await self._enter(state, why)
+                handler = HANDLERS[state]
+                limit = self.cfg.timeout(state)
+                try:
+                    async with asyncio.timeout(limit):
+                        await handler(self)
+                except TimeoutError:
+                    raise CycleError(state, f"did not finish within {limit:.1f} s") from None
+                why = "done"
+                state = NEXT[state]
+            await self._enter(IDLE, why)
+            rec = self.record
+            self.record = None
+            if rec is not None:
+                outcome = "aborted" if (self.undoing or rec.recovery) else "completed"
+                await self._finish(rec, outcome, reason if outcome == "aborted" else "")
+            self.undoing = False
+        except asyncio.CancelledError:
+            raise
+        except Latched:
+            return  # the latch did the stopping and the bookkeeping
+        except (DeviceError, CycleError, LocaliseError) as exc:
+            await self._failed(state, exc)
+        except Exception as exc:  # a bug must still end in a stopped rig
+            log.exception("internal error in %s", state)
+            await self.safety.fault(None, f"internal error in {state}: {exc!r}", state)
+
+    async def _failed(self, state: str, exc: RigError) -> None:
+        is_device = isinstance(exc, DeviceError)
+        timed_out = isinstance(exc, CycleError) and "did not finish" in exc.reason
+        if is_device or timed_out or self.undoing or UNDO[state] == state:
+            device = exc.device if isinstance(exc, DeviceError) else None
+            await self.safety.fault(device, str(exc), state)
+            return
+        # the state failed for a reason of its own: undo from where the rig is
+        log.warning("%s failed: %s; returning home", state, exc)
+        if self.record is not None:
+            self.record.faults.append(str(exc))
+        self.undoing = True
+        self.task = asyncio.create_task(self._run(UNDO[state], f"{state} failed: {exc}"))
+
+    async def _enter(self, state: str, reason: str) -> None:
+        prev = self.state
+        now = time.monotonic()
+        rec = self.record
+        if rec is not None and prev != IDLE and rec.state_t:
+            rec.durations[prev] = rec.durations.get(prev, 0.0) + now - rec.state_t
+        if rec is not None:
+            rec.state_t = now
+        self.state = state
+        self.progress = {}
+        cycle = rec.cycle if rec else None
+        await self.journal.transition(cycle, prev, state, reason)
+        await self.journal.set_state(state, cycle, None, self.held)
+        self._emit(state, reason, prev=prev)
+
+    def _emit(self, state: str, reason: str, prev: str | None = None, **extra: Any) -> None:
+        rec = self.record
+        ev: dict[str, Any] = {"event": "state", "state": state, "prev": prev,
+                              "cycle": rec.cycle if rec else self.last_cycle,
+                              "t": round(time.monotonic(), 4), "reason": reason}
+        if rec is not None:
+            ev["elapsed_s"] = round(time.monotonic() - rec.t_start, 3)
+        ev.update(extra)
+        self.events.publish(ev)
+
+    def emit_progress(self, **detail: Any) -> None:
+        """Publish a progress event of the present state (and keep it for ``status``)."""
+        self.progress = detail
+        rec = self.record
+        self.events.publish({"event": "progress", "state": self.state,
+                             "cycle": rec.cycle if rec else None,
+                             "t": round(time.monotonic(), 4), **detail})
+
+    async def _finish(self, rec: CycleRecord, outcome: str, reason: str) -> None:
+        self.last_cycle = rec.cycle
+        await self.journal.end_cycle(rec.cycle, outcome, reason, rec.durations, rec.faults,
+                                     rec.plan)
+        self.events.publish({"event": "cycle", "cycle": rec.cycle, "outcome": outcome,
+                             "reason": reason, "t": round(time.monotonic(), 4),
+                             "duration_s": round(time.monotonic() - rec.t_start, 3)})
+
+    def _finish_nowait(self, rec: CycleRecord, outcome: str, reason: str) -> None:
+        task = asyncio.ensure_future(self._finish(rec, outcome, reason))
+        self.journal.track(task)
+
+    def _journal_state_nowait(self) -> None:
+        latched = self.safety.latch.as_dict() if self.safety.latch else None
+        task = asyncio.ensure_future(self.journal.set_state(self.state, self.last_cycle,
+                                                            latched, self.held))
+        self.journal.track(task)
+
+    # -- helpers used by the state handlers ------------------------------------------------
+    async def sleep(self) -> None:
+        """One poll period."""
+        await asyncio.sleep(self.cfg.poll_period_s)
+
+    async def fresh_frame(self) -> tuple[dev.Frame, dev.CameraIntrinsics]:
+        """A frame from the camera, refused if older than ``max_frame_age_s``."""
+        cam = self.rig.get("camera", dev.Camera)
+        frame = await self.rig.call(cam, cam.capture, timeout_s=cam.settings.timeout_s + 1.0)
+        age = frame.age()
+        if age > self.cfg.max_frame_age_s:
+            raise CycleError(self.state, f"camera frame is {age:.3f} s old "
+                             f"(limit {self.cfg.max_frame_age_s} s)")
+        return frame, cam.intrinsics()
+
+    async def move_arm(self, joints: tuple[float, ...]) -> None:
+        """Move the arm to ``joints`` and wait until it is there (within tolerance)."""
+        arm = self.rig.get("arm", dev.Arm)
+        plan = self.config.plan
+        assert plan is not None
+        speed = plan.joint_speed_rad_s
+        await self.rig.call(arm, functools.partial(arm.move_joints, joints,
+                                                   [speed] * len(joints)), motion=True)
+        while True:
+            js = await self.rig.call(arm, arm.read_joints)
+            err = max(abs(a - b) for a, b in zip(js.positions, joints, strict=True))
+            self.emit_progress(joint_error_rad=round(err, 5))
+            if err <= plan.joint_tolerance_rad and not js.moving:
+                return
+            await self.sleep()
+
+    async def wait_drive(self, d: dev.ServoDrive | dev.LinearAxis, target: float) -> float:
+        """Wait until a drive is in position at ``target``; returns its position."""
+        while True:
+            st = await self.rig.call(d, d.status)
+            if st.alarm is not None:
+                raise DeviceFault(d.name, f"alarm {st.alarm} ({st.state})")
+            if st.in_position and not st.moving and abs(st.position_m - target) < 1e-3:
+                return st.position_m
+            await self.sleep()
+
+    async def read_gap(self) -> float:
+        """One displacement reading (m)."""
+        s = self.rig.get("displacement", dev.DisplacementSensor)
+        return (await self.rig.call(s, s.read)).value_m
+
+
+# -- the work of each state ------------------------------------------------------------------
+async def _acquire(c: Cycle) -> None:
+    loc = c.rig.get("localiser", dev.Localiser)
+    attempts = 0
+    while True:
+        frame, intr = await c.fresh_frame()
+        attempts += 1
+        try:
+            n = await c.rig.call(loc, functools.partial(loc.detect, frame, intr))
+        except LocaliseError as exc:
+            c.emit_progress(attempts=attempts, last=str(exc))
+            continue
+        if n >= 4:
+            c.emit_progress(attempts=attempts, targets=n)
+            return
+        c.emit_progress(attempts=attempts, targets=n)
+
+
+def _pose_delta(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    dt = float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+    dr = float((Rotation.from_matrix(a[:3, :3]).inv() * Rotation.from_matrix(b[:3, :3]))
+               .magnitude())
+    return dt, dr
+
+
+async def _localise(c: Cycle) -> None:
+    loc = c.rig.get("localiser", dev.Localiser)
+    window: list[dev.PoseEstimate] = []
+    while True:
+        frame, intr = await c.fresh_frame()
+        try:
+            est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
+        except LocaliseError as exc:
+            raise CycleError(LOCALISE, f"target lost: {exc}") from None
+        if window:
+            dt, _ = _pose_delta(window[-1].T_camera_plate, est.T_camera_plate)
+            if dt > c.cfg.max_jump_m:
+                raise CycleError(LOCALISE, f"pose jumped {dt * 1e3:.1f} mm between frames "
+                                 f"(limit {c.cfg.max_jump_m * 1e3:.1f} mm)")
+        window.append(est)
+        window = [e for e in window if est.t - e.t <= c.cfg.steady_window_s]
+        span_t = est.t - window[0].t
+        worst_t = max(_pose_delta(e.T_camera_plate, est.T_camera_plate)[0] for e in window)
+        worst_r = max(_pose_delta(e.T_camera_plate, est.T_camera_plate)[1] for e in window)
+        c.emit_progress(frames=len(window), spread_mm=round(worst_t * 1e3, 3))
+        if (span_t >= c.cfg.steady_window_s * 0.9 and worst_t <= c.cfg.steady_translation_m
+                and worst_r <= c.cfg.steady_rotation_rad):
+            if c.record is not None:
+                T = est.T_camera_plate
+                c.record.plan["T_camera_plate"] = np.round(T, 6).tolist()
+            c.pose = est
+            return
+
+
+async def _plan(c: Cycle) -> None:
+    plan = c.config.plan
+    assert plan is not None
+    est: dev.PoseEstimate | None = getattr(c, "pose", None)
+    if est is None:
+        raise CycleError(PLAN, "no localised pose")
+    ref = np.eye(4)
+    ref[:3, :3] = Rotation.from_euler("xyz", plan.reference_rpy_rad).as_matrix()
+    ref[:3, 3] = plan.reference_xyz_m
+    dt, dr = _pose_delta(ref, est.T_camera_plate)
+    if dt > plan.max_offset_m or dr > plan.max_angle_rad:
+        raise CycleError(PLAN, f"unreachable: plate is {dt * 1e3:.1f} mm / "
+                         f"{np.degrees(dr):.2f}° from the taught berth (limits "
+                         f"{plan.max_offset_m * 1e3:.1f} mm / "
+                         f"{np.degrees(plan.max_angle_rad):.2f}°)")
+    c._plan = {"preplace": plan.preplace_joints_rad, "place": plan.place_joints_rad,
+               "home": plan.home_joints_rad}
+    if c.record is not None:
+        c.record.plan.update({"offset_mm": round(dt * 1e3, 3), "angle_deg":
+                              round(float(np.degrees(dr)), 4)})
+
+
+def _plan_or_taught(c: Cycle, key: str) -> tuple[float, ...]:
+    plan = c.config.plan
+    assert plan is not None
+    taught: tuple[float, ...] = getattr(plan, f"{key}_joints_rad")
+    return c._plan.get(key, taught)
+
+
+async def _approach(c: Cycle) -> None:
+    await c.move_arm(_plan_or_taught(c, "preplace"))
+
+
+async def _place(c: Cycle) -> None:
+    await c.move_arm(_plan_or_taught(c, "place"))
+
+
+async def _release(c: Cycle) -> None:
+    g = c.rig.get("gripper", dev.Gripper)
+    await c.rig.call(g, g.release, motion=True)
+    while True:
+        st = await c.rig.call(g, g.read)
+        if not st.moving and not st.grasped:
+            return
+        await c.sleep()
+
+
+async def _retract(c: Cycle) -> None:
+    await c.move_arm(_plan_or_taught(c, "preplace"))
+
+
+async def _insert(c: Cycle) -> None:
+    p = c.config.platform
+    drives = c.rig.drives()
+    for name, d in drives.items():
+        await c.rig.call(d, functools.partial(d.move_to, p.connect_positions_m[name],
+                                              p.drive_speed_m_s), motion=True)
+    for name, d in drives.items():
+        await c.wait_drive(d, p.connect_positions_m[name])
+    axis = c.rig.get("linear_axis", dev.LinearAxis)
+    await c.rig.call(axis, axis.enable, motion=True)
+    # closed loop on the displacement sensor: step the axis by the measured gap
+    for _ in range(c.config.platform.insert_steps):
+        gap = await c.read_gap()
+        error = gap - p.seated_m
+        c.emit_progress(gap_mm=round(gap * 1e3, 3))
+        if abs(error) <= p.seated_tolerance_m:
+            return
+        st = await c.rig.call(axis, axis.status)
+        target = st.position_m + error
+        if not p.axis_home_m <= target <= p.axis_limit_m:
+            raise CycleError(INSERT, f"socket out of reach: the axis would need "
+                             f"{target * 1e3:.2f} mm (limit {p.axis_limit_m * 1e3:.2f} mm)")
+        await c.rig.call(axis, functools.partial(axis.move_to, target, p.axis_speed_m_s),
+                         motion=True)
+        moved_from = gap
+        await c.wait_drive(axis, target)
+        after = await c.read_gap()
+        if abs(target - st.position_m) > 0.002 and abs(after - moved_from) < 0.0005:
+            raise DeviceFault("displacement", f"reading frozen at {after * 1e3:.2f} mm while the "
+                              f"axis moved {abs(target - st.position_m) * 1e3:.1f} mm")
+    gap = await c.read_gap()
+    if abs(gap - p.seated_m) > p.seated_tolerance_m:
+        raise CycleError(INSERT, f"plug not seated after {p.insert_steps} steps: gap "
+                         f"{gap * 1e3:.2f} mm")
+
+
+async def _charging(c: Cycle) -> None:
+    p = c.config.platform
+    ch = c.rig.get("charger", dev.Charger)
+    await c.rig.call(ch, ch.start_charge, motion=True)
+    while True:
+        gap = await c.read_gap()
+        if abs(gap - p.seated_m) > p.drift_limit_m:
+            raise DeviceFault("displacement", f"plug drifted {abs(gap - p.seated_m) * 1e3:.2f} mm "
+                              f"from seated (limit {p.drift_limit_m * 1e3:.2f} mm): the ship moved")
+        st = await c.rig.call(ch, ch.status)
+        if st.fault:
+            raise DeviceFault(ch.name, st.fault)
+        c.emit_progress(energy_kwh=round(st.energy_j / 3.6e6, 4), gap_mm=round(gap * 1e3, 3))
+        if st.complete:
+            await c.rig.call(ch, ch.stop_charge)
+            if c.record is not None:
+                c.record.plan["energy_kwh"] = round(st.energy_j / 3.6e6, 4)
+            return
+        await c.sleep()
+
+
+async def _withdraw(c: Cycle) -> None:
+    p = c.config.platform
+    ch = c.rig.get("charger", dev.Charger)
+    await c.rig.call(ch, ch.stop_charge)
+    axis = c.rig.get("linear_axis", dev.LinearAxis)
+    st = await c.rig.call(axis, axis.status)
+    if not st.enabled:
+        await c.rig.call(axis, axis.enable, motion=True)
+    await c.rig.call(axis, functools.partial(axis.move_to, p.axis_home_m, p.axis_speed_m_s),
+                     motion=True)
+    await c.wait_drive(axis, p.axis_home_m)
+    await c.rig.call(axis, axis.disable)
+    drives = c.rig.drives()
+    for name, d in drives.items():
+        await c.rig.call(d, functools.partial(d.move_to, p.home_positions_m[name],
+                                              p.drive_speed_m_s), motion=True)
+    for name, d in drives.items():
+        await c.wait_drive(d, p.home_positions_m[name])
+
+
+async def _retrieve(c: Cycle) -> None:
+    g = c.rig.get("gripper", dev.Gripper)
+    st = await c.rig.call(g, g.read)
+    if st.grasped:
+        return  # the plug never left the gripper (abort during RELEASE)
+    await c.move_arm(_plan_or_taught(c, "place"))
+    await c.rig.call(g, g.grip, motion=True)
+    while True:
+        st = await c.rig.call(g, g.read)
+        if not st.moving:
+            if not st.grasped:
+                raise DeviceFault(g.name, "closed without the plug: plug not where expected")
+            return
+        await c.sleep()
+
+
+async def _stow(c: Cycle) -> None:
+    plan = c.config.plan
+    assert plan is not None
+    arm = c.rig.get("arm", dev.Arm)
+    js = await c.rig.call(arm, arm.read_joints)
+    home = plan.home_joints_rad
+    at_home = max(abs(a - b) for a, b in zip(js.positions, home, strict=True))
+    if at_home > plan.joint_tolerance_rad:
+        await c.move_arm(_plan_or_taught(c, "preplace"))
+        await c.move_arm(home)
+
+
+HANDLERS: dict[str, Callable[[Cycle], Awaitable[None]]] = {
+    ACQUIRE: _acquire, LOCALISE: _localise, PLAN: _plan, APPROACH: _approach, PLACE: _place,
+    RELEASE: _release, RETRACT: _retract, INSERT: _insert, CHARGING: _charging,
+    WITHDRAW: _withdraw, RETRIEVE: _retrieve, STOW: _stow,
+}

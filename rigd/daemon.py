@@ -1,0 +1,372 @@
+"""The composition root: config → world → devices → cycle → server; signals and systemd.
+
+:class:`Daemon` builds the simulated world when the config has a ``[sim]`` table, opens the
+journal (and comes up latched in FAULT if the previous process died mid-cycle), builds and
+opens every device, then serves the command socket. Its control loop polls device health
+(a fault latches FAULT) and pings systemd's watchdog only while the loop runs on time, so a
+stalled loop lets systemd act. SIGTERM/SIGINT stop every device and close the journal.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import signal
+import socket
+import time
+from pathlib import Path
+from typing import Any
+
+from rigd import __version__
+from rigd import devices as dev
+from rigd.config import Config
+from rigd.cycle import IDLE, Cycle, EventBus
+from rigd.errors import CommandError, DeviceError, JournalError, RigError
+from rigd.journal import Journal
+from rigd.mocks.world import World
+from rigd.safety import Latch, Safety
+from rigd.server import Peer, Server
+
+log = logging.getLogger("rigd.daemon")
+
+#: What to tell the operator about a cycle interrupted in each state.
+INTERRUPTED_HINT = {
+    "APPROACH": "the arm holds the plug away from home",
+    "PLACE": "the arm holds the plug near the platform",
+    "RELEASE": "the plug may be on the platform",
+    "RETRACT": "the plug is on the platform",
+    "INSERT": "the plug may be in the socket",
+    "CHARGING": "the plug is in the socket",
+    "WITHDRAW": "the plug may be in the socket",
+    "RETRIEVE": "the plug may be on the platform",
+    "STOW": "the arm holds the plug away from home",
+}
+
+
+def sd_notify(message: str) -> bool:
+    """Send ``message`` to systemd's ``$NOTIFY_SOCKET`` if set; returns whether it was sent."""
+    addr = os.environ.get("NOTIFY_SOCKET")
+    if not addr:
+        return False
+    if addr.startswith("@"):
+        addr = "\0" + addr[1:]
+    try:
+        with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC) as s:
+            s.connect(addr)
+            s.sendall(message.encode())
+    except OSError as exc:
+        log.warning("sd_notify failed: %s", exc)
+        return False
+    return True
+
+
+def watchdog_period() -> float | None:
+    """Seconds between watchdog pings systemd expects (half of WatchdogSec), or None."""
+    usec = os.environ.get("WATCHDOG_USEC")
+    pid = os.environ.get("WATCHDOG_PID")
+    if not usec or (pid and pid != str(os.getpid())):
+        return None
+    try:
+        return int(usec) / 1e6 / 2
+    except ValueError:
+        return None
+
+
+class Daemon:
+    """One rigd process."""
+
+    def __init__(self, config: Config) -> None:
+        self.config = config
+        self.world: World | None = None
+        self.devices: dict[str, dev.Device] = {}
+        self.opened: set[str] = set()
+        self.health: dict[str, dict[str, Any]] = {}
+        self.events = EventBus()
+        self.journal = Journal(Path(config.daemon.state_dir) / "journal.sqlite3")
+        self.safety = Safety(self.devices)
+        self.cycle: Cycle | None = None
+        self.server: Server | None = None
+        self.stopping = asyncio.Event()
+        self.t_start = time.monotonic()
+        self.loop_lag_s = 0.0
+        self._emulators: list[Any] = []
+
+    # -- start-up -------------------------------------------------------------------------
+    def _restore(self) -> None:
+        last = self.journal.last_state_sync()
+        if last is None:
+            return
+        state = last["state"]
+        latched = last.get("latched")
+        held = last.get("held") or (state if state not in (IDLE, "ESTOPPED", "FAULT") else None)
+        if latched:
+            self.safety.restore(Latch(latched["kind"], f"{latched['reason']} (latched before "
+                                      "restart)", latched.get("device"), time.monotonic(),
+                                      latched.get("state")))
+        elif state != IDLE:
+            how = "unclean shutdown" if last["running"] else "daemon stopped"
+            hint = INTERRUPTED_HINT.get(state, "nothing had moved yet")
+            self.safety.restore(Latch("fault", f"{how} during {state}: {hint}", None,
+                                      time.monotonic(), state))
+        assert self.cycle is not None
+        self.cycle.held = held
+        self.cycle.state = IDLE if held is None else held
+        self.cycle.last_cycle = last.get("cycle")
+        if self.safety.latch is not None:
+            log.error("coming up latched: %s", self.safety.latch.reason)
+
+    async def _open_devices(self) -> None:
+        async def one(name: str, d: dev.Device) -> None:
+            try:
+                async with asyncio.timeout(d.settings.timeout_s * 4 + 2.0):
+                    await d.open()
+                self.opened.add(name)
+            except (TimeoutError, DeviceError, OSError) as exc:
+                reason = str(exc) or "open timed out"
+                log.error("%s: cannot open: %s", name, reason)
+                await self.safety.fault(name, f"cannot open: {reason}")
+        await asyncio.gather(*(one(n, d) for n, d in self.devices.items()
+                               if n not in self.opened))
+
+    async def _start_sim(self) -> None:
+        if self.config.sim is None:
+            return
+        self.world = World(self.config.sim)
+        from rigd.mocks.sim import start_emulators
+        self._emulators = await start_emulators(self.world, self.config)
+
+    def _build_devices(self) -> None:
+        for name, spec in self.config.devices.items():
+            self.devices[name] = dev.create(spec.family, spec.settings.driver, name,
+                                            spec.settings, self.world)
+
+    # -- the control loop -----------------------------------------------------------------
+    async def _poll_one(self, name: str, d: dev.Device) -> None:
+        t0 = time.monotonic()
+        try:
+            async with asyncio.timeout(d.settings.timeout_s):
+                h = await d.health()
+            h.check_age(name, d.settings.max_age_s)
+            ok, reason, detail = h.ok, h.reason, h.detail
+        except TimeoutError:
+            ok, reason, detail = False, f"no answer within {d.settings.timeout_s} s", {}
+        except RigError as exc:
+            ok, reason, detail = False, str(exc), {}
+        self.health[name] = {"ok": ok, "reason": reason, "t": t0, **detail}
+        if not ok and not self.safety.latched:
+            state = self.cycle.state if self.cycle else None
+            await self.safety.fault(name, reason or "not healthy", state)
+
+    async def _control_loop(self) -> None:
+        period = self.config.daemon.control_period_s
+        wd = watchdog_period()
+        last_ping = 0.0
+        next_t = time.monotonic()
+        while not self.stopping.is_set():
+            now = time.monotonic()
+            self.loop_lag_s = max(0.0, now - next_t)
+            await asyncio.gather(*(self._poll_one(n, self.devices[n]) for n in self.opened))
+            done = time.monotonic()
+            healthy_loop = done - now < max(1.0, 10 * period)
+            if wd is not None and healthy_loop and done - last_ping >= wd / 2:
+                sd_notify("WATCHDOG=1")
+                last_ping = done
+            next_t += period
+            await asyncio.sleep(max(0.0, next_t - time.monotonic()))
+            if time.monotonic() - next_t > 5 * period:
+                next_t = time.monotonic()
+
+    # -- commands -------------------------------------------------------------------------
+    async def handle(self, cmd: str, args: dict[str, Any], peer: Peer) -> dict[str, Any]:
+        """Run one socket command (estop is handled by :meth:`estop`)."""
+        assert self.cycle is not None and self.server is not None
+        c = self.cycle
+        if cmd == "status":
+            _no_args(cmd, args, set())
+            return self.status()
+        if cmd == "version":
+            _no_args(cmd, args, set())
+            return {"rigd": __version__, "protocol": 1}
+        if cmd == "start":
+            _no_args(cmd, args, {"profile"})
+            profile = args.get("profile", self.config.cycle.profile)
+            if not isinstance(profile, str):
+                raise CommandError("bad_args", "profile must be a string")
+            cycle = await c.start(profile)
+            return {"cycle": cycle, "state": c.state}
+        if cmd == "abort":
+            _no_args(cmd, args, set())
+            if c.held is not None and not self.server.allowed(peer):
+                raise CommandError("forbidden", f"abort from the held state {c.held} moves the "
+                                   f"rig; not allowed for uid {peer.uid} gid {peer.gid}")
+            return await c.abort()
+        if cmd == "reset":
+            _no_args(cmd, args, set())
+            return await self.reset()
+        if cmd == "history":
+            _no_args(cmd, args, {"limit", "before"})
+            limit = args.get("limit", 20)
+            before = args.get("before")
+            if not isinstance(limit, int) or isinstance(limit, bool) or not 1 <= limit <= 1000:
+                raise CommandError("bad_args", "limit must be an integer 1..1000")
+            if before is not None and (not isinstance(before, int) or isinstance(before, bool)):
+                raise CommandError("bad_args", "before must be a cycle number")
+            return {"cycles": await self.journal.history(limit, before)}
+        raise CommandError("unknown_command", f"unknown command {cmd!r}")
+
+    async def estop(self, peer: Peer | None = None) -> dict[str, Any]:
+        """Latch ESTOPPED and stop every device; replies once every stop returned."""
+        state = self.cycle.state if self.cycle else None
+        report = await self.safety.estop(f"estop from {peer or 'daemon'}", state)
+        return {"state": "ESTOPPED",
+                "stop_ms": round((time.monotonic() - report.t_start) * 1e3, 3),
+                "devices": report.results,
+                "note": "software stop only: the station's hard-wired e-stop is the safety "
+                        "function"}
+
+    async def reset(self) -> dict[str, Any]:
+        """Clear a latch if every device is healthy; never moves anything."""
+        assert self.cycle is not None
+        if self.safety.latch is None:
+            return {"state": self.cycle.shown_state, "note": "nothing latched"}
+        await self._open_devices_quietly()
+        problems = await self.safety.reset()
+        if problems:
+            text = "; ".join(f"{n}: {r}" for n, r in sorted(problems.items()))
+            raise CommandError("devices_faulty", f"reset refused: {text}")
+        self.cycle.after_reset()
+        return {"state": self.cycle.shown_state, "held": self.cycle.held}
+
+    async def _open_devices_quietly(self) -> None:
+        """Retry opening devices that failed to open (reset after a repair)."""
+        for name, d in self.devices.items():
+            if name in self.opened:
+                continue
+            try:
+                async with asyncio.timeout(d.settings.timeout_s * 4 + 2.0):
+                    await d.open()
+                self.opened.add(name)
+            except (TimeoutError, DeviceError, OSError) as exc:
+                log.error("%s: still cannot open: %s", name, exc)
+
+    def status(self) -> dict[str, Any]:
+        """The ``status`` reply."""
+        assert self.cycle is not None
+        c = self.cycle
+        rec = c.record
+        now = time.monotonic()
+        devices = {}
+        for name, spec in self.config.devices.items():
+            h = self.health.get(name)
+            entry: dict[str, Any] = {"family": spec.family, "driver": spec.settings.driver,
+                                     "open": name in self.opened}
+            if h is not None:
+                entry.update({k: v for k, v in h.items() if k != "t"})
+                entry["age_s"] = round(now - h["t"], 3)
+            devices[name] = entry
+        return {
+            "state": c.shown_state,
+            "cycle": rec.cycle if rec else None,
+            "latched": self.safety.latch.as_dict() if self.safety.latch else None,
+            "held": c.held,
+            "undoing": c.undoing if c.running else False,
+            "progress": c.progress,
+            "elapsed_s": round(now - rec.t_start, 3) if rec else None,
+            "last_cycle": c.last_cycle,
+            "devices": devices,
+            "uptime_s": round(now - self.t_start, 3),
+            "loop_lag_s": round(self.loop_lag_s, 4),
+            "clients": self.server.client_count if self.server else 0,
+        }
+
+    # -- run ------------------------------------------------------------------------------
+    async def run(self, ready: asyncio.Event | None = None) -> None:
+        """Serve until SIGTERM/SIGINT or :meth:`request_stop`. Raises RigError at start-up."""
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, self.request_stop, sig.name)
+        sd_notify("STATUS=starting")
+        try:
+            await asyncio.to_thread(self.journal.open_sync)
+        except JournalError:
+            raise
+        self.cycle = Cycle(self.config, self.devices, self.safety, self.journal, self.events)
+        try:
+            await self._start_sim()
+            self._build_devices()
+            self._restore()
+            await self.journal.close_open_cycles("fault", "the daemon ended during the cycle")
+            await self._open_devices()
+            if self.safety.latch is not None:
+                await self.safety.stop_all()  # a rig that comes up latched is stopped
+            d = self.config.daemon
+            self.server = Server(self.config.server, d.socket_path, int(d.socket_mode, 8),
+                                 self.handle, self.estop, self.events.subscribe,
+                                 self.events.unsubscribe)
+            await self.server.start()
+            control = asyncio.create_task(self._control_loop(), name="control-loop")
+            log.info("rigd %s serving %s (state %s)", __version__, d.socket_path,
+                     self.cycle.shown_state)
+            sd_notify(f"READY=1\nSTATUS=serving {d.socket_path}, state {self.cycle.shown_state}")
+            if ready is not None:
+                ready.set()
+            await self.stopping.wait()
+            sd_notify("STOPPING=1")
+            control.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await control
+        finally:
+            await self._shutdown()
+
+    def request_stop(self, why: str = "stop requested") -> None:
+        """Ask the daemon to stop (signal handler)."""
+        log.info("stopping: %s", why)
+        self.stopping.set()
+
+    async def _shutdown(self) -> None:
+        cycle = self.cycle
+        try:
+            async with asyncio.timeout(self.config.daemon.shutdown_timeout_s):
+                if cycle is not None and cycle.task is not None and not cycle.task.done():
+                    cycle.task.cancel()
+                    with contextlib.suppress(asyncio.CancelledError, RigError):
+                        await cycle.task
+                if self.opened:
+                    await self.safety.stop_all()
+                if self.server is not None:
+                    await self.server.close()
+                for name in list(self.opened):
+                    d = self.devices[name]
+                    try:
+                        async with asyncio.timeout(d.settings.timeout_s):
+                            await d.close()
+                    except (TimeoutError, DeviceError) as exc:
+                        log.error("%s: close failed: %s", name, exc)
+                    self.opened.discard(name)
+                for emu in reversed(self._emulators):
+                    await emu.stop()
+                if cycle is not None and self.journal._db is not None:
+                    rec = cycle.record
+                    held = cycle.held or (cycle.state if cycle.state != IDLE else None)
+                    latched = self.safety.latch.as_dict() if self.safety.latch else None
+                    if rec is not None:
+                        await self.journal.end_cycle(rec.cycle, "fault", f"daemon stopped during "
+                                                     f"{cycle.state}", rec.durations, rec.faults)
+                    await self.journal.set_state(cycle.state, rec.cycle if rec else
+                                                 cycle.last_cycle, latched, held, running=False)
+        except TimeoutError:
+            log.error("shutdown did not finish within %.1f s",
+                      self.config.daemon.shutdown_timeout_s)
+        finally:
+            await self.journal.close()
+            log.info("stopped")
+
+
+def _no_args(cmd: str, args: dict[str, Any], allowed: set[str]) -> None:
+    extra = set(args) - allowed
+    if extra:
+        raise CommandError("bad_args", f"{cmd} takes no argument {', '.join(sorted(extra))}"
+                           + (f" (arguments: {', '.join(sorted(allowed))})" if allowed else ""))
