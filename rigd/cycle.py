@@ -208,6 +208,9 @@ class Cycle:
         safety.on_latch.append(self._on_latch)
         self._plan: dict[str, tuple[float, ...]] = {}
         self.pose: dev.PoseEstimate | None = None
+        #: Awaited at the entry of every state, after it is journalled (a seam for tests and
+        #: tools that need the rig to pause at a known state).
+        self.enter_hook: Callable[[str], Awaitable[None]] | None = None
 
     # -- commands -------------------------------------------------------------------------
     @property
@@ -280,8 +283,9 @@ class Cycle:
 
     def _on_latch(self, latch: Latch) -> None:
         """A latch set: cancel the work at once (devices are being stopped by Safety)."""
-        if self.task is not None and not self.task.done():
-            self.task.cancel()
+        if (self.task is not None and not self.task.done()
+                and self.task is not asyncio.current_task()):
+            self.task.cancel()  # the cycle's own failure ends its task by returning
         if self.state != IDLE:
             self.held = self.state
         kind = ESTOPPED if latch.kind == "estop" else FAULT
@@ -311,10 +315,13 @@ class Cycle:
                 await self._enter(state, why)
                 handler = HANDLERS[state]
                 limit = self.cfg.timeout(state)
+                bound = asyncio.timeout(limit)
                 try:
-                    async with asyncio.timeout(limit):
+                    async with bound:
                         await handler(self)
                 except TimeoutError:
+                    if not bound.expired():
+                        raise  # a device's own timeout (DeviceTimeout), not the state's
                     raise CycleError(state, f"did not finish within {limit:.1f} s") from None
                 why = "done"
                 state = NEXT[state]
@@ -363,6 +370,8 @@ class Cycle:
         await self.journal.transition(cycle, prev, state, reason)
         await self.journal.set_state(state, cycle, None, self.held)
         self._emit(state, reason, prev=prev)
+        if self.enter_hook is not None:
+            await self.enter_hook(state)
 
     def _emit(self, state: str, reason: str, prev: str | None = None, **extra: Any) -> None:
         rec = self.record
@@ -475,6 +484,7 @@ def _pose_delta(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
 async def _localise(c: Cycle) -> None:
     loc = c.rig.get("localiser", dev.Localiser)
     window: list[dev.PoseEstimate] = []
+    t_first: float | None = None
     while True:
         frame, intr = await c.fresh_frame()
         try:
@@ -488,11 +498,12 @@ async def _localise(c: Cycle) -> None:
                                  f"(limit {c.cfg.max_jump_m * 1e3:.1f} mm)")
         window.append(est)
         window = [e for e in window if est.t - e.t <= c.cfg.steady_window_s]
-        span_t = est.t - window[0].t
+        t_first = est.t if t_first is None else t_first
+        span_t = est.t - t_first
         worst_t = max(_pose_delta(e.T_camera_plate, est.T_camera_plate)[0] for e in window)
         worst_r = max(_pose_delta(e.T_camera_plate, est.T_camera_plate)[1] for e in window)
         c.emit_progress(frames=len(window), spread_mm=round(worst_t * 1e3, 3))
-        if (span_t >= c.cfg.steady_window_s * 0.9 and worst_t <= c.cfg.steady_translation_m
+        if (span_t >= c.cfg.steady_window_s and worst_t <= c.cfg.steady_translation_m
                 and worst_r <= c.cfg.steady_rotation_rad):
             if c.record is not None:
                 T = est.T_camera_plate

@@ -114,7 +114,10 @@ class Safety:
             t.add_done_callback(self._stop_tasks.discard)
 
         async def gather() -> StopReport:
-            results = dict(zip(tasks, await asyncio.gather(*tasks.values()), strict=True))
+            # shielded: a caller that is cancelled (the cycle task latching its own fault)
+            # must never cancel the stops themselves
+            done = await asyncio.shield(asyncio.gather(*tasks.values()))
+            results = dict(zip(tasks, done, strict=True))
             report = StopReport(t0, results)
             self.last_stop = report
             return report

@@ -1,0 +1,353 @@
+"""The charge cycle's state machine: every state × abort, × estop, × device fault; reset rules.
+
+The daemon runs in-process on a fast copy of sim.toml; the cycle pauses at the entry of the
+state under test (``Cycle.enter_hook``), the action is taken from outside, and the test checks
+where the simulated rig ends up.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import tomllib
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from rigd.mocks.devices import MockDevice
+from rigd.mocks.world import World
+
+from rigd import config as cfgmod
+from rigd import cycle as cy
+from rigd.daemon import Daemon
+from rigd.errors import CommandError, LocaliseError
+from rigd.server import Peer
+
+FORWARD = [cy.ACQUIRE, cy.LOCALISE, cy.PLAN, cy.APPROACH, cy.PLACE, cy.RELEASE, cy.RETRACT,
+           cy.INSERT, cy.CHARGING, cy.WITHDRAW, cy.RETRIEVE, cy.STOW]
+ME = Peer(os.getpid(), os.getuid(), os.getgid())
+
+
+def fast_config(tmp: Path, **sim: Any) -> cfgmod.Config:
+    """sim.toml with fast motion and a short charge, private socket and journal."""
+    data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
+    data["daemon"].update(socket_path=str(tmp / "rigd.sock"), state_dir=str(tmp))
+    data["plan"]["joint_speed_rad_s"] = 20.0
+    data["arm"]["max_velocity_rad_s"] = [20.0] * 6
+    data["cycle"]["steady_window_s"] = 0.1
+    data["sim"]["charge_time_s"] = 0.3
+    data["sim"].update(sim)
+    data["platform"]["drive_speed_m_s"] = 2.0
+    data["platform"]["axis_speed_m_s"] = 0.5
+    data["servo_drives"]["feed"]["max_speed_m_s"] = 2.0
+    data["linear_axis"]["max_speed_m_s"] = 0.5
+    return cfgmod.parse(data, "fast-sim")
+
+
+class Rig:
+    """A running in-process daemon and handles on its world and devices."""
+
+    def __init__(self, daemon: Daemon) -> None:
+        self.d = daemon
+        self.paused = asyncio.Event()
+        self.resume = asyncio.Event()
+        self.pause_at: str | None = None
+
+    @property
+    def world(self) -> World:
+        assert self.d.world is not None
+        return self.d.world
+
+    @property
+    def cycle(self) -> cy.Cycle:
+        assert self.d.cycle is not None
+        return self.d.cycle
+
+    def mock(self, name: str) -> MockDevice:
+        m = self.d.devices[name]
+        assert isinstance(m, MockDevice)
+        return m
+
+    async def hook(self, state: str) -> None:
+        if state == self.pause_at:
+            self.pause_at = None
+            self.paused.set()
+            await self.resume.wait()
+
+    async def cmd(self, cmd: str, **args: Any) -> dict[str, Any]:
+        return await self.d.handle(cmd, args, ME)
+
+    async def until_idle(self, timeout: float = 20.0) -> None:
+        async with asyncio.timeout(timeout):
+            while self.cycle.running or self.cycle.state != cy.IDLE:
+                await asyncio.sleep(0.01)
+
+    async def last_outcome(self) -> dict[str, Any]:
+        for _ in range(100):
+            h = (await self.cmd("history", limit=1))["cycles"][0]
+            if h["outcome"] != "running":
+                return h
+            await asyncio.sleep(0.01)
+        raise AssertionError("cycle never ended")
+
+    def assert_home(self) -> None:
+        """The rig is where a finished cycle leaves it: plug stowed in the gripper, all home."""
+        w = self.world
+        assert w.plug_in_gripper(), w.plug
+        assert w.carriage() == pytest.approx(0.0, abs=1e-6)
+        assert not w.charging
+        plan = self.d.config.plan
+        assert plan is not None
+        q = [a.position() for a in w.joints.values()]
+        assert q == pytest.approx(list(plan.home_joints_rad), abs=plan.joint_tolerance_rad)
+
+
+@pytest.fixture
+async def rig(tmp_path: Path) -> AsyncIterator[Rig]:
+    d = Daemon(fast_config(tmp_path))
+    ready = asyncio.Event()
+    task = asyncio.create_task(d.run(ready))
+    await asyncio.wait_for(ready.wait(), 10)
+    r = Rig(d)
+    r.cycle.enter_hook = r.hook
+    yield r
+    r.resume.set()
+    d.request_stop("test done")
+    await asyncio.wait_for(task, 10)
+
+
+async def start_and_pause(r: Rig, state: str) -> None:
+    r.pause_at = state
+    await r.cmd("start")
+    await asyncio.wait_for(r.paused.wait(), 10)
+    assert r.cycle.state == state
+
+
+def test_table_covers_every_state() -> None:
+    rows = cy.transition_table()
+    for s in FORWARD:
+        events = {t.event for t in rows if t.source == s}
+        assert {"done", "abort", "estop", "fault"} <= events, s
+    assert set(cy.UNDO) == set(FORWARD)
+    # the undo path always leads home
+    for s in FORWARD:
+        state, seen = cy.UNDO[s], 0
+        while state != cy.IDLE:
+            state = cy.NEXT[state]
+            seen += 1
+            assert seen < 10
+
+
+async def test_full_cycle_completes(rig: Rig) -> None:
+    q = rig.d.events.subscribe()
+    await rig.cmd("start")
+    await rig.until_idle()
+    states = []
+    while not q.empty():
+        ev = q.get_nowait()
+        if ev and ev["event"] == "state":
+            states.append(ev["state"])
+    assert states == [*FORWARD, cy.IDLE]
+    h = await rig.last_outcome()
+    assert h["outcome"] == "completed"
+    assert set(h["durations_s"]) == set(FORWARD)
+    rig.assert_home()
+    assert rig.world.charge_energy() > 0
+
+
+@pytest.mark.parametrize("state", FORWARD)
+async def test_abort_in_every_state(rig: Rig, state: str) -> None:
+    await start_and_pause(rig, state)
+    q = rig.d.events.subscribe()
+    abort = asyncio.create_task(rig.cmd("abort"))
+    await asyncio.sleep(0)
+    rig.resume.set()
+    res = await abort
+    assert res["undo_from"] == state
+    await rig.until_idle()
+    visited = []
+    while not q.empty():
+        ev = q.get_nowait()
+        if ev and ev["event"] == "state":
+            visited.append(ev["state"])
+    first = cy.UNDO[state]
+    expected = []
+    s = first
+    while s != cy.IDLE:
+        expected.append(s)
+        s = cy.NEXT[s]
+    assert visited == [*expected, cy.IDLE]
+    h = await rig.last_outcome()
+    assert h["outcome"] == "aborted"
+    rig.assert_home()
+    assert rig.d.safety.latch is None
+
+
+@pytest.mark.parametrize("state", FORWARD)
+async def test_estop_in_every_state(rig: Rig, state: str) -> None:
+    await start_and_pause(rig, state)
+    mocks = [n for n in rig.d.devices if isinstance(rig.d.devices[n], MockDevice)]
+    before = {n: len(rig.mock(n).stops) for n in mocks}
+    res = await rig.d.estop(ME)
+    rig.resume.set()
+    assert res["state"] == "ESTOPPED"
+    assert all(v == "stopped" for v in res["devices"].values())
+    assert set(res["devices"]) == set(rig.d.devices)
+    for n in mocks:
+        assert len(rig.mock(n).stops) == before[n] + 1, n
+    assert rig.cycle.shown_state == cy.ESTOPPED
+    await asyncio.sleep(0.05)
+    assert not rig.cycle.running
+    # nothing moves while latched; start and abort are refused
+    with pytest.raises(CommandError) as e:
+        await rig.cmd("start")
+    assert e.value.code == "latched"
+    with pytest.raises(CommandError):
+        await rig.cmd("abort")
+    assert (await rig.last_outcome())["outcome"] == "estopped"
+    # reset never moves: joint goals equal positions before and after
+    q0 = [a.position() for a in rig.world.joints.values()]
+    res = await rig.cmd("reset")
+    assert res["held"] == state
+    assert [a.position() for a in rig.world.joints.values()] == q0
+    assert not any(a.moving() for a in rig.world.joints.values())
+    assert rig.cycle.shown_state == state
+    with pytest.raises(CommandError) as e:
+        await rig.cmd("start")
+    assert e.value.code == "not_home"
+    await rig.cmd("abort")
+    await rig.until_idle()
+    rig.assert_home()
+    assert (await rig.last_outcome())["outcome"] == "aborted"
+
+
+@pytest.mark.parametrize("state", FORWARD)
+async def test_device_fault_in_every_state(rig: Rig, state: str) -> None:
+    await start_and_pause(rig, state)
+    sensor = rig.mock("displacement")
+    sensor.inject("error", op="health", reason="sensor head unplugged")
+    async with asyncio.timeout(5):  # the control loop's health poll finds it
+        while rig.d.safety.latch is None:
+            await asyncio.sleep(0.01)
+    rig.resume.set()
+    latch = rig.d.safety.latch
+    assert latch.kind == "fault" and latch.device == "displacement"
+    assert latch.state == state
+    assert "sensor head unplugged" in latch.reason
+    assert rig.cycle.shown_state == cy.FAULT
+    await asyncio.sleep(0.05)
+    assert not rig.cycle.running
+    assert (await rig.last_outcome())["outcome"] == "fault"
+    st = rig.d.status()
+    assert st["state"] == "FAULT" and st["latched"]["device"] == "displacement"
+    # reset is refused while the device is still faulty, and moves nothing
+    with pytest.raises(CommandError) as e:
+        await rig.cmd("reset")
+    assert e.value.code == "devices_faulty" and "displacement" in e.value.message
+    assert rig.cycle.shown_state == cy.FAULT
+    sensor.clear_injection()
+    await rig.cmd("reset")
+    assert rig.cycle.shown_state == state
+    await rig.cmd("abort")
+    await rig.until_idle()
+    rig.assert_home()
+
+
+async def test_command_error_of_a_device_latches_fault(rig: Rig) -> None:
+    rig.mock("servo_drives.feed").inject("timeout", op="move_to")
+    await rig.cmd("start")
+    async with asyncio.timeout(10):
+        while rig.d.safety.latch is None:
+            await asyncio.sleep(0.01)
+    assert rig.d.safety.latch.device == "servo_drives.feed"
+    assert rig.d.safety.latch.state == cy.INSERT
+
+
+async def test_stale_camera_frames_latch_fault(rig: Rig) -> None:
+    await start_and_pause(rig, cy.LOCALISE)
+    rig.mock("camera").inject("stale", op="read")
+    rig.resume.set()
+    async with asyncio.timeout(5):
+        while rig.d.safety.latch is None:
+            await asyncio.sleep(0.01)
+    assert rig.d.safety.latch.device == "camera"
+    assert "old" in rig.d.safety.latch.reason
+
+
+async def test_lost_target_fails_localise_and_returns_idle(rig: Rig) -> None:
+    await start_and_pause(rig, cy.LOCALISE)
+    loc = rig.d.devices["localiser"]
+
+    async def lost(*_: Any) -> Any:
+        raise LocaliseError("3 of 4 targets found")
+
+    loc.localise = lost  # type: ignore[method-assign]
+    rig.resume.set()
+    await rig.until_idle()
+    h = await rig.last_outcome()
+    assert h["outcome"] == "aborted"
+    assert any("target lost: 3 of 4 targets found" in f for f in h["faults"])
+    assert rig.d.safety.latch is None
+    rig.assert_home()
+
+
+async def test_plate_outside_berth_is_rejected_by_plan(tmp_path: Path) -> None:
+    d = Daemon(fast_config(tmp_path, plate_xyz_m=[0.05, 0.0, 1.0]))
+    ready = asyncio.Event()
+    task = asyncio.create_task(d.run(ready))
+    await asyncio.wait_for(ready.wait(), 10)
+    try:
+        await d.handle("start", {}, ME)
+        async with asyncio.timeout(10):
+            while d.cycle is not None and (d.cycle.running or d.cycle.state != cy.IDLE):
+                await asyncio.sleep(0.01)
+        h = (await d.handle("history", {"limit": 1}, ME))["cycles"][0]
+        assert h["outcome"] == "aborted"
+        assert any("unreachable" in f for f in h["faults"])
+        assert d.world is not None and d.world.plug_in_gripper()
+    finally:
+        d.request_stop()
+        await task
+
+
+async def test_state_timeout_latches_fault(tmp_path: Path) -> None:
+    cfg = fast_config(tmp_path)
+    data = dict(cfg.raw)
+    data["cycle"] = {**data["cycle"], "timeouts_s": {**data["cycle"]["timeouts_s"],
+                                                     "CHARGING": 0.1}}
+    d = Daemon(cfgmod.parse(data, "t"))
+    ready = asyncio.Event()
+    task = asyncio.create_task(d.run(ready))
+    await asyncio.wait_for(ready.wait(), 10)
+    try:
+        await d.handle("start", {}, ME)
+        async with asyncio.timeout(10):
+            while d.safety.latch is None:
+                await asyncio.sleep(0.01)
+        assert d.safety.latch.kind == "fault"
+        assert "CHARGING" in d.safety.latch.reason
+        await asyncio.sleep(0.2)  # the stop fan-out runs after the latch sets
+        assert d.world is not None and not d.world.charging  # the stop cut the power
+    finally:
+        d.request_stop()
+        await task
+
+
+async def test_drift_during_charging_is_a_fault(tmp_path: Path) -> None:
+    d = Daemon(fast_config(tmp_path, heave_amplitude_m=0.01, heave_period_s=12.0,
+                           charge_time_s=10.0))
+    ready = asyncio.Event()
+    task = asyncio.create_task(d.run(ready))
+    await asyncio.wait_for(ready.wait(), 10)
+    try:
+        await d.handle("start", {}, ME)
+        async with asyncio.timeout(15):
+            while d.safety.latch is None and d.cycle is not None and d.cycle.running:
+                await asyncio.sleep(0.01)
+        assert d.safety.latch is not None, await d.handle("history", {"limit": 1}, ME)
+        assert d.safety.latch.device == "displacement"
+        assert "drifted" in d.safety.latch.reason
+    finally:
+        d.request_stop()
+        await task
