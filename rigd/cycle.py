@@ -233,6 +233,10 @@ class Cycle:
         if self.held is not None:
             raise CommandError("not_home", f"the rig stopped in {self.held}: abort first to "
                                "bring it home")
+        if self.running and self.state == IDLE and self.task is not None:
+            # the last cycle is home and only writing its record: let it finish
+            with contextlib.suppress(asyncio.CancelledError):
+                await asyncio.wait_for(asyncio.shield(self.task), 5.0)
         if self.running or self.state != IDLE:
             raise CommandError("busy", f"a cycle is running (state {self.state})")
         if profile != self.cfg.profile:

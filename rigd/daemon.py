@@ -223,6 +223,7 @@ class Daemon:
         return {"state": "ESTOPPED",
                 "stop_ms": round((time.monotonic() - report.t_start) * 1e3, 3),
                 "devices": report.results,
+                "t_ack": report.t_ack,
                 "note": "software stop only: the station's hard-wired e-stop is the safety "
                         "function"}
 

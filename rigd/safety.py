@@ -50,6 +50,8 @@ class StopReport:
 
     t_start: float
     results: dict[str, str]
+    #: time.monotonic() at which each device acknowledged its stop (the call returned).
+    t_ack: dict[str, float]
 
 
 class Safety:
@@ -117,25 +119,26 @@ class Safety:
             # shielded: a caller that is cancelled (the cycle task latching its own fault)
             # must never cancel the stops themselves
             done = await asyncio.shield(asyncio.gather(*tasks.values()))
-            results = dict(zip(tasks, done, strict=True))
-            report = StopReport(t0, results)
+            results = {n: r for n, (r, _) in zip(tasks, done, strict=True)}
+            acks = {n: t for n, (_, t) in zip(tasks, done, strict=True)}
+            report = StopReport(t0, results, acks)
             self.last_stop = report
             return report
 
         return gather()
 
     @staticmethod
-    async def _stop_one(d: dev.Device) -> str:
+    async def _stop_one(d: dev.Device) -> tuple[str, float]:
         try:
             async with asyncio.timeout(d.settings.timeout_s):
                 await d.stop(d.settings.estop_category)
-            return "stopped"
+            return "stopped", time.monotonic()
         except TimeoutError:
             log.error("%s: stop not acknowledged within %.3f s", d.name, d.settings.timeout_s)
-            return f"timeout after {d.settings.timeout_s} s"
+            return f"timeout after {d.settings.timeout_s} s", time.monotonic()
         except DeviceError as exc:
             log.error("%s: stop failed: %s", d.name, exc)
-            return f"error: {exc.reason}"
+            return f"error: {exc.reason}", time.monotonic()
 
     async def stop_all(self) -> StopReport:
         """Stop every device without latching (used at shutdown)."""
