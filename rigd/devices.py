@@ -407,6 +407,9 @@ REGISTRY: dict[tuple[str, str], str] = {
     ("charger", "mock"): "rigd.mocks.devices:MockCharger",
     ("camera", "mock"): "rigd.mocks.devices:MockCamera",
     ("localiser", "mock"): "rigd.mocks.devices:TruthLocaliser",
+    ("arm", "dynamixel"): "rigd.drivers.dynamixel:DynamixelArm",
+    ("gripper", "dynamixel"): "rigd.drivers.dynamixel:DynamixelGripper",
+    ("base", "dynamixel"): "rigd.drivers.dynamixel:DynamixelBase",
 }
 
 FAMILIES: dict[str, type[Device]] = {

@@ -1,0 +1,881 @@
+"""A chain of Dynamixel Protocol 2.0 servos on a pseudo-terminal, for the real driver to talk to.
+
+The emulator owns the master side of a pty (``os.openpty``); the driver opens the slave path
+(:attr:`DynamixelEmulator.port_path`) with the real dynamixel-sdk. Packets are the real thing:
+header ``FF FF FD 00``, byte stuffing (``FF FF FD`` → ``FF FF FD FD``), CRC-16 (polynomial
+0x8005, the table the SDK uses), status packets with instruction 0x55.
+
+Instructions: PING (unicast and broadcast), READ, WRITE, REG_WRITE/ACTION, REBOOT, SYNC READ,
+SYNC WRITE, BULK READ, BULK WRITE. FACTORY_RESET, CLEAR and the FAST variants answer with an
+Instruction Error. Behaviour follows the ROBOTIS e-manual (X series):
+
+- Status Return Level(68): 0 answers PING only, 1 also READ, 2 everything (ACTION never
+  answers: the SDK does not wait for its status);
+- EEPROM (addresses < 64) is writable only with Torque Enable(64) = 0 (else Access Error);
+  read-only items refuse writes with Access Error; out-of-range values give Data Range Error;
+- Indirect Address/Data map RAM items into one block (the driver reads through them);
+- motion: with torque on, a Goal Position moves the servo toward it at Profile Velocity(112)
+  (Velocity Limit(44) when 0); Goal Velocity in velocity mode turns it at that speed. The
+  acceleration ramp is not modelled (the world's axes move at constant speed);
+- Hardware Error Status(70): an injected error sets its bit and the Alert bit (0x80) of every
+  status packet; bits enabled in Shutdown(63) switch torque off and keep it off until REBOOT;
+- Bus Watchdog(98): with torque on and 1..127 set, when no instruction packet arrives for
+  value × 20 ms the servo stops, the register reads -1 (0xFF) and Goal PWM/Current/Velocity/
+  Position writes get Data Range Error until 0 is written;
+- REBOOT answers, then the servo is silent for ``boot_time_s`` and comes back with its RAM at
+  factory values (EEPROM kept), torque off, hardware error cleared.
+
+Fault injection (:meth:`DynamixelEmulator.inject`): ``drop`` (swallow replies), ``delay``
+(answer late), ``corrupt_crc`` (flip the CRC), ``mute`` (stop answering at all),
+``overload``/``overheating``/``voltage``/``encoder``/``shock`` (hardware error bits), and
+:meth:`DynamixelEmulator.unplug` (the pty disappears, like a USB adapter pulled out).
+
+Joints are the simulated world's: each servo can be bound to a :class:`~rigd.mocks.world.World`
+axis (an arm joint by name, a wheel, the gripper), so the arm the driver moves is the arm the
+camera sees. The emulator runs on its own thread.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import math
+import os
+import select
+import threading
+import time
+import tty
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from rigd.drivers import dynamixel_tables as T
+from rigd.drivers.dynamixel_tables import Instruction, StatusError
+from rigd.mocks.world import Axis, World
+
+HEADER = b"\xff\xff\xfd\x00"
+_CRC_TABLE: list[int] = []
+
+
+def _make_crc_table() -> list[int]:
+    # CRC-16 with polynomial 0x8005, MSB first, initial value 0 (Protocol 2.0 "CRC16-IBM").
+    table = []
+    for i in range(256):
+        crc = i << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x8005) if crc & 0x8000 else (crc << 1)
+        table.append(crc & 0xFFFF)
+    return table
+
+
+def crc16(data: bytes | bytearray) -> int:
+    """Protocol 2.0 CRC-16 of ``data`` (header through last parameter, as sent)."""
+    if not _CRC_TABLE:
+        _CRC_TABLE.extend(_make_crc_table())
+    crc = 0
+    for b in data:
+        crc = ((crc << 8) ^ _CRC_TABLE[((crc >> 8) ^ b) & 0xFF]) & 0xFFFF
+    return crc
+
+
+def stuff(body: bytes) -> bytes:
+    """Byte stuffing of the instruction/parameter field: after ``FF FF FD`` insert ``FD``.
+
+    (A run cannot start in the id/length bytes before the field: the length's high byte is
+    never 0xFF and the instruction is never 0xFD.)"""
+    out = bytearray()
+    for b in body:
+        out.append(b)
+        if b == 0xFD and len(out) >= 3 and out[-3] == 0xFF and out[-2] == 0xFF:
+            out.append(0xFD)
+    return bytes(out)
+
+
+def unstuff(body: bytes) -> bytes:
+    """Undo byte stuffing: ``FF FF FD FD`` → ``FF FF FD``."""
+    out = bytearray()
+    i = 0
+    while i < len(body):
+        b = body[i]
+        out.append(b)
+        if (b == 0xFD and len(out) >= 3 and out[-3] == 0xFF and out[-2] == 0xFF
+                and i + 1 < len(body) and body[i + 1] == 0xFD):
+            i += 1  # skip the stuffed byte
+        i += 1
+    return bytes(out)
+
+
+def packet(dxl_id: int, instruction: int, params: bytes, error: int | None = None) -> bytes:
+    """A complete Protocol 2.0 packet (instruction, or status when ``error`` is given)."""
+    field_ = bytes([instruction]) + (bytes([error]) if error is not None else b"") + params
+    stuffed = stuff(field_)  # only the instruction..parameter field is stuffed
+    length = len(stuffed) + 2
+    head = HEADER + bytes([dxl_id, length & 0xFF, length >> 8])
+    raw = head + bytes(stuffed)
+    crc = crc16(raw)
+    return raw + bytes([crc & 0xFF, crc >> 8])
+
+
+# -- bindings to the simulated world ----------------------------------------------------------
+class Binding:
+    """Maps a servo's angle (rad, 0 at tick 2048) to a world axis value and back."""
+
+    def __init__(self, axis: Axis, direction: float = 1.0, offset: float = 0.0,
+                 scale: float = 1.0) -> None:
+        if direction not in (1.0, -1.0, 1, -1):
+            raise ValueError("direction must be +1 or -1")
+        self.axis = axis
+        self.k = float(direction) * float(scale)
+        self.offset = float(offset)
+
+    def to_world(self, servo_rad: float) -> float:
+        """World value of a servo angle."""
+        return self.offset + self.k * servo_rad
+
+    def from_world(self, value: float) -> float:
+        """Servo angle of a world value."""
+        return (value - self.offset) / self.k
+
+    def speed_to_world(self, servo_rad_s: float) -> float:
+        """World speed of a servo speed (always >= 0)."""
+        return abs(self.k * servo_rad_s)
+
+    def on_goal(self, goal_world: float) -> tuple[float, bool]:
+        """Hook before the axis heads for a goal: returns (goal, stalls_there)."""
+        return goal_world, False
+
+    def on_velocity(self, world_speed: float) -> None:
+        """Hook after the servo's velocity command changed (world units per s)."""
+
+
+class GripperBinding(Binding):
+    """The world's gripper: opening (m) linear in the servo angle; stalls on a held plug.
+
+    ``closed_rad``/``open_rad`` are servo angles at which the opening is ``closed_m``/``open_m``;
+    when the fingers close and the world hands them the plug, they stop at ``object_m`` and the
+    servo stalls at its goal current (current-based position mode), which is how the driver
+    sees the grasp."""
+
+    def __init__(self, world: World, closed_rad: float, open_rad: float, closed_m: float,
+                 open_m: float, object_m: float | None = None) -> None:
+        scale = (open_m - closed_m) / (open_rad - closed_rad)
+        super().__init__(world.gripper, 1.0 if scale > 0 else -1.0,
+                         closed_m - scale * closed_rad, abs(scale))
+        self.world = world
+        self.closed_m, self.open_m = closed_m, open_m
+        self.object_m = object_m if object_m is not None else closed_m + 0.25 * (open_m - closed_m)
+        self.axis.lower = min(closed_m, open_m) - 0.01
+        self.axis.upper = max(closed_m, open_m) + 0.01
+        if world.plug_in_gripper():
+            self.axis.set_position(self.object_m)
+
+    def on_goal(self, goal_world: float) -> tuple[float, bool]:
+        """Closing takes the plug if it lies there (and stalls on it); opening lets it go."""
+        here = self.axis.position()
+        if goal_world < here - 1e-6:
+            if self.world.gripper_grip() and goal_world < self.object_m:
+                return self.object_m, True
+        elif goal_world > here + 1e-6:
+            self.world.gripper_release()
+        return goal_world, False
+
+
+class DiffDrive:
+    """Turns the two wheel servos' speeds into the world base's twist."""
+
+    def __init__(self, world: World, wheel_radius_m: float, track_m: float) -> None:
+        self.world = world
+        self.r = wheel_radius_m
+        self.track = track_m
+        self.speed: dict[str, float] = {"left": 0.0, "right": 0.0}
+
+    def update(self, side: str, wheel_rad_s: float) -> None:
+        """Record one wheel's speed (rad/s, forward positive) and update the world's twist."""
+        self.speed[side] = wheel_rad_s
+        left, right = self.speed["left"], self.speed["right"]
+        self.world.base_command(self.r * (left + right) / 2.0, self.r * (right - left) / self.track)
+
+
+class WheelBinding(Binding):
+    """A wheel of the diff-drive base: the world's wheel axis in rad, forward positive."""
+
+    def __init__(self, axis: Axis, drive: DiffDrive, side: str, direction: float = 1.0) -> None:
+        super().__init__(axis, direction)
+        self.drive = drive
+        self.side = side
+
+    def on_velocity(self, world_speed: float) -> None:
+        """Tell the diff drive (world_speed is signed here)."""
+        self.drive.update(self.side, world_speed)
+
+
+# -- one servo --------------------------------------------------------------------------------
+_GOAL_ITEMS = ("goal_pwm", "goal_current", "goal_velocity", "goal_position")
+_HW_KINDS = {"voltage": T.HardwareError.INPUT_VOLTAGE, "overheating": T.HardwareError.OVERHEATING,
+             "encoder": T.HardwareError.MOTOR_ENCODER, "shock": T.HardwareError.ELECTRICAL_SHOCK,
+             "overload": T.HardwareError.OVERLOAD}
+_BIG = 1e9  # a goal far away: how a velocity-mode servo is driven on a world Axis
+
+
+class _WriteRefused(Exception):
+    """Internal: a write is refused with this status error."""
+
+    def __init__(self, error: StatusError) -> None:
+        super().__init__(error.name)
+        self.error = error
+
+
+@dataclass
+class _Injection:
+    drop: int = 0  # replies to swallow (-1: all)
+    corrupt: int = 0  # replies with a broken CRC (-1: all)
+    delay_s: float = 0.0
+    mute: bool = False
+
+
+class EmulatedServo:
+    """One servo: its control-table memory, its motion on an axis, its injected faults."""
+
+    def __init__(self, dxl_id: int, table: T.ControlTable, binding: Binding | None,
+                 clock: Callable[[], float], firmware: int = 52) -> None:
+        self.id = dxl_id
+        self.table = table
+        self.clock = clock
+        self.binding = binding or Binding(Axis(0.0, clock))
+        self.firmware = firmware
+        self.mem = bytearray(table.memory_size)
+        self.registered: tuple[int, bytes] | None = None
+        self.injection = _Injection()
+        self.booting_until = 0.0
+        self.stalled = False
+        self.velocity_cmd = 0.0  # servo rad/s in velocity mode
+        self._factory_eeprom()
+        self._factory_ram()
+
+    # -- memory -----------------------------------------------------------------------------
+    def _put(self, name: str, value: int) -> None:
+        it = self.table[name]
+        self.mem[it.address:it.address + it.size] = T.to_unsigned(value, it.size).to_bytes(
+            it.size, "little")
+
+    def get(self, name: str) -> int:
+        """Value of an item (signed where the table says so), from memory as it stands."""
+        it = self.table[name]
+        raw = int.from_bytes(self.mem[it.address:it.address + it.size], "little")
+        return T.to_signed(raw, it.size) if it.signed else raw
+
+    def _factory_eeprom(self) -> None:
+        for name, it in self.table.items.items():
+            if it.area == "EEPROM":
+                self._put(name, self.table.initial(name))
+        self._put("model_number", self.table.model_number)
+        self._put("firmware_version", self.firmware)
+        self._put("id", self.id)
+
+    def _factory_ram(self) -> None:
+        for name, it in self.table.items.items():
+            if it.area == "RAM" and it.access == "RW":
+                self._put(name, self.table.initial(name))
+        start, data, n = (self.table.indirect_address_start, self.table.indirect_data_start,
+                          self.table.indirect_count)
+        for k in range(n):
+            addr = start + 2 * k
+            self.mem[addr:addr + 2] = (data + k).to_bytes(2, "little")
+            self.mem[data + k] = 0
+        self.mem[self.table["hardware_error_status"].address] = 0
+        self.registered = None
+        self.stalled = False
+        self.velocity_cmd = 0.0
+        self._put("goal_position", self._present_ticks())
+
+    # -- dynamics -----------------------------------------------------------------------------
+    @property
+    def torque(self) -> bool:
+        """Torque Enable(64)."""
+        return self.mem[64] == 1
+
+    @property
+    def mode(self) -> int:
+        """Operating Mode(11)."""
+        return self.mem[11]
+
+    def _present_ticks(self) -> int:
+        return T.rad_to_ticks(self.binding.from_world(self.binding.axis.position()))
+
+    def _refresh(self) -> None:
+        """Bring the read-only dynamic items up to date."""
+        b = self.binding
+        now = self.clock()
+        ax = b.axis
+        moving = ax.moving(now)
+        self._put("present_position", T.rad_to_ticks(b.from_world(ax.position(now))))
+        servo_vel = ax.velocity(now) / b.k
+        self._put("present_velocity", T.rad_s_to_velocity(servo_vel))
+        self._put("moving", 1 if moving and self.torque else 0)
+        self._put("moving_status", 0x02 if moving else 0x01)
+        if "present_current" in self.table.items:
+            if self.stalled and not moving and self.torque:
+                cur = self.get("goal_current") if "goal_current" in self.table.items else 0
+                if cur == 0:
+                    cur = self.get("current_limit")
+                cur = abs(cur)
+            else:
+                cur = 30 if moving else 2
+            self._put("present_current", cur)
+        else:
+            self._put("present_load", 100 if moving else 5)
+        self._put("present_input_voltage", 120)
+        self._put("present_temperature", 35)
+        self._put("realtime_tick", int(now * 1000) % 32768)
+        self._put("registered_instruction", 1 if self.registered else 0)
+
+    def _resolve(self, address: int) -> int:
+        """Target address of ``address`` through the indirect table (itself when not indirect)."""
+        d0, n = self.table.indirect_data_start, self.table.indirect_count
+        if d0 <= address < d0 + n:
+            a = self.table.indirect_address_start + 2 * (address - d0)
+            return int.from_bytes(self.mem[a:a + 2], "little")
+        return address
+
+    def read(self, address: int, length: int) -> bytes:
+        """Bytes of the control table from ``address`` (through indirect data where mapped)."""
+        self._refresh()
+        return bytes(self.mem[self._resolve(a)] if a < len(self.mem) else 0
+                     for a in range(address, address + length))
+
+    def write(self, address: int, data: bytes) -> None:
+        """Write bytes atomically. Raises _WriteRefused with the status error."""
+        if address + len(data) > len(self.mem):
+            raise _WriteRefused(StatusError.DATA_LENGTH)
+        targets = [self._resolve(a) for a in range(address, address + len(data))]
+        touched: dict[str, T.Item] = {}
+        for tgt in targets:
+            it = self.table.covering(tgt)
+            ia0 = self.table.indirect_address_start
+            in_indirect = (ia0 <= tgt < ia0 + 2 * self.table.indirect_count or
+                           self.table.indirect_data_start <= tgt <
+                           self.table.indirect_data_start + self.table.indirect_count)
+            if in_indirect:
+                continue
+            if it is None or it.access != "RW":
+                raise _WriteRefused(StatusError.ACCESS)
+            if it.area == "EEPROM" and self.torque:
+                raise _WriteRefused(StatusError.ACCESS)
+            if it.name in _GOAL_ITEMS and self.mem[98] == T.WATCHDOG_ERROR:
+                raise _WriteRefused(StatusError.DATA_RANGE)
+            touched[it.name] = it
+        new = bytearray(self.mem)
+        for tgt, b in zip(targets, data, strict=True):
+            new[tgt] = b
+        old = self.mem
+        self.mem = new
+        try:
+            self._validate(touched, old)
+        except _WriteRefused:
+            self.mem = old
+            raise
+        self._apply(touched, old)
+
+    def _val(self, mem: bytearray, it: T.Item) -> int:
+        raw = int.from_bytes(mem[it.address:it.address + it.size], "little")
+        return T.to_signed(raw, it.size) if it.signed else raw
+
+    def _validate(self, touched: dict[str, T.Item], old: bytearray) -> None:
+        ia0, n = self.table.indirect_address_start, self.table.indirect_count
+        for k in range(n):
+            a = ia0 + 2 * k
+            if self.mem[a:a + 2] != old[a:a + 2]:
+                v = int.from_bytes(self.mem[a:a + 2], "little")
+                if not T.RAM_START <= v < self.table.memory_size:
+                    raise _WriteRefused(StatusError.DATA_RANGE)
+        for name, it in touched.items():
+            v = self._val(self.mem, it)
+            if name == "operating_mode" and v not in self.table.modes:
+                raise _WriteRefused(StatusError.DATA_RANGE)
+            if name == "torque_enable":
+                if v not in (0, 1):
+                    raise _WriteRefused(StatusError.DATA_RANGE)
+                hw = self.mem[70]
+                if v == 1 and hw & self.mem[63]:
+                    raise _WriteRefused(StatusError.RESULT_FAIL)
+            if name == "bus_watchdog" and not (0 <= v <= 127):
+                raise _WriteRefused(StatusError.DATA_RANGE)
+            if name == "goal_position" and self.mode in (T.OperatingMode.POSITION,
+                                                         T.OperatingMode.CURRENT_BASED_POSITION):
+                lo, hi = self.get("min_position_limit"), self.get("max_position_limit")
+                if self.mode == T.OperatingMode.POSITION and not lo <= v <= hi:
+                    raise _WriteRefused(StatusError.DATA_RANGE)
+            if name == "goal_velocity" and abs(v) > self.get("velocity_limit"):
+                raise _WriteRefused(StatusError.DATA_RANGE)
+            if name == "goal_current" and abs(v) > self.get("current_limit"):
+                raise _WriteRefused(StatusError.DATA_RANGE)
+            if name == "profile_velocity" and v > 32767:
+                raise _WriteRefused(StatusError.DATA_RANGE)
+
+    def _apply(self, touched: dict[str, T.Item], old: bytearray) -> None:
+        ax = self.binding.axis
+        if "torque_enable" in touched and self.mem[64] != old[64]:
+            _hold(ax)
+            self.stalled = False
+            if self.torque:
+                self._put("goal_position", self._present_ticks())  # no jump on torque on
+                if self.mode == T.OperatingMode.VELOCITY:
+                    self._put("goal_velocity", 0)
+            self._set_velocity(0.0)
+        if "bus_watchdog" in touched and self.mem[98] == 0:
+            pass  # 0 clears the watchdog error (the goals become writable again)
+        if not self.torque:
+            return
+        if "goal_position" in touched and self.mode in (
+                T.OperatingMode.POSITION, T.OperatingMode.EXTENDED_POSITION,
+                T.OperatingMode.CURRENT_BASED_POSITION):
+            self._start_move()
+        if "goal_velocity" in touched and self.mode == T.OperatingMode.VELOCITY:
+            self._set_velocity(T.velocity_to_rad_s(self.get("goal_velocity")))
+
+    def _profile_speed(self) -> float:
+        pv = self.get("profile_velocity") or self.get("velocity_limit")
+        return T.velocity_to_rad_s(pv)
+
+    def _start_move(self) -> None:
+        b = self.binding
+        goal = b.to_world(T.ticks_to_rad(self.get("goal_position")))
+        goal, stalls = b.on_goal(goal)
+        self.stalled = stalls
+        b.axis.move(goal, b.speed_to_world(self._profile_speed()))
+
+    def _set_velocity(self, servo_rad_s: float) -> None:
+        b = self.binding
+        self.velocity_cmd = servo_rad_s
+        if servo_rad_s == 0.0:
+            if self.mode == T.OperatingMode.VELOCITY:
+                _hold(b.axis)
+        else:
+            world_v = b.k * servo_rad_s
+            b.axis.move(math.copysign(_BIG, world_v), abs(world_v))
+        if self.mode == T.OperatingMode.VELOCITY:
+            b.on_velocity(b.k * servo_rad_s)
+
+    def stop_motion(self) -> None:
+        """Stop where it is (watchdog, shutdown)."""
+        _hold(self.binding.axis)
+        self._set_velocity(0.0)
+        self._put("goal_position", self._present_ticks())
+
+    def hardware_error(self, bits: int) -> None:
+        """Raise hardware error bits; those enabled in Shutdown(63) switch torque off."""
+        self.mem[70] |= bits
+        if bits & self.mem[63]:
+            self.mem[64] = 0
+            self.stop_motion()
+
+    def check_watchdog(self, last_rx: float, now: float) -> None:
+        """Stop and latch the watchdog error if no packet came for too long."""
+        wd = self.mem[98]
+        if self.torque and 1 <= wd <= 127 and now - last_rx > wd * T.WATCHDOG_UNIT_S:
+            self.stop_motion()
+            self.mem[98] = T.WATCHDOG_ERROR
+
+    def reboot(self, now: float, boot_time_s: float) -> None:
+        """RAM to factory values, torque off, errors cleared; silent while it boots."""
+        _hold(self.binding.axis)
+        self.mem[64] = 0
+        self._set_velocity(0.0)
+        self._factory_ram()
+        self.booting_until = now + boot_time_s
+
+    def status_error(self) -> int:
+        """Alert bit when a hardware error is present."""
+        return T.ALERT_BIT if self.mem[70] else 0
+
+
+# -- the chain on a pty -------------------------------------------------------------------------
+@dataclass
+class BusCounters:
+    """Bytes and packets seen on the emulated wire."""
+
+    rx_bytes: int = 0
+    tx_bytes: int = 0
+    rx_packets: int = 0
+    tx_packets: int = 0
+    bad_packets: int = 0
+    by_instruction: dict[int, int] = field(default_factory=dict)
+
+
+class DynamixelEmulator:
+    """A Protocol 2.0 servo chain on a pty, on its own thread.
+
+    ``servos`` are :class:`EmulatedServo` objects (see :meth:`from_world` to build them from
+    the simulated world). ``wire_baud`` paces replies as a real bus at that baud rate would
+    (10 bits per byte) and honours Return Delay Time(9); ``None`` answers as fast as it can.
+    """
+
+    def __init__(self, servos: Iterable[EmulatedServo], *, wire_baud: int | None = None,
+                 boot_time_s: float = 0.05, clock: Callable[[], float] = time.monotonic) -> None:
+        self.servos: dict[int, EmulatedServo] = {}
+        for s in servos:
+            if s.id in self.servos:
+                raise ValueError(f"duplicate Dynamixel id {s.id}")
+            self.servos[s.id] = s
+        self.wire_baud = wire_baud
+        self.boot_time_s = boot_time_s
+        self.clock = clock
+        self.lock = threading.RLock()
+        self.counters = BusCounters()
+        self._master: int | None = None
+        self._slave: int | None = None
+        self.port_path = ""
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._buf = bytearray()
+        self._last_rx = clock()
+        self.error: BaseException | None = None
+
+    # -- construction -------------------------------------------------------------------------
+    @classmethod
+    def from_world(cls, world: World, chain: Sequence[tuple[int, str, Any]],
+                   **kwargs: Any) -> DynamixelEmulator:
+        """Build the chain from ``(id, model, binding)`` triples.
+
+        ``binding`` is ``None`` (a free servo), a :class:`Binding`, or a mapping:
+        ``{"joint": "j1", "direction": 1, "offset_rad": 0.0, "home_rad": 0.0,
+        "lower_rad": -3.14, "upper_rad": 3.14}`` (an arm joint of the world, created if new),
+        ``{"wheel": "left" | "right", "direction": 1, "wheel_radius_m": 0.033,
+        "track_m": 0.160}`` (a wheel of the world's diff-drive base), or
+        ``{"gripper": True, "closed_rad": ..., "open_rad": ..., "closed_m": ..., "open_m": ...,
+        "object_m": ...}``. Raises ValueError/KeyError on unknown models or keys."""
+        servos = []
+        drive: DiffDrive | None = None
+        for dxl_id, model_name, spec in chain:
+            table = T.model(model_name)
+            binding: Binding | None
+            if spec is None or isinstance(spec, Binding):
+                binding = spec
+            elif isinstance(spec, Mapping):
+                spec = dict(spec)
+                if "joint" in spec:
+                    name = str(spec.pop("joint"))
+                    home = float(spec.pop("home_rad", 0.0))
+                    lo = float(spec.pop("lower_rad", -math.pi))
+                    hi = float(spec.pop("upper_rad", math.pi))
+                    (axis,) = world.add_joints([name], [home], [lo], [hi])
+                    binding = Binding(axis, float(spec.pop("direction", 1.0)),
+                                      float(spec.pop("offset_rad", 0.0)))
+                elif "wheel" in spec:
+                    side = str(spec.pop("wheel"))
+                    r = float(spec.pop("wheel_radius_m", 0.033))
+                    track = float(spec.pop("track_m", 0.160))
+                    if drive is None:
+                        drive = DiffDrive(world, r, track)
+                    with world.lock:
+                        axis = world.wheels.setdefault(side, Axis(0.0, world.clock))
+                    binding = WheelBinding(axis, drive, side, float(spec.pop("direction", 1.0)))
+                elif spec.pop("gripper", False):
+                    binding = GripperBinding(world, float(spec.pop("closed_rad")),
+                                             float(spec.pop("open_rad")),
+                                             float(spec.pop("closed_m")),
+                                             float(spec.pop("open_m")),
+                                             spec.pop("object_m", None))
+                else:
+                    raise ValueError(f"id {dxl_id}: binding needs joint, wheel or gripper")
+                if spec:
+                    raise ValueError(f"id {dxl_id}: unknown binding keys {sorted(spec)}")
+            else:
+                raise ValueError(f"id {dxl_id}: bad binding {spec!r}")
+            servos.append(EmulatedServo(dxl_id, table, binding, world.clock))
+        return cls(servos, clock=world.clock, **kwargs)
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def start(self) -> DynamixelEmulator:
+        """Open the pty and start answering. Returns self; :attr:`port_path` is set."""
+        if self._thread is not None:
+            return self
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        os.set_blocking(self._master, False)
+        self.port_path = os.ttyname(self._slave)
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="dxl-emulator", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread and close the pty (safe to call twice)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self._close_fds()
+
+    def unplug(self) -> None:
+        """The adapter disappears: the pty is closed under the driver (like a USB unplug)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        self._close_fds()
+
+    def _close_fds(self) -> None:
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                with contextlib.suppress(OSError):  # already closed: nothing left to release
+                    os.close(fd)
+        self._master = self._slave = None
+
+    def __enter__(self) -> DynamixelEmulator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # -- fault injection ------------------------------------------------------------------------
+    def inject(self, dxl_id: int, kind: str, count: int = -1, delay_s: float = 0.0) -> None:
+        """Inject a fault into servo ``dxl_id``.
+
+        ``drop``/``corrupt_crc``: the next ``count`` replies (-1: every reply); ``delay``: answer
+        ``delay_s`` late; ``mute``: ignore every packet; ``overload``, ``overheating``,
+        ``voltage``, ``encoder``, ``shock``: raise that hardware error bit (shutdown as
+        configured). Raises KeyError for an unknown id, ValueError for an unknown kind."""
+        with self.lock:
+            s = self.servos[dxl_id]
+            inj = s.injection
+            if kind == "drop":
+                inj.drop = count
+            elif kind == "corrupt_crc":
+                inj.corrupt = count
+            elif kind == "delay":
+                inj.delay_s = delay_s
+            elif kind == "mute":
+                inj.mute = True
+            elif kind in _HW_KINDS:
+                s.hardware_error(int(_HW_KINDS[kind]))
+            else:
+                raise ValueError(f"unknown fault kind {kind!r}")
+
+    def clear(self, dxl_id: int | None = None) -> None:
+        """Remove injected communication faults (hardware errors need a REBOOT, as on a servo)."""
+        with self.lock:
+            for s in self.servos.values():
+                if dxl_id is None or s.id == dxl_id:
+                    s.injection = _Injection()
+
+    # -- the thread -----------------------------------------------------------------------------
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                master = self._master
+                if master is None:
+                    return
+                ready, _, _ = select.select([master], [], [], 0.005)
+                if ready:
+                    try:
+                        chunk = os.read(master, 4096)
+                    except OSError as exc:
+                        if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
+                            continue
+                        if exc.errno == errno.EIO:  # no one has the slave open right now
+                            time.sleep(0.005)
+                            continue
+                        raise
+                    with self.lock:
+                        self.counters.rx_bytes += len(chunk)
+                        self._buf.extend(chunk)
+                        self._process()
+                with self.lock:
+                    now = self.clock()
+                    for s in self.servos.values():
+                        s.check_watchdog(self._last_rx, now)
+        except BaseException as exc:  # recorded for tests; the emulator thread ends
+            self.error = exc
+            raise
+
+    def _process(self) -> None:
+        buf = self._buf
+        while True:
+            i = buf.find(HEADER)
+            if i < 0:
+                del buf[:max(0, len(buf) - 3)]
+                return
+            if i:
+                del buf[:i]
+            if len(buf) < 7:
+                return
+            length = buf[5] | (buf[6] << 8)
+            total = 7 + length
+            if length < 3 or length > 1024:
+                del buf[:1]
+                continue
+            if len(buf) < total:
+                return
+            raw = bytes(buf[:total])
+            del buf[:total]
+            self._handle(raw)
+
+    def _handle(self, raw: bytes) -> None:
+        now = self.clock()
+        for servo in self.servos.values():
+            servo.check_watchdog(self._last_rx, now)
+        dxl_id = raw[4]
+        crc_ok = crc16(raw[:-2]) == (raw[-2] | (raw[-1] << 8))
+        if not crc_ok:
+            self.counters.bad_packets += 1
+            bad = self.servos.get(dxl_id)
+            if bad is not None and self._alive(bad, now):
+                self._reply(bad, b"", StatusError.CRC, always=True)
+            return
+        self._last_rx = now
+        self.counters.rx_packets += 1
+        body = unstuff(raw[7:-2])
+        inst, params = body[0], body[1:]
+        self.counters.by_instruction[inst] = self.counters.by_instruction.get(inst, 0) + 1
+        if dxl_id == T.BROADCAST_ID:
+            self._broadcast(inst, params, now)
+            return
+        s = self.servos.get(dxl_id)
+        if s is None or not self._alive(s, now):
+            return
+        self._unicast(s, inst, params, now)
+
+    def _alive(self, s: EmulatedServo, now: float) -> bool:
+        return not s.injection.mute and now >= s.booting_until
+
+    def _unicast(self, s: EmulatedServo, inst: int, p: bytes, now: float) -> None:
+        if inst == Instruction.PING:
+            self._reply(s, self._ping_params(s), always=True)
+        elif inst == Instruction.READ:
+            if len(p) != 4:
+                self._reply(s, b"", StatusError.DATA_LENGTH, level=1)
+                return
+            addr, n = _u16(p, 0), _u16(p, 2)
+            self._reply(s, s.read(addr, n), level=1)
+        elif inst in (Instruction.WRITE, Instruction.REG_WRITE):
+            if len(p) < 3:
+                self._reply(s, b"", StatusError.DATA_LENGTH)
+                return
+            addr, data = _u16(p, 0), p[2:]
+            if inst == Instruction.REG_WRITE:
+                s.registered = (addr, bytes(data))
+                self._reply(s, b"")
+                return
+            srl = s.mem[68]  # the status of this write follows the level it arrived under
+            try:
+                s.write(addr, data)
+            except _WriteRefused as exc:
+                self._reply(s, b"", exc.error, srl=srl)
+                return
+            self._reply(s, b"", srl=srl)
+        elif inst == Instruction.ACTION:
+            # No status: the SDK does not wait for one after ACTION (txRxPacket returns at once),
+            # so a reply would be read as the answer to the next instruction.
+            self._action(s)
+        elif inst == Instruction.REBOOT:
+            self._reply(s, b"")
+            s.reboot(now, self.boot_time_s)
+        else:
+            self._reply(s, b"", StatusError.INSTRUCTION)
+
+    def _action(self, s: EmulatedServo) -> None:
+        if s.registered is not None:
+            addr, data = s.registered
+            s.registered = None
+            with contextlib.suppress(_WriteRefused):  # REG_WRITE was acknowledged; ACTION has
+                s.write(addr, data)                  # no status of its own to report it in
+
+    def _broadcast(self, inst: int, p: bytes, now: float) -> None:
+        alive = [s for s in sorted(self.servos.values(), key=lambda s: s.id)
+                 if self._alive(s, now)]
+
+        def target(dxl_id: int) -> EmulatedServo | None:
+            srv = self.servos.get(dxl_id)
+            return srv if srv is not None and self._alive(srv, now) else None
+
+        if inst == Instruction.PING:
+            for s in alive:
+                self._reply(s, self._ping_params(s), always=True)
+        elif inst == Instruction.ACTION:
+            for s in alive:
+                self._action(s)
+        elif inst == Instruction.SYNC_READ and len(p) >= 4:
+            addr, n = _u16(p, 0), _u16(p, 2)
+            for dxl_id in p[4:]:
+                if (srv := target(dxl_id)) is not None:
+                    self._reply(srv, srv.read(addr, n), level=1)
+        elif inst == Instruction.SYNC_WRITE and len(p) >= 4:
+            addr, n = _u16(p, 0), _u16(p, 2)
+            rec = p[4:]
+            for k in range(0, len(rec) - n, n + 1):
+                if (srv := target(rec[k])) is not None:
+                    with contextlib.suppress(_WriteRefused):  # sync write has no status packet
+                        srv.write(addr, rec[k + 1:k + 1 + n])
+        elif inst == Instruction.BULK_READ:
+            for k in range(0, len(p) - 4, 5):
+                if (srv := target(p[k])) is not None:
+                    self._reply(srv, srv.read(_u16(p, k + 1), _u16(p, k + 3)), level=1)
+        elif inst == Instruction.BULK_WRITE:
+            k = 0
+            while k + 5 <= len(p):
+                addr, n = _u16(p, k + 1), _u16(p, k + 3)
+                if (srv := target(p[k])) is not None:
+                    with contextlib.suppress(_WriteRefused):  # bulk write has no status packet
+                        srv.write(addr, p[k + 5:k + 5 + n])
+                k += 5 + n
+        elif inst == Instruction.REBOOT:
+            for s in alive:
+                s.reboot(now, self.boot_time_s)
+        elif inst == Instruction.WRITE and len(p) >= 3:
+            for s in alive:
+                with contextlib.suppress(_WriteRefused):  # broadcast: no status packet
+                    s.write(_u16(p, 0), p[2:])
+
+    @staticmethod
+    def _ping_params(s: EmulatedServo) -> bytes:
+        n = s.table.model_number
+        return bytes([n & 0xFF, n >> 8, s.firmware])
+
+    def _reply(self, s: EmulatedServo, params: bytes, error: StatusError = StatusError.NONE,
+               level: int = 2, always: bool = False, srl: int | None = None) -> None:
+        srl = s.mem[68] if srl is None else srl
+        if not always and srl < level:
+            return
+        inj = s.injection
+        if inj.drop:
+            inj.drop -= 1 if inj.drop > 0 else 0
+            return
+        pkt = bytearray(packet(s.id, Instruction.STATUS, params, int(error) | s.status_error()))
+        if inj.corrupt:
+            inj.corrupt -= 1 if inj.corrupt > 0 else 0
+            pkt[-1] ^= 0x5A
+        delay = inj.delay_s
+        if self.wire_baud:
+            delay += s.mem[9] * 2e-6
+        if delay > 0:
+            time.sleep(delay)
+        self._send(bytes(pkt))
+
+    def _send(self, data: bytes) -> None:
+        master = self._master
+        if master is None:
+            return
+        view = memoryview(data)
+        while view:
+            try:
+                n = os.write(master, view)
+            except BlockingIOError:
+                time.sleep(0.0005)
+                continue
+            view = view[n:]
+        self.counters.tx_bytes += len(data)
+        self.counters.tx_packets += 1
+        if self.wire_baud:
+            time.sleep(len(data) * 10.0 / self.wire_baud)
+
+
+def _hold(axis: Axis) -> None:
+    """Stop an axis where it is. (``Axis.hold()`` re-reads the position a moment later and so
+    leaves a tiny residual distance that keeps ``moving()`` true forever; pinning the axis at
+    its present position has no such residue.)"""
+    axis.set_position(axis.position())
+
+
+def _u16(b: bytes, i: int) -> int:
+    return b[i] | (b[i + 1] << 8)

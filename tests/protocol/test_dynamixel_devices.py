@@ -1,0 +1,345 @@
+"""Arm, Gripper and MobileBase contracts on the real Dynamixel driver over the pty emulator
+(and, for the arm, the same contract on the mock backend), faults and recovery."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import time
+from collections.abc import AsyncIterator, Iterator
+from typing import Any
+
+import pytest
+from rigd.drivers import dynamixel as dxl
+from rigd.mocks.devices import MockArm, MockArmSettings
+from rigd.mocks.dynamixel_emu import DynamixelEmulator
+from rigd.mocks.world import World
+
+from rigd import devices as dev
+from rigd.errors import DeviceFault, DeviceTimeout, Disconnected, ProtocolError, StaleReading
+
+JOINTS = ("j1", "j2", "j3")
+LOWER = (-2.0, -1.5, -1.5)
+UPPER = (2.0, 1.5, 1.5)
+VMAX = (3.0, 3.0, 3.0)
+GRIP = {"closed_rad": -0.6, "open_rad": 0.6, "closed_m": 0.0, "open_m": 0.06}
+
+
+@pytest.fixture
+def world() -> World:
+    return World()
+
+
+@pytest.fixture
+def emu(world: World) -> Iterator[DynamixelEmulator]:
+    chain: list[tuple[int, str, Any]] = [
+        (i + 1, "XM430-W350", {"joint": j, "lower_rad": lo, "upper_rad": hi})
+        for i, (j, lo, hi) in enumerate(zip(JOINTS, LOWER, UPPER, strict=True))]
+    chain.append((4, "XL330-M288", {"gripper": True, **GRIP, "object_m": 0.02}))
+    e = DynamixelEmulator.from_world(world, chain).start()
+    yield e
+    e.stop()
+
+
+@pytest.fixture
+def base_emu(world: World) -> Iterator[DynamixelEmulator]:
+    e = DynamixelEmulator.from_world(world, [
+        (10, "XL430-W250", {"wheel": "left", "direction": 1}),
+        (11, "XL430-W250", {"wheel": "right", "direction": -1}),
+    ]).start()
+    yield e
+    e.stop()
+
+
+def arm_settings(port: str, **kw: Any) -> dxl.DynamixelArmSettings:
+    return dxl.DynamixelArmSettings(driver="dynamixel", port=port, joints=JOINTS, ids=(1, 2, 3),
+                                    lower_rad=LOWER, upper_rad=UPPER, max_velocity_rad_s=VMAX,
+                                    timeout_s=1.0, **kw)
+
+
+@pytest.fixture
+async def arm(emu: DynamixelEmulator, world: World) -> AsyncIterator[dxl.DynamixelArm]:
+    a = dxl.DynamixelArm("arm", arm_settings(emu.port_path), world)
+    await a.open()
+    yield a
+    await a.close()
+
+
+@pytest.fixture(params=["mock", "dynamixel"])
+async def any_arm(request: pytest.FixtureRequest, world: World) -> AsyncIterator[dev.Arm]:
+    a: dev.Arm
+    if request.param == "mock":
+        a = MockArm("arm", MockArmSettings(driver="mock", joints=JOINTS, home_rad=(0.0,) * 3,
+                                           lower_rad=LOWER, upper_rad=UPPER,
+                                           max_velocity_rad_s=VMAX), world)
+        await a.open()
+        yield a
+        await a.close()
+    else:
+        e = request.getfixturevalue("emu")
+        a = dxl.DynamixelArm("arm", arm_settings(e.port_path), world)
+        await a.open()
+        yield a
+        await a.close()
+
+
+async def wait_still(read: Any, timeout_s: float = 4.0) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        st = await read()
+        if not st.moving or time.monotonic() > deadline:
+            return st
+        await asyncio.sleep(0.03)
+
+
+# -- the Arm contract (mock and Dynamixel) -------------------------------------------------------
+async def test_arm_moves_to_goal(any_arm: dev.Arm, world: World) -> None:
+    goal = (0.4, -0.3, 0.2)
+    await any_arm.move_joints(goal)
+    st = await wait_still(any_arm.read_joints)
+    assert st.positions == pytest.approx(goal, abs=2e-3)
+    assert [world.joints[j].position() for j in JOINTS] == pytest.approx(goal, abs=2e-3)
+    assert st.age() < 1.0
+
+
+async def test_arm_clamps_to_limits(any_arm: dev.Arm) -> None:
+    await any_arm.move_joints((5.0, -5.0, 0.0))
+    st = await wait_still(any_arm.read_joints)
+    assert st.positions == pytest.approx((UPPER[0], LOWER[1], 0.0), abs=2e-3)
+
+
+async def test_arm_stop_holds(any_arm: dev.Arm) -> None:
+    await any_arm.move_joints((1.5, 0.0, 0.0), velocities=(0.5, 0.5, 0.5))
+    await asyncio.sleep(0.3)
+    await any_arm.stop(dev.StopCategory.CONTROLLED_HOLD)
+    a = await any_arm.read_joints()
+    await asyncio.sleep(0.3)
+    b = await any_arm.read_joints()
+    assert 0.05 < a.positions[0] < 1.4
+    assert b.positions == pytest.approx(a.positions, abs=3e-3)
+    if isinstance(any_arm, dxl.DynamixelArm):  # (the mock's Axis.hold() leaves moving() true)
+        assert not b.moving
+
+
+async def test_arm_health_and_wrong_length(any_arm: dev.Arm) -> None:
+    h = await any_arm.health()
+    assert h.ok
+    with pytest.raises(ValueError):
+        await any_arm.move_joints((0.0,))
+
+
+# -- Dynamixel-specific arm behaviour --------------------------------------------------------------
+async def test_one_sync_read_and_write_per_tick(arm: dxl.DynamixelArm,
+                                                emu: DynamixelEmulator) -> None:
+    c = emu.counters.by_instruction
+    reads0, writes0, single0 = c.get(0x92, 0) + c.get(0x82, 0), c.get(0x83, 0), c.get(0x02, 0)
+    ticks0 = arm.bus.stats.ticks
+    await arm.move_joints((0.1, 0.1, 0.1))
+    await asyncio.sleep(0.3)
+    ticks = arm.bus.stats.ticks - ticks0
+    reads = c.get(0x92, 0) + c.get(0x82, 0) - reads0
+    assert abs(reads - ticks) <= 1
+    assert 1 <= c.get(0x83, 0) - writes0 <= 2
+    assert c.get(0x02, 0) == single0  # no register-by-register polling
+
+
+async def test_velocity_cap_and_torque(arm: dxl.DynamixelArm, world: World) -> None:
+    await arm.move_joints((1.0, 0.0, 0.0), velocities=(0.5, 3.0, 3.0))
+    await asyncio.sleep(0.2)
+    st = await arm.read_joints()
+    assert st.velocities[0] == pytest.approx(0.5, rel=0.05)
+    await arm.set_torque(False)
+    with pytest.raises(DeviceFault, match="torque is off"):
+        await arm.move_joints((0.0, 0.0, 0.0))
+    before = world.joints["j1"].position()
+    await arm.set_torque(True)
+    await asyncio.sleep(0.1)
+    assert world.joints["j1"].position() == pytest.approx(before, abs=2e-3)
+
+
+async def test_stale_reading_is_a_fault(emu: DynamixelEmulator, world: World) -> None:
+    a = dxl.DynamixelArm("arm", arm_settings(emu.port_path, max_age_s=1e-7), world)
+    with pytest.raises(StaleReading):
+        await a.open()
+        await a.read_joints()
+    await a.close()
+
+
+async def test_wrong_model_is_refused(emu: DynamixelEmulator, world: World) -> None:
+    a = dxl.DynamixelArm("arm", arm_settings(emu.port_path, model="XM540-W270"), world)
+    with pytest.raises(DeviceFault, match="id 1: model number 1020"):
+        await a.open()
+
+
+async def test_overload_mid_move_faults_and_stops(arm: dxl.DynamixelArm, world: World,
+                                                  emu: DynamixelEmulator) -> None:
+    await arm.move_joints((1.5, 1.0, 1.0), velocities=(0.5, 0.5, 0.5))
+    await asyncio.sleep(0.3)
+    emu.inject(2, "overload")
+    with pytest.raises(DeviceFault, match=r"id 2: hardware error: overload"):
+        for _ in range(20):
+            await arm.read_joints()
+    await asyncio.sleep(0.1)
+    assert not any(world.joints[j].moving() for j in JOINTS)  # the siblings were stopped
+    h = await arm.health()
+    assert not h.ok and "id 2" in (h.reason or "")
+    with pytest.raises(DeviceFault):
+        await arm.move_joints((0.0, 0.0, 0.0))
+
+
+async def test_clear_fault_recovers_without_a_jump(arm: dxl.DynamixelArm, world: World,
+                                                   emu: DynamixelEmulator) -> None:
+    await arm.move_joints((1.0, 0.8, 0.6), velocities=(0.6, 0.6, 0.6))
+    await asyncio.sleep(0.3)
+    emu.inject(1, "overheating")
+    with pytest.raises(DeviceFault, match="id 1: hardware error: overheating"):
+        for _ in range(20):
+            await arm.read_joints()
+    frozen = [world.joints[j].position() for j in JOINTS]
+    await arm.clear_fault()
+    await asyncio.sleep(0.3)
+    after = await arm.read_joints()
+    assert after.positions == pytest.approx(frozen, abs=3e-3)  # no jump, no motion
+    assert not after.moving
+    assert (await arm.health()).ok
+    await arm.move_joints((0.0, 0.0, 0.0))
+    st = await wait_still(arm.read_joints)
+    assert st.positions == pytest.approx((0.0, 0.0, 0.0), abs=2e-3)
+
+
+async def test_id_that_stops_answering(arm: dxl.DynamixelArm, emu: DynamixelEmulator) -> None:
+    await arm.move_joints((0.5, 0.5, 0.5), velocities=(0.5, 0.5, 0.5))
+    emu.inject(3, "mute")
+    with pytest.raises(DeviceTimeout, match="id 3: stopped answering"):
+        for _ in range(20):
+            await arm.read_joints()
+    with pytest.raises(DeviceTimeout, match="id 3"):
+        await arm.health()
+    emu.clear(3)
+    await arm.clear_fault()
+    assert (await arm.health()).ok
+
+
+async def test_crc_errors(arm: dxl.DynamixelArm, emu: DynamixelEmulator) -> None:
+    emu.inject(2, "corrupt_crc", count=1)  # one bad packet: retried, counted, no fault
+    for _ in range(5):
+        await arm.read_joints()
+    assert arm.bus.stats.crc_errors >= 1 and arm.bus.stats.retries >= 1
+    emu.inject(2, "corrupt_crc", count=-1)
+    with pytest.raises(ProtocolError, match="id 2: CRC errors"):
+        for _ in range(20):
+            await arm.read_joints()
+    emu.clear(2)
+    await arm.clear_fault()
+    await arm.read_joints()
+
+
+async def test_port_disappears_mid_move(arm: dxl.DynamixelArm, emu: DynamixelEmulator) -> None:
+    await arm.move_joints((1.0, 1.0, 1.0), velocities=(0.5, 0.5, 0.5))
+    await asyncio.sleep(0.1)
+    emu.unplug()
+    with pytest.raises(Disconnected):
+        for _ in range(20):
+            await arm.read_joints()
+    with pytest.raises(Disconnected):
+        await arm.move_joints((0.0, 0.0, 0.0))
+    with pytest.raises(Disconnected):
+        await arm.stop(dev.StopCategory.CONTROLLED_HOLD)
+
+
+async def test_watchdog_stops_servos_when_rigd_goes_silent(arm: dxl.DynamixelArm,
+                                                           world: World) -> None:
+    await arm.move_joints((1.5, 1.0, 1.0), velocities=(0.3, 0.3, 0.3))
+    await asyncio.sleep(0.1)
+    arm.bus._stop.set()  # the bus thread ends as if rigd had died
+    await asyncio.sleep(0.6)
+    assert not any(world.joints[j].moving() for j in JOINTS)
+    assert world.joints["j1"].position() < 1.0
+
+
+async def test_estop_torque_off(arm: dxl.DynamixelArm) -> None:
+    await arm.stop(dev.StopCategory.UNCONTROLLED)
+    h = await arm.health()
+    assert all(not s["torque"] for s in h.detail["servos"].values())
+
+
+# -- gripper ---------------------------------------------------------------------------------------
+async def test_gripper_grasp_and_release(emu: DynamixelEmulator, world: World,
+                                         arm: dxl.DynamixelArm) -> None:
+    g = dxl.DynamixelGripper("gripper", dxl.DynamixelGripperSettings(
+        driver="dynamixel", port=emu.port_path, id=4, **GRIP, grip_current_a=0.3), world)
+    await g.open()  # same port as the arm: one bus, one bulk read for both models
+    try:
+        assert world.plug_in_gripper()
+        await g.grip()
+        st = await wait_still(g.read)
+        assert st.grasped
+        assert st.opening_m == pytest.approx(0.02, abs=1e-3)
+        await g.release()
+        st = await wait_still(g.read)
+        assert not st.grasped
+        assert st.opening_m == pytest.approx(0.06, abs=1e-3)
+        assert not world.plug_in_gripper()
+        await g.grip()  # nothing to hold now: closes fully, no grasp
+        st = await wait_still(g.read)
+        assert not st.grasped and st.opening_m == pytest.approx(0.0, abs=1e-3)
+        await g.stop(dev.StopCategory.CONTROLLED_HOLD)
+        assert (await g.health()).ok
+    finally:
+        await g.close()
+
+
+# -- base ------------------------------------------------------------------------------------------
+@pytest.fixture
+async def base(base_emu: DynamixelEmulator, world: World) -> AsyncIterator[dxl.DynamixelBase]:
+    b = dxl.DynamixelBase("base", dxl.DynamixelBaseSettings(
+        driver="dynamixel", port=base_emu.port_path, left_id=10, right_id=11), world)
+    await b.open()
+    yield b
+    await b.close()
+
+
+async def test_base_drives_and_odometry_follows(base: dxl.DynamixelBase, world: World) -> None:
+    await base.command(0.1, 0.0)
+    await asyncio.sleep(0.5)
+    od = await base.odometry()
+    assert od.v_m_s == pytest.approx(0.1, rel=0.05)
+    assert od.x_m == pytest.approx(world.base_pose().x, abs=0.01)
+    await base.command(0.0, 1.0)
+    await asyncio.sleep(0.5)
+    await base.stop(dev.StopCategory.CONTROLLED_HOLD)
+    od = await base.odometry()
+    w = world.base_pose()
+    assert w.v == 0.0 and w.omega == 0.0
+    assert od.theta_rad == pytest.approx(w.theta, abs=0.03)
+    assert od.x_m == pytest.approx(w.x, abs=0.01) and od.y_m == pytest.approx(w.y, abs=0.01)
+
+
+async def test_base_clips_and_watchdog(base: dxl.DynamixelBase, world: World) -> None:
+    await base.command(5.0, 0.0)
+    await asyncio.sleep(0.1)
+    assert world.base_pose().v == pytest.approx(0.22, rel=0.05)
+    base.bus._stop.set()
+    await asyncio.sleep(0.5)
+    assert world.base_pose().v == 0.0  # the wheels stopped on their own
+
+
+# -- probe -----------------------------------------------------------------------------------------
+async def test_probe(emu: DynamixelEmulator) -> None:
+    found = await dxl.probe(emu.port_path, 1_000_000, range(0, 10), timeout_s=5.0)
+    assert [e["id"] for e in found] == [1, 2, 3, 4]
+    e = found[3]
+    assert (e["model_number"], e["model_name"], e["firmware_version"]) == (1200, "XL330-M288", 52)
+    assert e["operating_mode_name"] == "position" and e["torque"] is False
+    assert e["hardware_error"] == 0
+
+
+def test_probe_main_json(emu: DynamixelEmulator, capsys: pytest.CaptureFixture[str]) -> None:
+    emu.inject(2, "overload")
+    rc = dxl.probe_main(["--port", emu.port_path, "--ids", "0-252", "--json"])
+    assert rc == 0
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert [x["id"] for x in lines] == [1, 2, 3, 4]
+    assert lines[1]["hardware_error"] == 0x20
+    assert math.isfinite(lines[0]["present_input_voltage_v"])

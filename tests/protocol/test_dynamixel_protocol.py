@@ -1,0 +1,184 @@
+"""Protocol 2.0 instructions through the real dynamixel-sdk against the pty emulator."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+
+import dynamixel_sdk as sdk
+import pytest
+from rigd.drivers import dynamixel_tables as T
+from rigd.mocks.dynamixel_emu import DynamixelEmulator, crc16, packet, unstuff
+from rigd.mocks.world import World
+
+
+@pytest.fixture
+def world() -> World:
+    return World()
+
+
+@pytest.fixture
+def emu(world: World) -> Iterator[DynamixelEmulator]:
+    e = DynamixelEmulator.from_world(world, [
+        (1, "XM430-W350", {"joint": "j1"}),
+        (2, "XM430-W350", {"joint": "j2"}),
+        (3, "XL330-M288", None),
+        (7, "XL430-W250", None),
+    ]).start()
+    yield e
+    e.stop()
+
+
+@pytest.fixture
+def port(emu: DynamixelEmulator) -> Iterator[sdk.PortHandler]:
+    p = sdk.PortHandler(emu.port_path)
+    assert p.openPort() and p.setBaudRate(1_000_000)
+    yield p
+    p.closePort()
+
+
+ph = sdk.PacketHandler(2.0)
+
+
+def test_packet_format_crc_and_stuffing() -> None:
+    # A PING to id 1: FF FF FD 00 01 03 00 01 CRC (e-manual example: CRC 0x4E19).
+    p = packet(1, 0x01, b"")
+    assert p == bytes.fromhex("fffffd000103000119 4e".replace(" ", ""))
+    assert crc16(p[:-2]) == 0x4E19
+    body = bytes([0x03, 0xFF, 0xFF, 0xFD, 0x01])
+    stuffed = packet(1, 0x03, body[1:])
+    assert b"\xff\xff\xfd\xfd" in stuffed[7:]
+    assert unstuff(stuffed[7:-2]) == body
+
+
+def test_ping_unicast_broadcast_and_missing(port: sdk.PortHandler) -> None:
+    assert ph.ping(port, 1) == (1020, sdk.COMM_SUCCESS, 0)
+    assert ph.ping(port, 3)[0] == 1200
+    assert ph.ping(port, 7)[0] == 1060
+    assert ph.ping(port, 9)[1] == sdk.COMM_RX_TIMEOUT
+    found, r = ph.broadcastPing(port)
+    assert r == sdk.COMM_SUCCESS
+    assert sorted(found) == [1, 2, 3, 7]
+    assert found[1][0] == 1020
+
+
+def test_read_write_and_access_rules(port: sdk.PortHandler) -> None:
+    assert ph.write1ByteTxRx(port, 1, 65, 1) == (sdk.COMM_SUCCESS, 0)
+    assert ph.read1ByteTxRx(port, 1, 65) == (1, sdk.COMM_SUCCESS, 0)
+    # read-only item
+    assert ph.write2ByteTxRx(port, 1, 0, 5)[1] == T.StatusError.ACCESS
+    # bad operating mode
+    assert ph.write1ByteTxRx(port, 1, 11, 2)[1] == T.StatusError.DATA_RANGE
+    # XL430 has no current-based position mode
+    assert ph.write1ByteTxRx(port, 7, 11, 5)[1] == T.StatusError.DATA_RANGE
+    # EEPROM is locked while torque is on
+    assert ph.write1ByteTxRx(port, 1, 64, 1) == (sdk.COMM_SUCCESS, 0)
+    assert ph.write1ByteTxRx(port, 1, 11, 1)[1] == T.StatusError.ACCESS
+    assert ph.write1ByteTxRx(port, 1, 64, 0) == (sdk.COMM_SUCCESS, 0)
+    assert ph.write1ByteTxRx(port, 1, 11, 1) == (sdk.COMM_SUCCESS, 0)
+
+
+def test_byte_stuffing_round_trip(port: sdk.PortHandler) -> None:
+    value = 0x00FDFFFF  # little-endian bytes FF FF FD 00: must be stuffed on the wire
+    assert ph.write4ByteTxRx(port, 2, 20, value) == (sdk.COMM_SUCCESS, 0)
+    assert ph.read4ByteTxRx(port, 2, 20) == (value, sdk.COMM_SUCCESS, 0)
+
+
+def test_reg_write_and_action(port: sdk.PortHandler) -> None:
+    assert ph.regWriteTxRx(port, 1, 65, 1, [1]) == (sdk.COMM_SUCCESS, 0)
+    assert ph.read1ByteTxRx(port, 1, 65)[0] == 0
+    assert ph.read1ByteTxRx(port, 1, 69)[0] == 1
+    assert ph.action(port, 1) == sdk.COMM_SUCCESS
+    assert ph.read1ByteTxRx(port, 1, 65)[0] == 1
+    assert ph.read1ByteTxRx(port, 1, 69)[0] == 0
+
+
+def test_sync_write_sync_read_and_motion(port: sdk.PortHandler, world: World) -> None:
+    for i in (1, 2):
+        assert ph.write4ByteTxRx(port, i, 112, 200) == (sdk.COMM_SUCCESS, 0)
+        assert ph.write1ByteTxRx(port, i, 64, 1) == (sdk.COMM_SUCCESS, 0)
+    gsw = sdk.GroupSyncWrite(port, ph, 116, 4)
+    gsw.addParam(1, list((2048 + 300).to_bytes(4, "little")))
+    gsw.addParam(2, list((2048 - 300).to_bytes(4, "little")))
+    assert gsw.txPacket() == sdk.COMM_SUCCESS
+    gsr = sdk.GroupSyncRead(port, ph, 132, 4)
+    gsr.addParam(1)
+    gsr.addParam(2)
+    deadline = time.monotonic() + 3
+    while time.monotonic() < deadline:
+        assert gsr.txRxPacket() == sdk.COMM_SUCCESS
+        assert gsr.isAvailable(1, 132, 4) and gsr.isAvailable(2, 132, 4)
+        if gsr.getData(1, 132, 4) == 2348:
+            break
+        time.sleep(0.02)
+    assert gsr.getData(1, 132, 4) == 2348
+    assert T.to_signed(gsr.getData(2, 132, 4), 4) == 1748
+    assert world.joints["j1"].position() == pytest.approx(T.ticks_to_rad(2348))
+
+
+def test_bulk_read_mixed_addresses(port: sdk.PortHandler) -> None:
+    gbr = sdk.GroupBulkRead(port, ph)
+    assert gbr.addParam(1, 0, 2)
+    assert gbr.addParam(3, 6, 1)
+    assert gbr.txRxPacket() == sdk.COMM_SUCCESS
+    assert gbr.getData(1, 0, 2) == 1020
+    assert gbr.getData(3, 6, 1) == 52
+
+
+def test_reboot_restores_ram_keeps_eeprom(port: sdk.PortHandler) -> None:
+    assert ph.write1ByteTxRx(port, 1, 11, 4) == (sdk.COMM_SUCCESS, 0)
+    assert ph.write1ByteTxRx(port, 1, 65, 1) == (sdk.COMM_SUCCESS, 0)
+    assert ph.reboot(port, 1) == (sdk.COMM_SUCCESS, 0)
+    time.sleep(0.1)
+    assert ph.read1ByteTxRx(port, 1, 65)[0] == 0
+    assert ph.read1ByteTxRx(port, 1, 11)[0] == 4
+
+
+def test_status_return_level(port: sdk.PortHandler) -> None:
+    assert ph.write1ByteTxRx(port, 2, 68, 1) == (sdk.COMM_SUCCESS, 0)
+    assert ph.write1ByteTxRx(port, 2, 65, 1)[0] == sdk.COMM_RX_TIMEOUT  # no status for WRITE
+    assert ph.read1ByteTxRx(port, 2, 65) == (1, sdk.COMM_SUCCESS, 0)
+    assert ph.write1ByteTxRx(port, 2, 68, 0)[0] == sdk.COMM_RX_TIMEOUT
+    assert ph.read1ByteTxRx(port, 2, 65)[1] == sdk.COMM_RX_TIMEOUT  # level 0: PING only
+    assert ph.ping(port, 2)[1] == sdk.COMM_SUCCESS
+
+
+def test_bus_watchdog_stops_and_locks_goals(port: sdk.PortHandler, world: World) -> None:
+    assert ph.write1ByteTxRx(port, 1, 11, 1) == (sdk.COMM_SUCCESS, 0)  # velocity mode
+    assert ph.write1ByteTxRx(port, 1, 64, 1) == (sdk.COMM_SUCCESS, 0)
+    assert ph.write4ByteTxRx(port, 1, 104, 50) == (sdk.COMM_SUCCESS, 0)
+    assert ph.write1ByteTxRx(port, 1, 98, 3) == (sdk.COMM_SUCCESS, 0)  # 60 ms
+    assert world.joints["j1"].moving()
+    time.sleep(0.25)
+    assert not world.joints["j1"].moving()
+    assert ph.read1ByteTxRx(port, 1, 98)[0] == T.WATCHDOG_ERROR
+    assert ph.write4ByteTxRx(port, 1, 104, 50)[1] == T.StatusError.DATA_RANGE
+    assert ph.write1ByteTxRx(port, 1, 98, 0) == (sdk.COMM_SUCCESS, 0)
+    assert ph.write4ByteTxRx(port, 1, 104, 50) == (sdk.COMM_SUCCESS, 0)
+    assert world.joints["j1"].moving()
+
+
+def test_hardware_error_shutdown(port: sdk.PortHandler, emu: DynamixelEmulator) -> None:
+    assert ph.write1ByteTxRx(port, 1, 64, 1) == (sdk.COMM_SUCCESS, 0)
+    emu.inject(1, "overload")
+    value, r, err = ph.read1ByteTxRx(port, 1, 70)
+    assert (value, r) == (0x20, sdk.COMM_SUCCESS)
+    assert err & T.ALERT_BIT
+    assert ph.read1ByteTxRx(port, 1, 64)[0] == 0  # shutdown: torque off
+    assert ph.write1ByteTxRx(port, 1, 64, 1)[1] & 0x7F == T.StatusError.RESULT_FAIL
+    emu.inject(2, "voltage")  # not in Shutdown(63) by default: alert only
+    assert ph.read1ByteTxRx(port, 2, 70)[0] == 0x01
+    assert ph.write1ByteTxRx(port, 2, 64, 1)[1] == T.ALERT_BIT
+
+
+def test_injected_drop_crc_mute(port: sdk.PortHandler, emu: DynamixelEmulator) -> None:
+    emu.inject(1, "corrupt_crc", count=1)
+    assert ph.ping(port, 1)[1] == sdk.COMM_RX_CORRUPT
+    assert ph.ping(port, 1)[1] == sdk.COMM_SUCCESS
+    emu.inject(1, "drop", count=1)
+    assert ph.ping(port, 1)[1] == sdk.COMM_RX_TIMEOUT
+    assert ph.ping(port, 1)[1] == sdk.COMM_SUCCESS
+    emu.inject(2, "mute")
+    assert ph.ping(port, 2)[1] == sdk.COMM_RX_TIMEOUT
+    emu.clear(2)
+    assert ph.ping(port, 2)[1] == sdk.COMM_SUCCESS
