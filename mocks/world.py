@@ -104,9 +104,12 @@ class Axis:
         self._speed = abs(float(speed))
 
     def hold(self) -> None:
-        """Stop where it is now."""
-        p = self.position()
-        self.move(p, 0.0)
+        """Stop where it is now (position and goal from one reading, so it is not moving)."""
+        now = self._clock()
+        p = self.position(now)
+        self._p0 = self._goal = p
+        self._t0 = now
+        self._speed = 0.0
 
     def set_position(self, position: float) -> None:
         """Teleport (used for homing and by tests)."""
