@@ -1,26 +1,68 @@
 """Start the protocol emulators a ``[sim]`` config asks for, in-process, before any device opens.
 
-The daemon calls :func:`start_emulators` right after it builds the :class:`World`; each
-emulator handle has ``async stop()``. With only ``driver = "mock"`` devices there is nothing to
-start: the mocks act on the world directly.
+The daemon calls :func:`start_emulators` right after it builds the :class:`World`; it gets
+back the running emulators and the endpoint of each (``{"sim:arm_bus": "/dev/pts/7"}``), which
+:func:`resolve_endpoints` puts into the device settings that name them.
 """
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+import asyncio
+from dataclasses import dataclass, field
+from typing import Any
 
+from pydantic import BaseModel
+
+from rigd.errors import ConfigError
+from rigd.mocks.emulators import DynamixelEmulatorSpec
 from rigd.mocks.world import World
 
-from rigd.config import Config
 
+@dataclass
+class Emulators:
+    """The running emulators and their endpoints by ``sim:`` name."""
 
-class EmulatorHandle(Protocol):
-    """A running emulator."""
+    endpoints: dict[str, Any] = field(default_factory=dict)
+    handles: list[Any] = field(default_factory=list)
 
     async def stop(self) -> None:
-        """Stop serving and release its port."""
+        """Stop every emulator, last started first."""
+        for h in reversed(self.handles):
+            result = h.stop()
+            if asyncio.iscoroutine(result):
+                await result
+        self.handles.clear()
 
 
-async def start_emulators(world: World, config: Config) -> list[Any]:
-    """Start every emulator the config's devices need; returns their handles."""
-    return []
+async def start_emulators(world: World, sim: Any) -> Emulators:
+    """Start every emulator of ``sim.emulators`` (a SimSettings); returns them."""
+    emus = Emulators()
+    try:
+        for name, spec in sim.emulators.items():
+            if isinstance(spec, DynamixelEmulatorSpec):
+                from rigd.mocks.dynamixel_emu import DynamixelEmulator
+
+                chain = [(s.id, s.model, s.binding()) for s in spec.servos]
+                emu = DynamixelEmulator.from_world(world, chain, wire_baud=spec.wire_baud)
+                emu.start()
+                emus.handles.append(emu)
+                emus.endpoints[f"sim:{name}"] = emu.port_path
+    except BaseException:
+        await emus.stop()
+        raise
+    return emus
+
+
+def resolve_endpoints(section: str, settings: BaseModel, endpoints: dict[str, Any]
+                      ) -> BaseModel:
+    """``settings`` with every ``"sim:NAME"`` value replaced by that emulator's endpoint.
+
+    Raises ConfigError naming the key when a ``sim:`` name has no emulator."""
+    update = {}
+    for key, value in settings:
+        if isinstance(value, str) and value.startswith("sim:"):
+            if value not in endpoints:
+                raise ConfigError(f"[{section}] {key}: no emulator {value!r} in [sim.emulators] "
+                                  f"(have: {', '.join(sorted(endpoints)) or 'none'})")
+            update[key] = endpoints[value]
+    return settings.model_copy(update=update) if update else settings

@@ -23,6 +23,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial.transform import Rotation
 
+from rigd.mocks.emulators import EmulatorSpec
+
 Clock = Callable[[], float]
 
 
@@ -53,6 +55,8 @@ class SimSettings(BaseModel):
     #: Standard deviation of the mock localiser's noise (m, rad).
     localiser_noise_m: float = Field(default=0.0002, ge=0)
     localiser_noise_rad: float = Field(default=0.0005, ge=0)
+    #: Protocol emulators to start in-process, by name (devices use ``"sim:NAME"``).
+    emulators: dict[str, EmulatorSpec] = Field(default_factory=dict)
 
 
 class Axis:

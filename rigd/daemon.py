@@ -91,7 +91,7 @@ class Daemon:
         self.stopping = asyncio.Event()
         self.t_start = time.monotonic()
         self.loop_lag_s = 0.0
-        self._emulators: list[Any] = []
+        self._emulators: Any = None
 
     # -- start-up -------------------------------------------------------------------------
     def _restore(self) -> None:
@@ -135,12 +135,19 @@ class Daemon:
             return
         self.world = World(self.config.sim)
         from rigd.mocks.sim import start_emulators
-        self._emulators = await start_emulators(self.world, self.config)
+        self._emulators = await start_emulators(self.world, self.config.sim)
 
     def _build_devices(self) -> None:
+        endpoints = self._emulators.endpoints if self._emulators is not None else {}
         for name, spec in self.config.devices.items():
-            self.devices[name] = dev.create(spec.family, spec.settings.driver, name,
-                                            spec.settings, self.world)
+            settings = spec.settings
+            if self.config.sim is not None:
+                from rigd.mocks.sim import resolve_endpoints
+                resolved = resolve_endpoints(name, settings, endpoints)
+                assert isinstance(resolved, dev.DeviceSettings)
+                settings = resolved
+            self.devices[name] = dev.create(spec.family, settings.driver, name, settings,
+                                            self.world)
 
     # -- the control loop -----------------------------------------------------------------
     async def _poll_one(self, name: str, d: dev.Device) -> None:
@@ -347,8 +354,8 @@ class Daemon:
                     except (TimeoutError, DeviceError) as exc:
                         log.error("%s: close failed: %s", name, exc)
                     self.opened.discard(name)
-                for emu in reversed(self._emulators):
-                    await emu.stop()
+                if self._emulators is not None:
+                    await self._emulators.stop()
                 if cycle is not None and self.journal._db is not None:
                     rec = cycle.record
                     held = cycle.held or (cycle.state if cycle.state != IDLE else None)

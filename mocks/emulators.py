@@ -1,0 +1,72 @@
+"""What a ``[sim.emulators.NAME]`` table may ask for: the protocol emulators the daemon starts.
+
+Each emulator gets a name; a device reaches it by naming ``"sim:NAME"`` where its config
+wants a port or an endpoint (``port = "sim:arm_bus"``). The daemon starts every emulator
+before it opens any device and puts the emulator's real endpoint (a pty path, a TCP port, a
+CAN channel) in place of the ``sim:`` name.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class _Spec(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class DynamixelServoSpec(_Spec):
+    """One emulated Dynamixel servo and the world axis it moves."""
+
+    id: int = Field(ge=0, le=252)
+    model: str
+    #: Exactly one of: an arm joint of the world, a wheel of the base, the gripper.
+    joint: str | None = None
+    wheel: Literal["left", "right"] | None = None
+    gripper: bool = False
+    direction: Literal[1, -1] = 1
+    offset_rad: float = 0.0
+    home_rad: float = 0.0
+    lower_rad: float = -3.141592653589793
+    upper_rad: float = 3.141592653589793
+    wheel_radius_m: float = Field(default=0.033, gt=0)
+    track_m: float = Field(default=0.160, gt=0)
+    closed_rad: float = -0.6
+    open_rad: float = 0.6
+    closed_m: float = 0.0
+    open_m: float = 0.06
+    object_m: float | None = None
+
+    @model_validator(mode="after")
+    def _one_binding(self) -> DynamixelServoSpec:
+        if sum([self.joint is not None, self.wheel is not None, self.gripper]) > 1:
+            raise ValueError("a servo moves one of: joint, wheel, gripper")
+        return self
+
+    def binding(self) -> dict[str, object] | None:
+        """The emulator's binding mapping for this servo."""
+        if self.joint is not None:
+            return {"joint": self.joint, "direction": self.direction,
+                    "offset_rad": self.offset_rad, "home_rad": self.home_rad,
+                    "lower_rad": self.lower_rad, "upper_rad": self.upper_rad}
+        if self.wheel is not None:
+            return {"wheel": self.wheel, "direction": self.direction,
+                    "wheel_radius_m": self.wheel_radius_m, "track_m": self.track_m}
+        if self.gripper:
+            return {"gripper": True, "closed_rad": self.closed_rad, "open_rad": self.open_rad,
+                    "closed_m": self.closed_m, "open_m": self.open_m, "object_m": self.object_m}
+        return None
+
+
+class DynamixelEmulatorSpec(_Spec):
+    """A Protocol 2.0 servo chain on a pseudo-terminal."""
+
+    kind: Literal["dynamixel"]
+    servos: list[DynamixelServoSpec] = Field(min_length=1)
+    #: Pace the emulated wire like a real bus at this baud rate (None: as fast as it goes).
+    wire_baud: int | None = None
+
+
+EmulatorSpec = Annotated[DynamixelEmulatorSpec, Field(discriminator="kind")]
