@@ -23,11 +23,11 @@ import asyncio
 import math
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
-from rigd.mocks.world import World
 from scipy.spatial.transform import Rotation
 
 from rigd import devices as dev
@@ -38,6 +38,7 @@ from rigd.errors import (
     Disconnected,
     LocaliseError,
 )
+from rigd.mocks.world import World
 
 FaultKind = Literal["none", "timeout", "disconnect", "error", "stale"]
 
@@ -634,19 +635,25 @@ class MockCharger(MockDevice, dev.Charger):
 
 
 class MockCameraSettings(MockSettings):
-    """The simulated camera: its intrinsics file and frame rate."""
+    """The simulated camera: its intrinsics file, frame rate and what it renders."""
 
+    #: ROS camera_info YAML (default: the packaged calibration/sim_camera.yaml).
     camera_file: str | None = None
+    #: Plate TOML drawn in the frames (default: the packaged calibration/sim_plate.toml).
+    plate_file: str | None = None
     fps: float = Field(default=15.0, gt=0, le=240)
-    width: int = Field(default=1280, gt=0)
-    height: int = Field(default=720, gt=0)
-    fx: float = Field(default=910.0, gt=0)
-    fy: float = Field(default=910.0, gt=0)
-    render: bool = False
+    #: Render real images of the world (mocks/render.py); off gives frames with truth only.
+    render: bool = True
+    weather: Literal["clear", "rain", "snow", "overcast", "fog", "frost"] = "clear"
+    blur_px: float = Field(default=0.8, ge=0, le=5)
+    noise_grey: float = Field(default=2.0, ge=0, le=50)
 
 
 class MockCamera(MockDevice, dev.Camera):
-    """A camera looking at the world's plate; each frame carries the true plate pose in meta."""
+    """A camera looking at the world's plate: renders it (off the event loop) at ``fps``.
+
+    Each frame also carries the true plate pose in ``meta`` for the simulation's truth
+    localiser and for measuring the vision stage's error; the real localiser ignores it."""
 
     Settings = MockCameraSettings
 
@@ -655,9 +662,13 @@ class MockCamera(MockDevice, dev.Camera):
         self._mock_init()
         self._seq = 0
         self._next_t = 0.0
+        from rigd.calibration.camera import load_camera_info
+        from rigd.calibration.plate import load_plate
+
         s = self.s
-        K = np.array([[s.fx, 0, (s.width - 1) / 2], [0, s.fy, (s.height - 1) / 2], [0, 0, 1.0]])
-        self._intr = dev.CameraIntrinsics(s.width, s.height, K, np.zeros(5))
+        here = Path(__file__).resolve().parent.parent / "calibration"
+        self._intr = load_camera_info(s.camera_file or _packaged("sim_camera.yaml", here))
+        self._plate = load_plate(s.plate_file or _packaged("sim_plate.toml", here))
 
     @property
     def s(self) -> MockCameraSettings:
@@ -666,8 +677,13 @@ class MockCamera(MockDevice, dev.Camera):
         return self.settings
 
     async def open(self) -> None:
-        """Start the stream."""
+        """Start the stream; render one frame first so the renderer's caches are warm."""
         await self._open()
+        if self.s.render:
+            from rigd.mocks.render import render_plate_view
+
+            await asyncio.to_thread(render_plate_view, self._intr, self._plate,
+                                    self.world.plate_pose(), seed=0)
 
     async def close(self) -> None:
         """Stop the stream."""
@@ -682,11 +698,11 @@ class MockCamera(MockDevice, dev.Camera):
         return await self._health(seq=self._seq)
 
     def intrinsics(self) -> dev.CameraIntrinsics:
-        """Intrinsics of the simulated lens."""
+        """Intrinsics of the simulated lens (from its camera_info file)."""
         return self._intr
 
     async def capture(self) -> dev.Frame:
-        """Wait for the next frame time and return the frame with the world's truth."""
+        """Wait for the next frame time, render the world's plate then, return the frame."""
         await self._call("capture")
         period = 1.0 / self.s.fps
         now = time.monotonic()
@@ -696,8 +712,25 @@ class MockCamera(MockDevice, dev.Camera):
         self._next_t = t + period
         self._seq += 1
         T = self.world.plate_pose(t)
-        return dev.Frame(t=self._stamp(), seq=self._seq, color=None,
-                         meta={"T_camera_plate": T, "sim": True})
+        image = None
+        if self.s.render:
+            from rigd.mocks.render import render_plate_view
+
+            s = self.s
+            image = await asyncio.to_thread(
+                render_plate_view, self._intr, self._plate, T, seed=self._seq,
+                weather=s.weather, blur_px=s.blur_px, noise_grey=s.noise_grey)
+        return dev.Frame(t=t - 10.0 if self._active("read") == "stale" else t, seq=self._seq,
+                         color=image, meta={"T_camera_plate": T, "sim": True})
+
+
+def _packaged(name: str, fallback_dir: Path) -> Path:
+    """A calibration file shipped in the package (rigd.calibration)."""
+    import importlib.resources
+
+    res = importlib.resources.files("rigd.calibration").joinpath(name)
+    p = Path(str(res))
+    return p if p.exists() else fallback_dir / name
 
 
 class TruthLocaliserSettings(dev.DeviceSettings):

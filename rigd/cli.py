@@ -113,6 +113,9 @@ async def _demo(config_path: str | None, quiet: bool) -> int:
                 last = hist["cycles"][0]
                 per = ", ".join(f"{k} {v:.2f}" for k, v in last["durations_s"].items())
                 print(f"time per state (s): {per}")
+                if "vision_error_mm" in last:
+                    print(f"plate localised within {last['vision_error_mm']:.3f} mm / "
+                          f"{last['vision_error_deg']:.3f}° of the simulated truth")
         finally:
             daemon.request_stop("demo done")
             await task

@@ -512,6 +512,11 @@ async def _localise(c: Cycle) -> None:
             if c.record is not None:
                 T = est.T_camera_plate
                 c.record.plan["T_camera_plate"] = np.round(T, 6).tolist()
+                truth = frame.meta.get("T_camera_plate") if frame.meta.get("sim") else None
+                if truth is not None:  # simulation: how far the vision stage was off
+                    et, er = _pose_delta(np.asarray(truth), T)
+                    c.record.plan["vision_error_mm"] = round(et * 1e3, 4)
+                    c.record.plan["vision_error_deg"] = round(float(np.degrees(er)), 4)
             c.pose = est
             return
 

@@ -407,6 +407,7 @@ REGISTRY: dict[tuple[str, str], str] = {
     ("charger", "mock"): "rigd.mocks.devices:MockCharger",
     ("camera", "mock"): "rigd.mocks.devices:MockCamera",
     ("localiser", "mock"): "rigd.mocks.devices:TruthLocaliser",
+    ("localiser", "mono"): "rigd.vision.localiser:MonoLocaliser",
     ("arm", "dynamixel"): "rigd.drivers.dynamixel:DynamixelArm",
     ("gripper", "dynamixel"): "rigd.drivers.dynamixel:DynamixelGripper",
     ("base", "dynamixel"): "rigd.drivers.dynamixel:DynamixelBase",

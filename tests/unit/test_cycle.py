@@ -15,13 +15,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from rigd.mocks.devices import MockDevice
-from rigd.mocks.world import World
 
 from rigd import config as cfgmod
 from rigd import cycle as cy
 from rigd.daemon import Daemon
 from rigd.errors import CommandError, LocaliseError
+from rigd.mocks.devices import MockDevice
+from rigd.mocks.world import World
 from rigd.server import Peer
 
 FORWARD = [cy.ACQUIRE, cy.LOCALISE, cy.PLAN, cy.APPROACH, cy.PLACE, cy.RELEASE, cy.RETRACT,
@@ -42,6 +42,9 @@ def fast_config(tmp: Path, **sim: Any) -> cfgmod.Config:
     data["platform"]["axis_speed_m_s"] = 0.5
     data["servo_drives"]["feed"]["max_speed_m_s"] = 2.0
     data["linear_axis"]["max_speed_m_s"] = 0.5
+    # the state machine is under test here, not the vision stage: frames carry truth only
+    data["camera"].update(render=False, fps=60.0)
+    data["localiser"] = {"driver": "mock", "timeout_s": 1.0}
     return cfgmod.parse(data, "fast-sim")
 
 

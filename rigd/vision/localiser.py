@@ -1,0 +1,317 @@
+"""The monocular plate localiser: coarse detection → sub-pixel centres → IPPE pose.
+
+:class:`Pipeline` is the synchronous core, shared by the daemon backend :class:`MonoLocaliser`,
+``rigd localise`` and the benchmark. The steps:
+
+1. coarse: the detector's boxes (:mod:`rigd.vision.detect`);
+2. match: which boxes are which targets (:func:`rigd.vision.pose.match_targets`);
+3. fine: a sub-pixel ellipse per target, in ideal (undistorted) pixels
+   (:func:`rigd.vision.subpixel.refine_target`);
+4. pose: IPPE, both solutions LM-refined, the better kept; then the perspective bias of the
+   ellipse centres is predicted from the pose and removed, and the pose refined again
+   (``bias_iterations`` times); optionally a fit to all edge points; the symmetric layout's
+   canonical pose; plausibility checks.
+
+Units: metres, radians, pixels; times in milliseconds where named ``_ms``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Self
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from rigd.calibration.plate import SIM_PLATE_FILE, Plate, load_plate
+from rigd.devices import CameraIntrinsics, DeviceSettings, Frame, Localiser, PoseEstimate
+from rigd.errors import DeviceTimeout, LocaliseError
+from rigd.vision.detect import ContourDetector, Detection, Detector, OnnxDetector, to_grey
+from rigd.vision.pose import (
+    PoseLimits,
+    canonical_symmetry,
+    check_plausible,
+    match_targets,
+    refine_lm,
+    refine_on_edges,
+    reprojection_rms,
+    solve_ippe,
+)
+from rigd.vision.subpixel import Ellipse as _Ellipse
+from rigd.vision.subpixel import (
+    TargetFit,
+    centre_bias_px,
+    distort_px,
+    imaged_circle,
+    refine_target,
+    undistort_px,
+)
+
+
+@dataclass(frozen=True)
+class LocaliseResult:
+    """A localised plate.
+
+    ``T_camera_plate`` (4×4, m); ``centres_px`` the image (distorted pixels) of each target's
+    centre in plate-file order, perspective bias removed; ``reprojection_rms_px`` the RMS
+    between those centres and the pose's projection; ``detections`` every coarse detection;
+    ``fits`` the fine-stage fit of each target in plate order; ``timing_ms`` per stage.
+    """
+
+    T_camera_plate: np.ndarray
+    centres_px: np.ndarray
+    reprojection_rms_px: float
+    detections: list[Detection]
+    fits: list[TargetFit]
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+def check_image(image: Any, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """Grey view of ``image`` after checking it against the camera. Raises LocaliseError for
+    a missing or empty image, a wrong dtype or channel count, or a size the camera lacks."""
+    if image is None:
+        raise LocaliseError("no image")
+    if not isinstance(image, np.ndarray):
+        raise LocaliseError(f"image must be a numpy array, got {type(image).__name__}")
+    grey = to_grey(image)
+    h, w = grey.shape
+    if (w, h) != (intrinsics.width, intrinsics.height):
+        raise LocaliseError(f"image is {w}×{h} px but the camera calibration is "
+                            f"{intrinsics.width}×{intrinsics.height} px")
+    return grey
+
+
+class Pipeline:
+    """Coarse-to-fine localisation of ``plate`` with ``detector`` (synchronous, CPU-bound).
+
+    ``bias_iterations`` pose → bias → pose rounds remove the perspective bias of the centres;
+    ``edge_refine`` adds a final fit of the pose to all edge points (slower, and on the
+    benchmark no better than the bias-corrected centres); ``limits`` bound what counts as a
+    plausible pose. Thread-safe for one call at a time.
+    """
+
+    def __init__(self, plate: Plate, detector: Detector | None = None, *,
+                 limits: PoseLimits | None = None, bias_iterations: int = 2,
+                 max_size_mismatch: float = 0.3, edge_refine: bool = False) -> None:
+        self.plate = plate
+        self.detector = detector or ContourDetector()
+        self.limits = limits or PoseLimits()
+        self.bias_iterations = bias_iterations
+        self.max_size_mismatch = max_size_mismatch
+        self.edge_refine = edge_refine
+
+    def coarse(self, image: np.ndarray, intrinsics: CameraIntrinsics) -> list[Detection]:
+        """Coarse stage only: the detections in ``image``. Raises LocaliseError."""
+        check_image(image, intrinsics)
+        return self.detector.detect(image)
+
+    def count_targets(self, image: np.ndarray, intrinsics: CameraIntrinsics) -> int:
+        """Targets seen: the plate's count if some detections fit the layout, else at most
+        one fewer (so that a full count always means the plate was found)."""
+        dets = self.coarse(image, intrinsics)
+        n = self.plate.n_targets
+        if len(dets) < n:
+            return len(dets)
+        K, D = np.asarray(intrinsics.K, np.float64), np.asarray(intrinsics.D, np.float64)
+        centres = undistort_px(np.array([d.centre for d in dets]), K, D)
+        try:
+            match_targets(centres, [d.diameter_px for d in dets], self.plate, K,
+                          max_tilt_rad=self.limits.max_tilt_rad)
+        except LocaliseError:
+            return n - 1
+        return n
+
+    def run(self, image: np.ndarray, intrinsics: CameraIntrinsics) -> LocaliseResult:
+        """The whole pipeline on one image (H×W×3 BGR or H×W grey uint8).
+
+        Raises LocaliseError saying why no valid pose was found."""
+        t0 = time.perf_counter()
+        grey = check_image(image, intrinsics)
+        K = np.asarray(intrinsics.K, np.float64)
+        D = np.asarray(intrinsics.D, np.float64)
+        dets = self.detector.detect(image)
+        t1 = time.perf_counter()
+        n = self.plate.n_targets
+        if len(dets) < n:
+            raise LocaliseError(f"saw {len(dets)} of {n} targets")
+        rough = undistort_px(np.array([d.centre for d in dets]), K, D)
+        match = match_targets(rough, [d.diameter_px for d in dets], self.plate, K,
+                              max_tilt_rad=self.limits.max_tilt_rad)
+        t2 = time.perf_counter()
+        fits: list[TargetFit] = []
+        for i, j in enumerate(match.detections):
+            try:
+                fits.append(refine_target(grey, dets[j].box, K, D))
+            except LocaliseError as exc:
+                raise LocaliseError(f"target {i}: {exc}") from exc
+        t3 = time.perf_counter()
+        obj = self.plate.points_m
+        measured = np.array([f.centre_px for f in fits])
+        sol = solve_ippe(obj, measured, K)[0]
+        centres = measured
+        for _ in range(self.bias_iterations):
+            centres = measured - centre_bias_px(K, sol.T, obj[:, :2], self.plate.radius_m)
+            sol = refine_lm(obj, centres, K, sol.T)
+        rms = sol.rms_px
+        if self.edge_refine:
+            esol, _ = refine_on_edges([f.edges_px for f in fits], self.plate, K, sol.T)
+            sol = esol
+            centres = measured - centre_bias_px(K, sol.T, obj[:, :2], self.plate.radius_m)
+            rms = reprojection_rms(K, sol.T, obj, centres)
+        T, perm = canonical_symmetry(sol.T, self.plate, K)
+        centres = centres[perm]
+        fits = [fits[k] for k in perm]
+        check_plausible(T, rms, self.plate, self.limits)
+        self._check_sizes(T, fits, K)
+        t4 = time.perf_counter()
+        return LocaliseResult(
+            T_camera_plate=T, centres_px=distort_px(centres, K, D),
+            reprojection_rms_px=rms, detections=dets, fits=fits,
+            timing_ms={"coarse": (t1 - t0) * 1e3, "match": (t2 - t1) * 1e3,
+                       "fine": (t3 - t2) * 1e3, "pose": (t4 - t3) * 1e3,
+                       "total": (t4 - t0) * 1e3})
+
+    def _check_sizes(self, T: np.ndarray, fits: list[TargetFit], K: np.ndarray) -> None:
+        """Each fitted ellipse must be about as large as the pose says the target appears."""
+        for i, (c, f) in enumerate(zip(self.plate.targets_m, fits, strict=True)):
+            C, _ = imaged_circle(K, T, c, self.plate.radius_m)
+            a_pred, b_pred, _ = _Ellipse(C).axes()
+            a, b, _ = f.ellipse.axes()
+            ratio = math.sqrt(a * b / (a_pred * b_pred))
+            if abs(ratio - 1) > self.max_size_mismatch:
+                raise LocaliseError(f"target {i} appears {2 * math.sqrt(a * b):.1f} px across "
+                                    f"but the pose predicts {2 * math.sqrt(a_pred * b_pred):.1f}"
+                                    " px (wrong blob?)")
+
+
+class MonoLocaliserSettings(DeviceSettings):
+    """Settings of the ``mono`` localiser backend (units in the key names).
+
+    ``plate_file`` defaults to the packaged simulated plate; ``detector = "onnx"`` needs
+    ``model_file`` (an ultralytics YOLO ONNX export). ``timeout_s`` bounds each call.
+    """
+
+    plate_file: str | None = None
+    detector: Literal["contour", "onnx"] = "contour"
+    model_file: str | None = None
+    score_threshold: float = Field(default=0.25, gt=0, lt=1)
+    iou_threshold: float = Field(default=0.7, gt=0, le=1)
+    target_class: str | None = None
+    max_rms_px: float = Field(default=0.5, gt=0, le=20)
+    min_distance_m: float = Field(default=0.1, gt=0)
+    max_distance_m: float = Field(default=5.0, gt=0)
+    max_tilt_rad: float = Field(default=math.radians(70), gt=0, lt=math.pi / 2)
+    min_radius_px: float = Field(default=4.0, gt=0)
+    max_radius_px: float = Field(default=120.0, gt=0)
+    bias_iterations: int = Field(default=2, ge=0, le=5)
+    edge_refine: bool = False
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Self:
+        if self.detector == "onnx" and not self.model_file:
+            raise ValueError("model_file is required when detector = \"onnx\"")
+        if self.max_distance_m <= self.min_distance_m:
+            raise ValueError("max_distance_m must exceed min_distance_m")
+        if self.max_radius_px <= self.min_radius_px:
+            raise ValueError("max_radius_px must exceed min_radius_px")
+        return self
+
+
+def build_pipeline(s: MonoLocaliserSettings) -> Pipeline:
+    """Load the plate and the detector named by ``s``. Raises ConfigError for bad files."""
+    plate = load_plate(Path(s.plate_file) if s.plate_file else SIM_PLATE_FILE)
+    detector: Detector
+    if s.detector == "onnx":
+        assert s.model_file is not None
+        detector = OnnxDetector(s.model_file, conf=s.score_threshold, iou=s.iou_threshold,
+                                classes=None if s.target_class is None else [s.target_class])
+    else:
+        detector = ContourDetector(min_radius_px=s.min_radius_px, max_radius_px=s.max_radius_px)
+    limits = PoseLimits(max_rms_px=s.max_rms_px, min_distance_m=s.min_distance_m,
+                        max_distance_m=s.max_distance_m, max_tilt_rad=s.max_tilt_rad)
+    return Pipeline(plate, detector, limits=limits, bias_iterations=s.bias_iterations,
+                    edge_refine=s.edge_refine)
+
+
+class MonoLocaliser(Localiser):
+    """The monocular localiser backend (``driver = "mono"``).
+
+    The CPU work runs on this localiser's own worker thread, never on the event loop, and
+    every call is bounded by ``timeout_s`` (a call that overruns raises DeviceTimeout; its
+    thread finishes in the background and the next call waits for it).
+    """
+
+    Settings = MonoLocaliserSettings
+
+    def __init__(self, name: str, settings: DeviceSettings, context: Any = None) -> None:
+        super().__init__(name, settings, context)
+        self._pipeline: Pipeline | None = None
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None
+
+    @property
+    def s(self) -> MonoLocaliserSettings:
+        """Typed settings."""
+        assert isinstance(self.settings, MonoLocaliserSettings)
+        return self.settings
+
+    @property
+    def pipeline(self) -> Pipeline:
+        """The loaded pipeline. Raises LocaliseError before :meth:`open`."""
+        if self._pipeline is None:
+            raise LocaliseError(f"{self.name}: localiser is not open")
+        return self._pipeline
+
+    async def open(self) -> None:
+        """Load the plate and the detector (off the loop). Raises ConfigError for bad files."""
+        self._pool = concurrent.futures.ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix=f"rigd-{self.name}")
+        loop = asyncio.get_running_loop()
+        self._pipeline = await loop.run_in_executor(self._pool, build_pipeline, self.s)
+
+    async def close(self) -> None:
+        """Release the worker thread. Safe to call twice."""
+        self._pipeline = None
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+    async def _run(self, what: str, fn: Any, *args: Any) -> Any:
+        if self._pool is None:
+            raise LocaliseError(f"{self.name}: localiser is not open")
+        loop = asyncio.get_running_loop()
+        try:
+            async with asyncio.timeout(self.s.timeout_s):
+                return await loop.run_in_executor(self._pool, fn, *args)
+        except TimeoutError:
+            raise DeviceTimeout(self.name, f"{what} took longer than {self.s.timeout_s} s") \
+                from None
+
+    @staticmethod
+    def _image(frame: Frame) -> np.ndarray:
+        if frame.color is None:
+            raise LocaliseError(f"frame {frame.seq} has no colour image")
+        return frame.color
+
+    async def detect(self, frame: Frame, intrinsics: CameraIntrinsics) -> int:
+        """Coarse stage: targets seen in ``frame`` (the plate's count once they fit its
+        layout). Raises LocaliseError for an unusable frame, DeviceTimeout on overrun."""
+        count = await self._run("detection", self.pipeline.count_targets, self._image(frame),
+                                intrinsics)
+        return int(count)
+
+    async def localise(self, frame: Frame, intrinsics: CameraIntrinsics) -> PoseEstimate:
+        """Full pipeline on ``frame``: the pose stamped with the frame's time and sequence.
+
+        Raises LocaliseError with the reason, DeviceTimeout on overrun."""
+        res: LocaliseResult = await self._run("localisation", self.pipeline.run,
+                                              self._image(frame), intrinsics)
+        return PoseEstimate(
+            t=frame.t, T_camera_plate=res.T_camera_plate,
+            reprojection_rms_px=res.reprojection_rms_px,
+            centres_px=tuple((float(u), float(v)) for u, v in res.centres_px),
+            frame_seq=frame.seq)
