@@ -33,8 +33,8 @@ from rigd.client import RigClient
 
 def bench_config(tmp: Path) -> Path:
     data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
-    data["plan"]["joint_speed_rad_s"] = 10.0
-    data["arm"]["max_velocity_rad_s"] = [10.0] * 6
+    data["plan"].update(velocity_scale=1.0, acceleration_scale=1.0)
+    data["arm"]["max_velocity_rad_s"] = [6.0] * 6
     data["cycle"]["steady_window_s"] = 0.1
     data["sim"]["charge_time_s"] = 0.5
     data["platform"]["drive_speed_m_s"] = 1.0

@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -46,9 +47,17 @@ class SimSettings(BaseModel):
     socket_distance_m: float = Field(default=0.120, gt=0, le=2.0)
     #: How far the plug goes in past the socket face before it is blocked.
     socket_depth_m: float = Field(default=0.002, ge=0, le=0.05)
-    #: The arm joint vector at which a released plug lands on the platform, and its tolerance.
-    place_joints_rad: tuple[float, ...] = ()
-    place_tolerance_rad: float = Field(default=0.02, gt=0)
+    #: The true arm chain and hand–eye of the simulated station (files as in [plan]); the
+    #: world computes where the arm really put the plug from them. Without an arm file a
+    #: released plug always lands on the platform.
+    arm_file: str | None = None
+    hand_eye_file: str | None = None
+    #: The true plug seat on the alignment device, in the plate frame (tool pose, m, rad), and
+    #: how far off a released plug may be and still land in it (paper 000: ±5 mm, ≤ 5°).
+    place_xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    place_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    place_tolerance_m: float = Field(default=0.005, gt=0)
+    place_tolerance_rad: float = Field(default=0.0873, gt=0)
     #: Charging: time until the charge is complete, and power (W) for the energy count.
     charge_time_s: float = Field(default=2.0, gt=0, le=86400)
     charge_power_w: float = Field(default=7400.0, ge=0)
@@ -145,8 +154,22 @@ class World:
     PLUG_PLATFORM = "platform"
     PLUG_DROPPED = "dropped"
 
-    def __init__(self, settings: SimSettings | None = None, clock: Clock = time.monotonic) -> None:
+    def __init__(self, settings: SimSettings | None = None, clock: Clock = time.monotonic,
+                 config_path: str = "<sim>") -> None:
         self.settings = settings or SimSettings()
+        self.arm_model: Any = None
+        self.T_arm_base_camera = np.eye(4)
+        if self.settings.arm_file:
+            from rigd.calibration.hand_eye import load_hand_eye
+            from rigd.kinematics import load_arm_file
+            from rigd.planner import resolve_file
+
+            self.arm_model = load_arm_file(resolve_file(self.settings.arm_file, config_path,
+                                                        "rigd.configs", "[sim] arm_file"))
+            if self.settings.hand_eye_file:
+                self.T_arm_base_camera = load_hand_eye(resolve_file(
+                    self.settings.hand_eye_file, config_path, "rigd.calibration",
+                    "[sim] hand_eye_file"))
         self.clock = clock
         self.lock = threading.RLock()
         self.rng = np.random.default_rng(self.settings.seed)
@@ -198,14 +221,28 @@ class World:
                 out.append(self.joints[n])
             return out
 
+    def placement_error(self, t: float | None = None) -> tuple[float, float] | None:
+        """How far the tool (plug tip) is from the true plug seat now: (m, rad).
+
+        None when the world has no arm model."""
+        if self.arm_model is None:
+            return None
+        from rigd.planner import pose, pose_error
+
+        t = self.clock() if t is None else t
+        q = [self.joints[j.name].position(t) for j in self.arm_model.joints]
+        T_tool = np.asarray(self.arm_model.fk(q))
+        s = self.settings
+        seat = self.T_arm_base_camera @ self.plate_pose(t) @ pose(s.place_xyz_m, s.place_rpy_rad)
+        return pose_error(T_tool, seat)
+
     def arm_at_place(self) -> bool:
-        """Whether the arm's joints are at the configured place position (within tolerance)."""
-        target = self.settings.place_joints_rad
-        if not target or len(target) != len(self.joints):
-            return False
-        q = [a.position() for a in self.joints.values()]
-        return all(abs(a - b) <= self.settings.place_tolerance_rad for a, b in zip(q, target,
-                                                                                     strict=True))
+        """Whether the plug tip is within the seat's tolerance (always, without an arm model)."""
+        err = self.placement_error()
+        if err is None:
+            return True
+        return err[0] <= self.settings.place_tolerance_m and \
+            err[1] <= self.settings.place_tolerance_rad
 
     def gripper_release(self) -> None:
         """The gripper opens: a held plug lands on the platform if the arm is at place."""

@@ -113,6 +113,10 @@ async def _demo(config_path: str | None, quiet: bool) -> int:
                 last = hist["cycles"][0]
                 per = ", ".join(f"{k} {v:.2f}" for k, v in last["durations_s"].items())
                 print(f"time per state (s): {per}")
+                if "placement_error_mm" in last:
+                    print(f"plug placed {last['placement_error_mm']:.2f} mm / "
+                          f"{last['placement_error_deg']:.2f}° from the seat (arm's own "
+                          f"reading: {last['arm_error_mm']:.3f} mm)")
                 if "vision_error_mm" in last:
                     print(f"plate localised within {last['vision_error_mm']:.3f} mm / "
                           f"{last['vision_error_deg']:.3f}° of the simulated truth")

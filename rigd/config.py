@@ -127,20 +127,35 @@ class CycleSettings(_Model):
 
 
 class PlanSettings(_Model):
-    """``[plan]``: taught joint positions and the berth the plate must be in.
+    """``[plan]``: the arm model, the hand–eye, where the plug goes, and how the arm moves.
 
-    Until the kinematics stage plans from the localised pose, PLAN checks the pose against the
-    taught reference and rejects a plate outside ``max_offset_m``/``max_angle_rad``.
+    PLAN turns the localised ``T_camera_plate`` into tool poses in the arm base frame
+    (``T_arm_base_camera @ T_camera_plate @ T_plate_place``) and solves them by IK.
     """
 
+    #: Arm chain (rigd.kinematics TOML), relative to the config file or shipped in rigd.configs.
+    arm_file: str
+    #: Hand–eye calibration (``T_arm_base_camera``), relative to the config file or shipped in
+    #: rigd.calibration.
+    hand_eye_file: str
+    #: Where the arm is stowed with the plug (rad, one per joint).
     home_joints_rad: tuple[float, ...]
-    preplace_joints_rad: tuple[float, ...]
-    place_joints_rad: tuple[float, ...]
-    joint_speed_rad_s: float = Field(default=1.0, gt=0, le=20)
-    reference_xyz_m: tuple[float, float, float]
-    reference_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    max_offset_m: float = Field(default=0.02, gt=0, le=1)
-    max_angle_rad: float = Field(default=0.05, gt=0, le=1)
+    #: The tool (plug tip) pose at the place point, in the plate frame (m, rad).
+    place_xyz_m: tuple[float, float, float]
+    place_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: Pre-place: this far back along the approach axis from the place pose.
+    preplace_distance_m: float = Field(default=0.08, gt=0, le=1.0)
+    #: PLACE stops this far short, re-localises and corrects the last stretch.
+    correction_distance_m: float = Field(default=0.015, ge=0, le=0.5)
+    #: A correction larger than this is a failure (the plate jumped).
+    max_correction_m: float = Field(default=0.02, gt=0, le=0.5)
+    #: Fractions of the joints' velocity and acceleration limits used on moves.
+    velocity_scale: float = Field(default=0.5, gt=0, le=1.0)
+    acceleration_scale: float = Field(default=0.5, gt=0, le=1.0)
+    #: Reachability: a joint nearer a limit than this, or manipulability below this fraction
+    #: of the arm's typical one, makes a pose unstable (rejected).
+    limit_margin_rad: float = Field(default=0.0873, ge=0, le=1.0)
+    min_manipulability_ratio: float = Field(default=0.1, ge=0, le=1.0)
     #: A joint is "there" within this distance of its goal.
     joint_tolerance_rad: float = Field(default=0.005, gt=0, le=0.5)
 
@@ -292,10 +307,10 @@ def _cross_check(cfg: Config) -> None:
                               f"got {', '.join(sorted(names)) or 'none'}")
     if cfg.plan is not None and "arm" in cfg.devices:
         arm = cfg.devices["arm"].settings
-        n = len(getattr(arm, "joints", ()) or ()) or None
-        for key in ("home_joints_rad", "preplace_joints_rad", "place_joints_rad"):
-            if n is not None and len(getattr(cfg.plan, key)) != n:
-                raise ConfigError(f"{path}: [plan] {key}: expected {n} values, one per arm joint")
+        joints = tuple(getattr(arm, "joints", ()) or ())
+        if joints and len(cfg.plan.home_joints_rad) != len(joints):
+            raise ConfigError(f"{path}: [plan] home_joints_rad: expected {len(joints)} values, "
+                              "one per arm joint")
     uses_mock = any(getattr(s.settings, "driver", "") == "mock" for s in cfg.devices.values())
     if uses_mock and cfg.sim is None:
         raise ConfigError(f"{path}: [sim]: missing table (driver = \"mock\" devices act on the "

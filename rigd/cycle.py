@@ -27,12 +27,12 @@ from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from rigd import devices as dev
 from rigd.config import Config
 from rigd.errors import (
     CommandError,
+    ConfigError,
     CycleError,
     DeviceError,
     DeviceFault,
@@ -42,6 +42,7 @@ from rigd.errors import (
     RigError,
 )
 from rigd.journal import Journal
+from rigd.planner import Planner, backed_off, pose, pose_error, resolve_file
 from rigd.safety import Latch, Safety
 
 log = logging.getLogger("rigd.cycle")
@@ -206,7 +207,11 @@ class Cycle:
         self.undoing = False
         self.progress: dict[str, Any] = {}
         safety.on_latch.append(self._on_latch)
-        self._plan: dict[str, tuple[float, ...]] = {}
+        #: Joint targets of the present plan (preplace, near, place), rad.
+        self.joint_plan: dict[str, np.ndarray] = {}
+        self.planner = make_planner(config)
+        #: Simulation only: the world's true placement error (m, rad) of the plug tip now.
+        self.truth_placement: Callable[[], tuple[float, float] | None] | None = None
         self.pose: dev.PoseEstimate | None = None
         #: Awaited at the entry of every state, after it is journalled (a seam for tests and
         #: tools that need the rig to pause at a known state).
@@ -428,18 +433,44 @@ class Cycle:
                              f"(limit {self.cfg.max_frame_age_s} s)")
         return frame, cam.intrinsics()
 
-    async def move_arm(self, joints: tuple[float, ...]) -> None:
-        """Move the arm to ``joints`` and wait until it is there (within tolerance)."""
+    async def read_q(self) -> np.ndarray:
+        """Present arm joints (rad)."""
+        arm = self.rig.get("arm", dev.Arm)
+        js = await self.rig.call(arm, arm.read_joints)
+        return np.asarray(js.positions, dtype=np.float64)
+
+    async def move_arm(self, joints: tuple[float, ...] | np.ndarray) -> None:
+        """Move the arm to ``joints`` along a synchronised trapezoidal joint trajectory.
+
+        Setpoints are streamed every poll period slightly ahead of time, each with the
+        trajectory's speed as the joints' speed cap; no setpoint lies outside the joint limits
+        (both ends are inside and the box of limits is convex). Returns when the arm is within
+        ``joint_tolerance_rad`` of the goal and still."""
         arm = self.rig.get("arm", dev.Arm)
         plan = self.config.plan
-        assert plan is not None
-        speed = plan.joint_speed_rad_s
-        await self.rig.call(arm, functools.partial(arm.move_joints, joints,
-                                                   [speed] * len(joints)), motion=True)
+        assert plan is not None and self.planner is not None
+        goal = np.asarray(joints, dtype=np.float64)
+        q0 = await self.read_q()
+        try:
+            traj = self.planner.trajectory(q0, goal)
+        except ValueError as exc:
+            raise CycleError(self.state, f"arm move refused: {exc}") from None
+        vmax = self.planner.model.max_velocity
+        t0 = time.monotonic()
+        lead = 2 * self.cfg.poll_period_s
+        while True:
+            t = time.monotonic() - t0
+            q, qd = traj.sample(min(t + lead, traj.duration_s))
+            caps = np.clip(np.abs(qd) * 1.3 + 0.05, 0.05, vmax)
+            await self.rig.call(arm, functools.partial(arm.move_joints, tuple(map(float, q)),
+                                                       tuple(map(float, caps))), motion=True)
+            if t + lead >= traj.duration_s:
+                break
+            self.emit_progress(move_s=round(t, 2), of_s=round(traj.duration_s, 2))
+            await self.sleep()
         while True:
             js = await self.rig.call(arm, arm.read_joints)
-            err = max(abs(a - b) for a, b in zip(js.positions, joints, strict=True))
-            self.emit_progress(joint_error_rad=round(err, 5))
+            err = float(np.max(np.abs(np.asarray(js.positions) - goal)))
             if err <= plan.joint_tolerance_rad and not js.moving:
                 return
             await self.sleep()
@@ -478,11 +509,7 @@ async def _acquire(c: Cycle) -> None:
         c.emit_progress(attempts=attempts, targets=n)
 
 
-def _pose_delta(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
-    dt = float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
-    dr = float((Rotation.from_matrix(a[:3, :3]).inv() * Rotation.from_matrix(b[:3, :3]))
-               .magnitude())
-    return dt, dr
+_pose_delta = pose_error
 
 
 async def _localise(c: Cycle) -> None:
@@ -521,41 +548,64 @@ async def _localise(c: Cycle) -> None:
             return
 
 
+async def _targets_from(c: Cycle, T_camera_plate: np.ndarray, state: str,
+                        with_place: bool = True) -> dict[str, np.ndarray]:
+    """Solve pre-place, near and place joints for a plate pose (each must be STABLE)."""
+    assert c.planner is not None
+    tg = c.planner.targets(T_camera_plate)
+    q_now = await c.read_q()
+    q_pre = await c.planner.solve_async(tg.preplace, q_now, "pre-place", state)
+    q_near = await c.planner.solve_async(tg.near, q_pre, "near-place", state)
+    out = {"preplace": q_pre, "near": q_near, "T_place": tg.place}
+    if with_place:
+        out["place"] = await c.planner.solve_async(tg.place, q_near, "place", state)
+    return out
+
+
 async def _plan(c: Cycle) -> None:
-    plan = c.config.plan
-    assert plan is not None
-    est: dev.PoseEstimate | None = getattr(c, "pose", None)
+    est = c.pose
     if est is None:
         raise CycleError(PLAN, "no localised pose")
-    ref = np.eye(4)
-    ref[:3, :3] = Rotation.from_euler("xyz", plan.reference_rpy_rad).as_matrix()
-    ref[:3, 3] = plan.reference_xyz_m
-    dt, dr = _pose_delta(ref, est.T_camera_plate)
-    if dt > plan.max_offset_m or dr > plan.max_angle_rad:
-        raise CycleError(PLAN, f"unreachable: plate is {dt * 1e3:.1f} mm / "
-                         f"{np.degrees(dr):.2f}° from the taught berth (limits "
-                         f"{plan.max_offset_m * 1e3:.1f} mm / "
-                         f"{np.degrees(plan.max_angle_rad):.2f}°)")
-    c._plan = {"preplace": plan.preplace_joints_rad, "place": plan.place_joints_rad,
-               "home": plan.home_joints_rad}
+    c.joint_plan = await _targets_from(c, est.T_camera_plate, PLAN)
     if c.record is not None:
-        c.record.plan.update({"offset_mm": round(dt * 1e3, 3), "angle_deg":
-                              round(float(np.degrees(dr)), 4)})
-
-
-def _plan_or_taught(c: Cycle, key: str) -> tuple[float, ...]:
-    plan = c.config.plan
-    assert plan is not None
-    taught: tuple[float, ...] = getattr(plan, f"{key}_joints_rad")
-    return c._plan.get(key, taught)
+        T = c.joint_plan["T_place"]
+        c.record.plan["place_xyz_m"] = np.round(T[:3, 3], 5).tolist()
+        c.record.plan["place_joints_rad"] = np.round(c.joint_plan["place"], 5).tolist()
 
 
 async def _approach(c: Cycle) -> None:
-    await c.move_arm(_plan_or_taught(c, "preplace"))
+    await c.move_arm(c.joint_plan["preplace"])
 
 
 async def _place(c: Cycle) -> None:
-    await c.move_arm(_plan_or_taught(c, "place"))
+    """To the near pose; re-localise; correct the last stretch; measure the final error."""
+    assert c.planner is not None and c.config.plan is not None
+    await c.move_arm(c.joint_plan["near"])
+    loc = c.rig.get("localiser", dev.Localiser)
+    frame, intr = await c.fresh_frame()
+    try:
+        est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
+    except LocaliseError as exc:
+        raise CycleError(PLACE, f"target lost before the last stretch: {exc}") from None
+    T_new = c.planner.targets(est.T_camera_plate).place
+    shift, _ = _pose_delta(c.joint_plan["T_place"], T_new)
+    if shift > c.config.plan.max_correction_m:
+        raise CycleError(PLACE, f"the place pose moved {shift * 1e3:.1f} mm since PLAN "
+                         f"(limit {c.config.plan.max_correction_m * 1e3:.1f} mm)")
+    q_place = await c.planner.solve_async(T_new, c.joint_plan["near"], "corrected place",
+                                          PLACE)
+    c.joint_plan.update(place=q_place, T_place=T_new)
+    await c.move_arm(q_place)
+    q = await c.read_q()
+    err_m, err_rad = _pose_delta(c.planner.fk(q), T_new)
+    if c.record is not None:
+        c.record.plan.update(correction_mm=round(shift * 1e3, 3),
+                             arm_error_mm=round(err_m * 1e3, 4),
+                             arm_error_deg=round(float(np.degrees(err_rad)), 4))
+        truth = c.truth_placement() if c.truth_placement is not None else None
+        if truth is not None:
+            c.record.plan.update(placement_error_mm=round(truth[0] * 1e3, 3),
+                                 placement_error_deg=round(float(np.degrees(truth[1])), 3))
 
 
 async def _release(c: Cycle) -> None:
@@ -569,7 +619,7 @@ async def _release(c: Cycle) -> None:
 
 
 async def _retract(c: Cycle) -> None:
-    await c.move_arm(_plan_or_taught(c, "preplace"))
+    await c.move_arm(c.joint_plan["preplace"])
 
 
 async def _insert(c: Cycle) -> None:
@@ -649,12 +699,25 @@ async def _withdraw(c: Cycle) -> None:
         await c.wait_drive(d, p.home_positions_m[name])
 
 
+async def _fresh_pose(c: Cycle, state: str) -> np.ndarray:
+    loc = c.rig.get("localiser", dev.Localiser)
+    frame, intr = await c.fresh_frame()
+    try:
+        est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
+    except LocaliseError as exc:
+        raise CycleError(state, f"target lost: {exc}") from None
+    return est.T_camera_plate
+
+
 async def _retrieve(c: Cycle) -> None:
+    """Take the plug back from the platform: re-localise (the ship moved), approach, grip."""
     g = c.rig.get("gripper", dev.Gripper)
     st = await c.rig.call(g, g.read)
     if st.grasped:
         return  # the plug never left the gripper (abort during RELEASE)
-    await c.move_arm(_plan_or_taught(c, "place"))
+    c.joint_plan = await _targets_from(c, await _fresh_pose(c, RETRIEVE), RETRIEVE)
+    await c.move_arm(c.joint_plan["preplace"])
+    await c.move_arm(c.joint_plan["place"])
     await c.rig.call(g, g.grip, motion=True)
     while True:
         st = await c.rig.call(g, g.read)
@@ -666,15 +729,50 @@ async def _retrieve(c: Cycle) -> None:
 
 
 async def _stow(c: Cycle) -> None:
+    """Back off along the approach axis from wherever the arm is, then go home."""
     plan = c.config.plan
-    assert plan is not None
-    arm = c.rig.get("arm", dev.Arm)
-    js = await c.rig.call(arm, arm.read_joints)
-    home = plan.home_joints_rad
-    at_home = max(abs(a - b) for a, b in zip(js.positions, home, strict=True))
-    if at_home > plan.joint_tolerance_rad:
-        await c.move_arm(_plan_or_taught(c, "preplace"))
-        await c.move_arm(home)
+    assert plan is not None and c.planner is not None
+    q = await c.read_q()
+    home = np.asarray(plan.home_joints_rad)
+    if float(np.max(np.abs(q - home))) <= plan.joint_tolerance_rad:
+        return
+    retreat = backed_off(c.planner.fk(q), plan.preplace_distance_m)
+    try:
+        q_back = await c.planner.solve_async(retreat, q, "retreat", STOW)
+    except CycleError:
+        q_back = None  # no straight retreat from here (e.g. folded near home): go home
+    if q_back is not None:
+        await c.move_arm(q_back)
+    await c.move_arm(home)
+
+
+def make_planner(config: Config) -> Planner | None:
+    """The IK planner of ``[plan]``, with the arm model's limits cut to the arm device's."""
+    plan = config.plan
+    if plan is None:
+        return None
+    from rigd.calibration.hand_eye import load_hand_eye
+    from rigd.kinematics import ReachabilityMargins, load_arm_file
+
+    model = load_arm_file(resolve_file(plan.arm_file, config.path, "rigd.configs",
+                                       "[plan] arm_file"))
+    arm = config.devices.get("arm")
+    if arm is not None:
+        names = tuple(getattr(arm.settings, "joints", ()) or ())
+        want = tuple(j.name for j in model.joints)
+        if names and names != want:
+            raise ConfigError(f"{config.path}: [arm] joints: expected the arm model's joints "
+                              f"{list(want)} in that order, got {list(names)}")
+        model = Planner.limited(model, getattr(arm.settings, "lower_rad", None),
+                                getattr(arm.settings, "upper_rad", None),
+                                getattr(arm.settings, "max_velocity_rad_s", None))
+    T_hand_eye = load_hand_eye(resolve_file(plan.hand_eye_file, config.path, "rigd.calibration",
+                                            "[plan] hand_eye_file"))
+    return Planner(model, T_hand_eye, pose(plan.place_xyz_m, plan.place_rpy_rad),
+                   plan.preplace_distance_m, plan.correction_distance_m,
+                   ReachabilityMargins(limit_rad=plan.limit_margin_rad,
+                                       min_manipulability_ratio=plan.min_manipulability_ratio),
+                   plan.velocity_scale, plan.acceleration_scale)
 
 
 HANDLERS: dict[str, Callable[[Cycle], Awaitable[None]]] = {

@@ -133,7 +133,7 @@ class Daemon:
     async def _start_sim(self) -> None:
         if self.config.sim is None:
             return
-        self.world = World(self.config.sim)
+        self.world = World(self.config.sim, config_path=self.config.path)
         from rigd.mocks.sim import start_emulators
         self._emulators = await start_emulators(self.world, self.config.sim)
 
@@ -304,6 +304,8 @@ class Daemon:
         self.cycle = Cycle(self.config, self.devices, self.safety, self.journal, self.events)
         try:
             await self._start_sim()
+            if self.world is not None:
+                self.cycle.truth_placement = self.world.placement_error
             self._build_devices()
             self._restore()
             await self.journal.close_open_cycles("fault", "the daemon ended during the cycle")

@@ -30,7 +30,7 @@ class Subject:
 
 
 def _world() -> World:
-    return World(SimSettings(place_joints_rad=(0.3, -0.5, 1.2), heave_amplitude_m=0.0,
+    return World(SimSettings(heave_amplitude_m=0.0,
                              roll_amplitude_rad=0.0))
 
 

@@ -33,8 +33,8 @@ def fast_config(tmp: Path, **sim: Any) -> cfgmod.Config:
     """sim.toml with fast motion and a short charge, private socket and journal."""
     data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
     data["daemon"].update(socket_path=str(tmp / "rigd.sock"), state_dir=str(tmp))
-    data["plan"]["joint_speed_rad_s"] = 20.0
-    data["arm"]["max_velocity_rad_s"] = [20.0] * 6
+    data["plan"].update(velocity_scale=1.0, acceleration_scale=1.0)
+    data["arm"]["max_velocity_rad_s"] = [6.0] * 6
     data["cycle"]["steady_window_s"] = 0.1
     data["sim"]["charge_time_s"] = 0.3
     data["sim"].update(sim)
@@ -42,7 +42,17 @@ def fast_config(tmp: Path, **sim: Any) -> cfgmod.Config:
     data["platform"]["axis_speed_m_s"] = 0.5
     data["servo_drives"]["feed"]["max_speed_m_s"] = 2.0
     data["linear_axis"]["max_speed_m_s"] = 0.5
-    # the state machine is under test here, not the vision stage: frames carry truth only
+    # the state machine is under test here, not the drivers or the vision stage: the arm and
+    # gripper are in-process mocks (the Dynamixel path has its own protocol and system tests)
+    # and frames carry truth only
+    arm = data["arm"]
+    data["arm"] = {"driver": "mock", "timeout_s": 0.5, "estop_category": 2,
+                   "joints": arm["joints"], "home_rad": data["plan"]["home_joints_rad"],
+                   "lower_rad": arm["lower_rad"], "upper_rad": arm["upper_rad"],
+                   "max_velocity_rad_s": [6.0] * 6}
+    data["gripper"] = {"driver": "mock", "estop_category": 2, "open_m": 0.06,
+                       "closed_m": 0.02, "speed_m_s": 0.5}
+    data["sim"]["emulators"] = {}
     data["camera"].update(render=False, fps=60.0)
     data["localiser"] = {"driver": "mock", "timeout_s": 1.0}
     return cfgmod.parse(data, "fast-sim")
@@ -296,7 +306,7 @@ async def test_lost_target_fails_localise_and_returns_idle(rig: Rig) -> None:
 
 
 async def test_plate_outside_berth_is_rejected_by_plan(tmp_path: Path) -> None:
-    d = Daemon(fast_config(tmp_path, plate_xyz_m=[0.05, 0.0, 1.0]))
+    d = Daemon(fast_config(tmp_path, plate_xyz_m=[0.0, 0.0, 1.8]))
     ready = asyncio.Event()
     task = asyncio.create_task(d.run(ready))
     await asyncio.wait_for(ready.wait(), 10)
@@ -349,8 +359,11 @@ async def test_drift_during_charging_is_a_fault(tmp_path: Path) -> None:
             while d.safety.latch is None and d.cycle is not None and d.cycle.running:
                 await asyncio.sleep(0.01)
         assert d.safety.latch is not None, await d.handle("history", {"limit": 1}, ME)
-        assert d.safety.latch.device == "displacement"
-        assert "drifted" in d.safety.latch.reason
+        # the ship moving away shows as drift; moving closer jams the axis first
+        latch = d.safety.latch
+        assert (latch.device, latch.state) in {("displacement", "CHARGING"),
+                                               ("linear_axis", "CHARGING")}, latch
+        assert "drifted" in latch.reason or "blocked" in latch.reason
     finally:
         d.request_stop()
         await task

@@ -1,0 +1,139 @@
+"""From a localised plate to arm joint targets: frames, IK, reachability, joint trajectories.
+
+Frames (DESIGN.md): the localiser gives ``T_camera_plate``; the hand–eye calibration gives
+``T_arm_base_camera``; ``[plan] place_xyz_m/place_rpy_rad`` give ``T_plate_place``, the pose the
+tool (plug tip) must reach on the alignment device, in the plate frame. So
+
+    T_arm_base_place = T_arm_base_camera @ T_camera_plate @ T_plate_place
+
+Pre-place backs off ``preplace_distance_m`` along the tool's −z (the approach axis); PLACE
+stops ``correction_distance_m`` short, re-localises, and corrects the last stretch. Every target
+is classified by :func:`rigd.kinematics.classify_reachability`; only STABLE targets are moved to.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from rigd import kinematics as kin
+from rigd.errors import ConfigError, CycleError
+
+
+def resolve_file(value: str, config_path: str, package: str, key: str) -> Path:
+    """A file named in config: absolute, relative to the config file, or shipped in ``package``.
+
+    Raises ConfigError naming the key when none exists."""
+    p = Path(value)
+    if p.is_absolute():
+        if p.exists():
+            return p
+        raise ConfigError(f"{config_path}: {key}: file {p} does not exist")
+    here = Path(config_path).parent / p
+    if here.exists():
+        return here
+    import importlib.resources
+
+    try:
+        packaged = Path(str(importlib.resources.files(package).joinpath(value)))
+    except ModuleNotFoundError:
+        packaged = here
+    if packaged.exists():
+        return packaged
+    raise ConfigError(f"{config_path}: {key}: file {value!r} not found next to the config "
+                      f"({here.parent}) nor in {package}")
+
+
+def pose(xyz: tuple[float, float, float] | np.ndarray,
+         rpy: tuple[float, float, float] | np.ndarray) -> np.ndarray:
+    """4×4 from a translation (m) and roll/pitch/yaw (rad, extrinsic xyz)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()
+    T[:3, 3] = xyz
+    return T
+
+
+def backed_off(T: np.ndarray, distance_m: float) -> np.ndarray:
+    """``T`` moved ``distance_m`` back along its own −z (the approach axis)."""
+    out = T.copy()
+    out[:3, 3] -= T[:3, 2] * distance_m
+    return out
+
+
+def pose_error(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
+    """Translation (m) and rotation angle (rad) between two poses."""
+    dt = float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
+    dr = float((Rotation.from_matrix(A[:3, :3]).inv() * Rotation.from_matrix(B[:3, :3]))
+               .magnitude())
+    return dt, dr
+
+
+@dataclasses.dataclass(frozen=True)
+class Targets:
+    """Tool poses in the arm base frame for one localised plate."""
+
+    preplace: np.ndarray
+    near: np.ndarray
+    place: np.ndarray
+
+
+class Planner:
+    """IK-based planning for one arm: model (limits cut to the arm device's), hand–eye."""
+
+    def __init__(self, model: kin.ArmModel, T_arm_base_camera: np.ndarray,
+                 T_plate_place: np.ndarray, preplace_distance_m: float,
+                 correction_distance_m: float, margins: kin.ReachabilityMargins,
+                 velocity_scale: float, acceleration_scale: float) -> None:
+        self.model = model
+        self.T_arm_base_camera = T_arm_base_camera
+        self.T_plate_place = T_plate_place
+        self.preplace_distance_m = preplace_distance_m
+        self.correction_distance_m = correction_distance_m
+        self.margins = margins
+        self.velocity_scale = velocity_scale
+        self.acceleration_scale = acceleration_scale
+
+    @staticmethod
+    def limited(model: kin.ArmModel, lower: tuple[float, ...] | None,
+                upper: tuple[float, ...] | None,
+                max_velocity: tuple[float, ...] | None) -> kin.ArmModel:
+        """``model`` with its limits cut to the arm device's configured limits."""
+        joints = []
+        for i, j in enumerate(model.joints):
+            lo = max(j.lower, lower[i]) if lower else j.lower
+            hi = min(j.upper, upper[i]) if upper else j.upper
+            v = min(j.max_velocity, max_velocity[i]) if max_velocity else j.max_velocity
+            joints.append(dataclasses.replace(j, lower=lo, upper=hi, max_velocity=v))
+        return dataclasses.replace(model, joints=tuple(joints))
+
+    def targets(self, T_camera_plate: np.ndarray) -> Targets:
+        """Pre-place, near (where PLACE re-localises) and place tool poses in the base frame."""
+        place = self.T_arm_base_camera @ np.asarray(T_camera_plate) @ self.T_plate_place
+        return Targets(backed_off(place, self.preplace_distance_m),
+                       backed_off(place, self.correction_distance_m), place)
+
+    def solve(self, T: np.ndarray, q_seed: np.ndarray, what: str, state: str) -> np.ndarray:
+        """Joints for tool pose ``T``, nearest ``q_seed``; raises CycleError unless STABLE."""
+        r = kin.classify_reachability(self.model, T, q_seed, margins=self.margins)
+        if not r.ok:
+            raise CycleError(state, f"{what} pose is {r.zone.value}: {r.reason}")
+        return np.asarray(r.ik.q, dtype=np.float64)
+
+    async def solve_async(self, T: np.ndarray, q_seed: np.ndarray, what: str,
+                          state: str) -> np.ndarray:
+        """:meth:`solve` off the event loop (an unreachable pose takes tenths of a second)."""
+        return await asyncio.to_thread(self.solve, T, q_seed, what, state)
+
+    def trajectory(self, q0: np.ndarray, q1: np.ndarray) -> kin.Trajectory:
+        """A synchronised trapezoidal joint move within the model's limits."""
+        return kin.plan_joint_move(self.model, q0, q1, velocity_scale=self.velocity_scale,
+                                   acceleration_scale=self.acceleration_scale,
+                                   default_acceleration=5.0)
+
+    def fk(self, q: np.ndarray) -> np.ndarray:
+        """Tool pose in the base frame for joints ``q``."""
+        return np.asarray(self.model.fk(q))
