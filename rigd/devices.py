@@ -338,6 +338,10 @@ class DisplacementSensor(Device):
     async def read(self) -> Displacement:
         """One reading in metres; out-of-range or frozen readings raise DeviceFault."""
 
+    def note_motion(self, moving: bool) -> None:  # noqa: B027 - optional hook
+        """Tell the sensor whether the platform is moving, so an unchanging reading while it
+        moves can be judged frozen (the ship's heave leaves no signal at rest)."""
+
 
 class Charger(Device):
     """The charger whose power flows once the plug is seated."""
@@ -411,6 +415,9 @@ REGISTRY: dict[tuple[str, str], str] = {
     ("arm", "dynamixel"): "rigd.drivers.dynamixel:DynamixelArm",
     ("gripper", "dynamixel"): "rigd.drivers.dynamixel:DynamixelGripper",
     ("base", "dynamixel"): "rigd.drivers.dynamixel:DynamixelBase",
+    ("servo_drive", "modbus"): "rigd.drivers.modbus:ModbusServoDrive",
+    ("displacement", "modbus"): "rigd.drivers.modbus:ModbusDisplacementSensor",
+    ("linear_axis", "canopen402"): "rigd.drivers.canopen402:Canopen402Axis",
 }
 
 FAMILIES: dict[str, type[Device]] = {

@@ -11,13 +11,13 @@ from collections.abc import AsyncIterator, Iterator
 from typing import Any
 
 import pytest
+
+from rigd import devices as dev
 from rigd.drivers import dynamixel as dxl
+from rigd.errors import DeviceFault, DeviceTimeout, Disconnected, ProtocolError, StaleReading
 from rigd.mocks.devices import MockArm, MockArmSettings
 from rigd.mocks.dynamixel_emu import DynamixelEmulator
 from rigd.mocks.world import World
-
-from rigd import devices as dev
-from rigd.errors import DeviceFault, DeviceTimeout, Disconnected, ProtocolError, StaleReading
 
 JOINTS = ("j1", "j2", "j3")
 LOWER = (-2.0, -1.5, -1.5)

@@ -7,6 +7,7 @@ from collections.abc import Iterator
 
 import dynamixel_sdk as sdk
 import pytest
+
 from rigd.drivers import dynamixel_tables as T
 from rigd.mocks.dynamixel_emu import DynamixelEmulator, crc16, packet, unstuff
 from rigd.mocks.world import World

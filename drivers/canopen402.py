@@ -1,0 +1,660 @@
+"""The platform's CiA 402 linear motor over CANopen (canopen's ``BaseNode402`` on python-can).
+
+canopen is blocking, so every call into it runs on this driver's own thread (one worker per
+axis) and every await is bounded (``timeout_s``; ``boot_timeout_s`` for open, ``homing_timeout_s``
+for homing). The object dictionary is ``config/linear_axis.eds`` unless ``eds_file`` names
+another; the bus is ``interface``/``channel`` (``socketcan``/``can0`` on the station, ``virtual``
+in tests). Positions are counts on the bus, metres here (``counts_per_m``).
+
+Sequence of :meth:`Canopen402Axis.open` (CiA 301 §7.3 NMT, CiA 402-2 §6):
+NMT reset communication → wait for the boot-up message → SDO configuration in PRE-OPERATIONAL
+(0x1017 producer heartbeat, 0x1016:1 consumer of our heartbeat, 0x605A quick-stop option code,
+0x6083/0x6084 profile acceleration/deceleration, 0x6098/0x6099 homing) → read the PDO mapping
+(``BaseNode402.setup_402_state_machine``) → start our heartbeat → NMT OPERATIONAL → first TPDO.
+
+Faults (rigd/errors.py), latched until :meth:`clear_fault`:
+
+- no heartbeat from the drive for ``heartbeat_timeout_s`` (a silent drive, bus-off) →
+  :class:`~rigd.errors.Disconnected` from every call, ``health()`` included;
+- an EMCY → :class:`EmcyFault` (a DeviceFault) with the EMCY code and its CiA 301 text;
+- the drive in FAULT (statusword) → DeviceFault with the error code;
+- TPDOs older than ``max_age_s`` → :class:`~rigd.errors.StaleReading`.
+
+The quick stop of ``stop(CONTROLLED_HOLD)`` (controlword 0x0002, transition 11) ends as the
+drive's quick-stop option code says; the default 6 (stop on the quick-stop ramp, stay in QUICK
+STOP ACTIVE) holds the axis. ``stop(CONTROLLED_OFF)`` then disables voltage; ``UNCONTROLLED``
+disables voltage at once.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import concurrent.futures
+import contextlib
+import json
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from importlib import resources
+from typing import Any, ClassVar, Literal, TypeVar
+
+import canopen
+from canopen.emcy import EmcyError
+from canopen.nmt import NmtError
+from canopen.profiles.p402 import BaseNode402, State402
+from canopen.sdo import SdoAbortedError, SdoCommunicationError
+from pydantic import Field, model_validator
+
+from rigd import devices as dev
+from rigd.errors import DeviceError, DeviceFault, DeviceTimeout, Disconnected, StaleReading
+
+T = TypeVar("T")
+
+# -- protocol constants (CiA 402-2 §6.3 controlword, §6.2 statusword; CiA 301 §7.4.8) ----------
+CW_DISABLE_VOLTAGE = State402.CW_DISABLE_VOLTAGE  # 0x0000, transitions 7, 9, 10, 12
+CW_QUICK_STOP = State402.CW_QUICK_STOP  # 0x0002, transition 11
+CW_ENABLE_OPERATION = State402.CW_OPERATION_ENABLED  # 0x000F
+CW_NEW_SETPOINT = 0x0010  # PP: new set-point; homing: start
+CW_CHANGE_IMMEDIATELY = 0x0020  # PP
+CW_FAULT_RESET = 0x0080  # transition 15 on the rising edge
+SW_TARGET_REACHED = 1 << 10
+SW_SETPOINT_ACK = 1 << 12  # PP set-point acknowledge / homing attained
+SW_FOLLOWING_ERROR = 1 << 13  # PP following error / homing error
+MODE_PROFILE_POSITION = 1
+MODE_HOMING = 6
+#: 0x1000 device type: low 16 bits are the device profile number.
+PROFILE_402 = 402
+#: CiA 402-2 §6.5.4: quick-stop option codes that end in QUICK STOP ACTIVE (5..8) or in
+#: SWITCH ON DISABLED (0..4; 4 = stop on the torque limit, with voltage).
+QUICK_STOP_OPTIONS = (0, 1, 2, 3, 4, 5, 6, 7, 8)
+#: python-can notifier receive timeout: how long disconnect() may wait for its thread (canopen's
+#: default is 1 s).
+NOTIFIER_CYCLE_S = 0.1
+#: NMT heartbeat states (CiA 301 §7.2.8.3.2.1).
+NMT_OPERATIONAL = 0x05
+
+
+class EmcyFault(DeviceFault):
+    """The drive sent an EMCY: ``emcy_code`` (CiA 301 §7.2.7.1), ``error_register`` (0x1001)."""
+
+    code = "emcy"
+
+    def __init__(self, device: str, emcy_code: int, error_register: int, text: str) -> None:
+        super().__init__(device, f"EMCY {emcy_code:#06x} ({text or 'unknown'}), "
+                                 f"error register {error_register:#04x}")
+        self.emcy_code = emcy_code
+        self.error_register = error_register
+        self.text = text
+
+
+def default_eds() -> str:
+    """Path of the shipped object dictionary ``config/linear_axis.eds``."""
+    return str(resources.files("rigd.configs").joinpath("linear_axis.eds"))
+
+
+class Canopen402Settings(dev.DeviceSettings):
+    """The ``[linear_axis]`` section with ``driver = "canopen402"``."""
+
+    interface: str = "socketcan"
+    channel: str = "can0"
+    bitrate: int = Field(default=500_000, gt=0)
+    node_id: int = Field(default=5, ge=1, le=127)
+    #: Our node id for the heartbeat we produce (the drive consumes it); 0 = no heartbeat.
+    master_node_id: int = Field(default=0x7F, ge=0, le=127)
+    eds_file: str | None = None
+    counts_per_m: float = Field(default=1e6, gt=0)
+    lower_m: float = 0.0
+    upper_m: float = 0.1
+    max_speed_m_s: float = Field(default=0.05, gt=0, le=10)
+    accel_m_s2: float = Field(default=1.0, gt=0, le=100)
+    in_position_m: float = Field(default=0.0001, gt=0)
+    #: The drive's heartbeat period (written to 0x1017) and how long a silence we accept.
+    heartbeat_s: float = Field(default=0.05, ge=0.01, le=10)
+    heartbeat_timeout_s: float = Field(default=0.2, gt=0, le=30)
+    #: Our heartbeat period and how long the drive accepts its silence (0x1016:1).
+    master_heartbeat_s: float = Field(default=0.05, ge=0.01, le=10)
+    master_heartbeat_timeout_s: float = Field(default=0.5, gt=0, le=60)
+    #: 0x605A written at open (CiA 402-2 §6.5.4); 5..8 keep the drive in QUICK STOP ACTIVE.
+    quick_stop_option: int = Field(default=6)
+    homing_method: int = Field(default=17, ge=-128, le=127)
+    homing_speed_m_s: float = Field(default=0.02, gt=0)
+    homing_timeout_s: float = Field(default=20.0, gt=0, le=600)
+    #: SDO response timeout (per attempt; canopen retries once).
+    sdo_timeout_s: float = Field(default=0.1, gt=0, le=5)
+    boot_timeout_s: float = Field(default=3.0, gt=0, le=60)
+
+    @model_validator(mode="after")
+    def _check(self) -> Canopen402Settings:
+        if self.quick_stop_option not in QUICK_STOP_OPTIONS:
+            raise ValueError(f"quick_stop_option: {self.quick_stop_option} is not a CiA 402 "
+                             f"option code (0..8)")
+        if self.heartbeat_timeout_s <= self.heartbeat_s:
+            raise ValueError("heartbeat_timeout_s must exceed heartbeat_s")
+        if self.master_node_id == self.node_id:
+            raise ValueError("master_node_id must differ from node_id")
+        if self.lower_m >= self.upper_m:
+            raise ValueError("lower_m must be below upper_m")
+        return self
+
+
+class Canopen402Axis(dev.LinearAxis):
+    """The CiA 402 linear motor: power state machine, profile-position moves, quick stop,
+    fault reset and homing over canopen."""
+
+    Settings: ClassVar[type[dev.DeviceSettings]] = Canopen402Settings
+
+    def __init__(self, name: str, settings: dev.DeviceSettings, context: Any = None) -> None:
+        super().__init__(name, settings, context)
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None
+        self._network: canopen.Network | None = None
+        self._node: BaseNode402 | None = None
+        self._heartbeat_task: Any = None
+        self._watchdog: asyncio.Task[None] | None = None
+        self._lock = threading.Lock()
+        self._bootup = threading.Event()
+        self._hb_t: float | None = None
+        self._hb_state: int | None = None
+        self._pdo_t: dict[int, float] = {}
+        self._emcy: EmcyFault | None = None
+        self._lost: str | None = None
+        self._target_m = 0.0
+
+    @property
+    def s(self) -> Canopen402Settings:
+        """Typed settings."""
+        assert isinstance(self.settings, Canopen402Settings)
+        return self.settings
+
+    # -- thread plumbing ---------------------------------------------------------------------
+    async def _run(self, what: str, fn: Callable[[], T], limit_s: float | None = None) -> T:
+        """Run ``fn`` on the driver's thread, bounded; canopen's errors become rigd's."""
+        if self._pool is None:
+            raise Disconnected(self.name, f"{what}: device is not open")
+        limit = self.s.timeout_s if limit_s is None else limit_s
+        fut = asyncio.get_running_loop().run_in_executor(self._pool, fn)
+        try:
+            async with asyncio.timeout(limit):
+                return await fut
+        except TimeoutError:
+            raise DeviceTimeout(self.name, f"{what}: no answer within {limit} s") from None
+        except SdoAbortedError as exc:
+            raise DeviceFault(self.name, f"{what}: SDO abort {exc.code:#010x} ({exc})") from exc
+        except SdoCommunicationError as exc:
+            raise DeviceTimeout(self.name, f"{what}: SDO: {exc}") from exc
+        except NmtError as exc:
+            raise DeviceTimeout(self.name, f"{what}: NMT: {exc}") from exc
+
+    @property
+    def node(self) -> BaseNode402:
+        """The canopen node. Raises Disconnected before open."""
+        if self._node is None:
+            raise Disconnected(self.name, "device is not open")
+        return self._node
+
+    # -- callbacks (python-can notifier thread) ----------------------------------------------
+    def _on_heartbeat(self, state: int) -> None:
+        self._hb_t = time.monotonic()
+        self._hb_state = state
+        if state == 0:
+            # Our own boot-up event: canopen's NmtMaster.wait_for_bootup() can miss a boot-up
+            # that is followed at once by a heartbeat (it reads the state after waking).
+            self._bootup.set()
+
+    def _on_emcy(self, err: EmcyError) -> None:
+        if err.code == 0:
+            return  # "error reset / no error": the drive left its fault; we latch until reset
+        with self._lock:
+            self._emcy = EmcyFault(self.name, err.code, err.register, err.get_desc())
+
+    def _on_tpdo(self, pdo: Any) -> None:
+        self._pdo_t[pdo.cob_id] = time.monotonic()
+
+    async def _watch(self) -> None:
+        period = min(self.s.heartbeat_timeout_s / 4, 0.05)
+        while True:
+            await asyncio.sleep(period)
+            hb = self._hb_t
+            if hb is not None and time.monotonic() - hb > self.s.heartbeat_timeout_s \
+                    and self._lost is None:
+                self._lost = (f"no heartbeat from node {self.s.node_id} for "
+                              f"{self.s.heartbeat_timeout_s} s (silent drive or bus-off)")
+
+    def _check_latched(self) -> None:
+        if self._lost:
+            raise Disconnected(self.name, self._lost)
+        if self._emcy is not None:
+            raise self._emcy
+
+    # -- life cycle --------------------------------------------------------------------------
+    async def open(self) -> None:
+        """Boot the drive (NMT), configure it by SDO, map PDOs, go OPERATIONAL.
+
+        Raises DeviceTimeout (no boot-up, no SDO answer, no TPDO), DeviceFault (SDO abort, not a
+        CiA 402 drive), Disconnected (the bus cannot be opened)."""
+        if self._pool is None:
+            self._pool = concurrent.futures.ThreadPoolExecutor(
+                max_workers=1, thread_name_prefix=f"canopen-{self.name}")
+        try:
+            await self._run("open", self._open_sync, self.s.boot_timeout_s + 4 * self.s.timeout_s)
+        except DeviceError:
+            await self.close()
+            raise
+        except OSError as exc:
+            await self.close()
+            raise Disconnected(self.name, f"open: {exc}") from exc
+        self._watchdog = asyncio.get_running_loop().create_task(self._watch())
+
+    def _open_sync(self) -> None:
+        s = self.s
+        net = canopen.Network()
+        net.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
+        try:
+            net.connect(interface=s.interface, channel=s.channel, bitrate=s.bitrate)
+        except Exception as exc:  # python-can raises backend-specific errors
+            raise Disconnected(self.name, f"cannot open CAN {s.interface}:{s.channel}: "
+                                          f"{exc}") from exc
+        self._network = net
+        node = BaseNode402(s.node_id, s.eds_file or default_eds())
+        node.sdo.RESPONSE_TIMEOUT = s.sdo_timeout_s
+        node.sdo.MAX_RETRIES = 1
+        node.TIMEOUT_SWITCH_STATE_SINGLE = s.timeout_s
+        node.TIMEOUT_SWITCH_STATE_FINAL = s.timeout_s
+        node.TIMEOUT_CHECK_TPDO = s.timeout_s
+        net.add_node(node)
+        self._node = node
+        node.nmt.add_heartbeat_callback(self._on_heartbeat)
+        node.emcy.add_callback(self._on_emcy)
+        self._bootup.clear()
+        node.nmt.state = "RESET COMMUNICATION"
+        if not self._bootup.wait(s.boot_timeout_s):
+            raise DeviceTimeout(self.name, f"no boot-up from node {s.node_id} within "
+                                           f"{s.boot_timeout_s} s after NMT reset communication")
+        self._hb_t = time.monotonic()
+        device_type = int(node.sdo[0x1000].raw)
+        if device_type & 0xFFFF != PROFILE_402:
+            raise DeviceFault(self.name, f"0x1000 device type {device_type:#010x} is not a "
+                                         f"CiA 402 drive")
+        node.sdo[0x1017].raw = round(s.heartbeat_s * 1000)
+        if s.master_node_id:
+            node.sdo[0x1016][1].raw = (s.master_node_id << 16) | round(
+                s.master_heartbeat_timeout_s * 1000)
+        node.sdo[0x605A].raw = s.quick_stop_option
+        accel = round(s.accel_m_s2 * s.counts_per_m)
+        node.sdo[0x6083].raw = accel
+        node.sdo[0x6084].raw = accel
+        node.sdo[0x6098].raw = s.homing_method
+        node.sdo[0x6099][1].raw = round(s.homing_speed_m_s * s.counts_per_m)
+        node.sdo[0x6099][2].raw = max(1, round(s.homing_speed_m_s * s.counts_per_m / 10))
+        node.setup_402_state_machine(read_pdos=True)
+        for pdo in node.tpdo.values():
+            if pdo.enabled:
+                pdo.add_callback(self._on_tpdo)
+        if s.master_node_id:
+            self._heartbeat_task = net.send_periodic(
+                0x700 + s.master_node_id, bytes([NMT_OPERATIONAL]), s.master_heartbeat_s)
+        if 0x6060 in node.rpdo_pointers:
+            _pdo_var(node.rpdo_pointers, 0x6060).raw = MODE_PROFILE_POSITION
+        node.nmt.state = "OPERATIONAL"
+        tpdo = _pdo_var(node.tpdo_pointers, 0x6041).pdo_parent
+        if tpdo.wait_for_reception(s.timeout_s) is None:
+            raise DeviceTimeout(self.name, "no TPDO with the statusword after OPERATIONAL")
+        self._target_m = self._position_m()
+
+    async def close(self) -> None:
+        """Stop our heartbeat, leave the bus, stop the thread. Safe to call twice."""
+        if self._watchdog is not None:
+            self._watchdog.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._watchdog
+            self._watchdog = None
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            await asyncio.get_running_loop().run_in_executor(pool, self._close_sync)
+            pool.shutdown(wait=False)
+
+    def _close_sync(self) -> None:
+        if self._heartbeat_task is not None:
+            self._heartbeat_task.stop()
+            self._heartbeat_task = None
+        net, self._network, self._node = self._network, None, None
+        if net is not None:
+            net.disconnect()
+
+    # -- helpers on the thread ---------------------------------------------------------------
+    def _position_m(self) -> float:
+        return float(self.node.tpdo_values.get(0x6064, 0)) / self.s.counts_per_m
+
+    def _statusword(self) -> int:
+        return int(self.node.tpdo_values.get(0x6041, 0))
+
+    def _wait_sw(self, pred: Callable[[int], bool], limit_s: float) -> int:
+        """Wait for a TPDO statusword that satisfies ``pred``; raises DeviceTimeout."""
+        node = self.node
+        pdo = _pdo_var(node.tpdo_pointers, 0x6041).pdo_parent
+        end = time.monotonic() + limit_s
+        sw = self._statusword()
+        while not pred(sw):
+            left = end - time.monotonic()
+            if left <= 0:
+                raise DeviceTimeout(self.name, f"statusword {sw:#06x} did not change as "
+                                               f"commanded within {limit_s} s")
+            pdo.wait_for_reception(min(left, 0.05))
+            if self._lost:
+                raise Disconnected(self.name, self._lost)
+            sw = self._statusword()
+        return sw
+
+    def _state(self) -> str:
+        return str(self.node.state)
+
+    def _fresh_state(self) -> str:
+        """The state from the next TPDO (the cached one may predate a silence)."""
+        pdo = _pdo_var(self.node.tpdo_pointers, 0x6041).pdo_parent
+        if pdo.wait_for_reception(self.s.timeout_s) is None:
+            raise DeviceTimeout(self.name, f"no TPDO with the statusword within "
+                                           f"{self.s.timeout_s} s")
+        return self._state()
+
+    def _set_state(self, target: str) -> None:
+        try:
+            self.node.state = target
+        except RuntimeError as exc:  # canopen's BaseNode402 signals a timeout so
+            raise DeviceTimeout(self.name, f"to {target}: {exc} (in {self._state()})") from exc
+        except ValueError as exc:
+            raise DeviceFault(self.name, f"to {target}: {exc}") from exc
+
+    def _set_mode(self, mode: int) -> None:
+        node = self.node
+        if 0x6060 in node.rpdo_pointers:
+            var = _pdo_var(node.rpdo_pointers, 0x6060)
+            var.raw = mode
+            var.pdo_parent.transmit()
+        else:
+            node.sdo[0x6060].raw = mode
+        end = time.monotonic() + self.s.timeout_s
+        pdo = _pdo_var(node.tpdo_pointers, 0x6041).pdo_parent
+        while int(node.tpdo_values.get(0x6061, -1)) != mode:
+            if time.monotonic() > end:
+                raise DeviceTimeout(self.name, f"mode {mode} not confirmed by 0x6061")
+            pdo.wait_for_reception(0.05)
+
+    # -- LinearAxis --------------------------------------------------------------------------
+    async def enable(self) -> None:
+        """Run the power state machine to OPERATION ENABLED in profile-position mode.
+
+        Raises EmcyFault/DeviceFault while faulted, Disconnected after heartbeat loss,
+        DeviceTimeout if the drive does not follow."""
+        self._check_latched()
+
+        def go() -> None:
+            if self._state() in ("FAULT", "FAULT REACTION ACTIVE"):
+                raise DeviceFault(self.name, "cannot enable: drive in FAULT (reset first)")
+            self._set_mode(MODE_PROFILE_POSITION)
+            self._set_state("OPERATION ENABLED")
+        await self._run("enable", go, self.s.timeout_s * 4)
+
+    async def disable(self) -> None:
+        """To SWITCH ON DISABLED (disable voltage); the axis is not held.
+
+        Raises Disconnected, DeviceTimeout."""
+        self._check_lost()
+        await self._run("disable", lambda: self._set_state("SWITCH ON DISABLED"))
+
+    def _check_lost(self) -> None:
+        if self._lost:
+            raise Disconnected(self.name, self._lost)
+
+    async def move_to(self, position_m: float, speed_m_s: float) -> None:
+        """Start a profile-position move to ``position_m`` (m) at ``speed_m_s`` (m/s, capped).
+
+        Raises DeviceFault outside lower_m..upper_m, for a non-positive speed or when not in
+        OPERATION ENABLED; EmcyFault, Disconnected, DeviceTimeout."""
+        self._check_latched()
+        s = self.s
+        if not s.lower_m <= position_m <= s.upper_m:
+            raise DeviceFault(self.name, f"target {position_m:.4f} m outside "
+                              f"{s.lower_m}..{s.upper_m} m")
+        if not speed_m_s > 0:
+            raise DeviceFault(self.name, f"speed {speed_m_s} m/s must be > 0")
+        counts = round(position_m * s.counts_per_m)
+        vel = max(1, round(min(speed_m_s, s.max_speed_m_s) * s.counts_per_m))
+
+        def go() -> None:
+            state = self._state()
+            if state != "OPERATION ENABLED":
+                raise DeviceFault(self.name, f"move refused in state {state}")
+            node = self.node
+            if int(node.tpdo_values.get(0x6061, 0)) != MODE_PROFILE_POSITION:
+                self._set_mode(MODE_PROFILE_POSITION)
+            node.sdo[0x607A].raw = counts
+            node.sdo[0x6081].raw = vel
+            node.controlword = CW_ENABLE_OPERATION | CW_NEW_SETPOINT | CW_CHANGE_IMMEDIATELY
+            self._wait_sw(lambda sw: bool(sw & SW_SETPOINT_ACK), s.timeout_s)
+            node.controlword = CW_ENABLE_OPERATION
+        await self._run("move_to", go, s.timeout_s * 2)
+        self._target_m = position_m
+
+    async def home(self) -> None:
+        """Run the configured homing method (0x6098); the position is zero afterwards.
+
+        Raises DeviceFault when not in OPERATION ENABLED or on a homing error, DeviceTimeout
+        after homing_timeout_s, EmcyFault, Disconnected."""
+        self._check_latched()
+        s = self.s
+
+        def go() -> None:
+            state = self._state()
+            if state != "OPERATION ENABLED":
+                raise DeviceFault(self.name, f"homing refused in state {state}")
+            node = self.node
+            self._set_mode(MODE_HOMING)
+            node.controlword = CW_ENABLE_OPERATION
+            node.controlword = CW_ENABLE_OPERATION | CW_NEW_SETPOINT
+            sw = self._wait_sw(lambda sw: bool(sw & (SW_SETPOINT_ACK | SW_FOLLOWING_ERROR))
+                               or self._emcy is not None, s.homing_timeout_s)
+            node.controlword = CW_ENABLE_OPERATION
+            self._set_mode(MODE_PROFILE_POSITION)
+            if self._emcy is not None:
+                raise self._emcy
+            if sw & SW_FOLLOWING_ERROR:
+                raise DeviceFault(self.name, f"homing error (method {s.homing_method})")
+        await self._run("home", go, s.homing_timeout_s + 4 * s.timeout_s)
+        self._target_m = 0.0
+
+    async def stop(self, category: dev.StopCategory) -> None:
+        """Quick stop (CONTROLLED_HOLD: stays as 0x605A says), then disable voltage
+        (CONTROLLED_OFF), or disable voltage at once (UNCONTROLLED).
+
+        Raises Disconnected when the drive is silent (the command is still sent), DeviceTimeout
+        when the statusword does not confirm the stop."""
+        if self._node is None:
+            return
+        s = self.s
+
+        def go() -> None:
+            node = self.node
+            state = self._state()
+            if category == dev.StopCategory.UNCONTROLLED:
+                node.controlword = CW_DISABLE_VOLTAGE
+            elif state == "OPERATION ENABLED":
+                node.controlword = CW_QUICK_STOP
+                self._wait_sw(lambda sw: _state_of(sw) in ("QUICK STOP ACTIVE",
+                                                           "SWITCH ON DISABLED"), s.timeout_s)
+                if category == dev.StopCategory.CONTROLLED_OFF:
+                    self._wait_sw(lambda sw: bool(sw & SW_TARGET_REACHED)
+                                  or _state_of(sw) == "SWITCH ON DISABLED", s.timeout_s)
+                    node.controlword = CW_DISABLE_VOLTAGE
+            elif category == dev.StopCategory.CONTROLLED_OFF and state not in (
+                    "FAULT", "FAULT REACTION ACTIVE", "SWITCH ON DISABLED"):
+                node.controlword = CW_DISABLE_VOLTAGE
+            else:
+                return
+            if self._lost:
+                raise Disconnected(self.name, f"stop sent, but {self._lost}")
+        await self._run("stop", go, s.timeout_s * 3)
+
+    async def clear_fault(self) -> None:
+        """Fault reset (FAULT → SWITCH ON DISABLED, transition 15) or leave QUICK STOP ACTIVE
+        (disable voltage); clears latched EMCY and heartbeat loss. Never moves.
+
+        Raises DeviceTimeout when the drive stays in FAULT or is still silent."""
+        def go() -> None:
+            node = self.node
+            if self._lost:
+                hb = self._hb_t
+                if hb is None or time.monotonic() - hb > self.s.heartbeat_timeout_s:
+                    raise DeviceTimeout(self.name, f"still silent: {self._lost}")
+                self._lost = None
+            state = self._fresh_state()
+            if state in ("FAULT", "FAULT REACTION ACTIVE"):
+                node.controlword = CW_DISABLE_VOLTAGE
+                node.controlword = CW_FAULT_RESET
+                self._wait_sw(lambda sw: _state_of(sw) not in ("FAULT", "FAULT REACTION ACTIVE"),
+                              self.s.timeout_s)
+                node.controlword = CW_DISABLE_VOLTAGE
+            elif state == "QUICK STOP ACTIVE":
+                node.controlword = CW_DISABLE_VOLTAGE
+                self._wait_sw(lambda sw: _state_of(sw) == "SWITCH ON DISABLED", self.s.timeout_s)
+            with self._lock:
+                self._emcy = None
+        await self._run("clear_fault", go, self.s.timeout_s * 3)
+
+    async def status(self) -> dev.DriveStatus:
+        """Position (m), velocity (m/s), CiA 402 state, target reached, alarm (EMCY/error code).
+
+        From the TPDOs; raises StaleReading when they are older than max_age_s, Disconnected
+        after heartbeat loss."""
+        self._check_lost()
+        node = self.node
+        sw = self._statusword()
+        ts = [self._pdo_t.get(p.cob_id) for p in node.tpdo.values() if p.enabled]
+        stamps = [t for t in ts if t is not None]
+        if not stamps:
+            raise StaleReading(self.name, "no TPDO received yet")
+        t = min(stamps)
+        state = _state_of(sw)
+        vel = float(node.tpdo_values.get(0x606C, 0)) / self.s.counts_per_m
+        emcy = self._emcy
+        alarm = emcy.emcy_code if emcy is not None else (
+            0xFFFF if state in ("FAULT", "FAULT REACTION ACTIVE") else None)
+        pos = self._position_m()
+        reached = bool(sw & SW_TARGET_REACHED)
+        st = dev.DriveStatus(
+            t=t, position_m=pos, velocity_m_s=vel,
+            moving=state == "OPERATION ENABLED" and (not reached or vel != 0.0),
+            in_position=reached and abs(pos - self._target_m) <= self.s.in_position_m,
+            enabled=state == "OPERATION ENABLED", alarm=alarm, state=state)
+        return st.check_age(self.name, self.s.max_age_s)
+
+    async def health(self) -> dev.Health:
+        """Not ok in FAULT or after an EMCY (the reason names the code and text).
+
+        Raises Disconnected after heartbeat loss, StaleReading without fresh TPDOs."""
+        st = await self.status()
+        detail = {"state": st.state, "position_m": st.position_m, "node_id": self.s.node_id}
+        emcy = self._emcy
+        if emcy is not None:
+            return dev.Health(t=st.t, ok=False, reason=emcy.reason,
+                              detail={**detail, "emcy_code": emcy.emcy_code})
+        if st.state in ("FAULT", "FAULT REACTION ACTIVE"):
+            return dev.Health(t=st.t, ok=False, reason=f"drive in {st.state}", detail=detail)
+        return dev.Health(t=st.t, ok=True, detail=detail)
+
+    # -- benchmark helpers -------------------------------------------------------------------
+    async def sdo_read(self, index: int, subindex: int = 0) -> bytes:
+        """Upload one object by SDO (raw bytes). Raises DeviceTimeout, DeviceFault."""
+        return await self._run("sdo_read", lambda: self.node.sdo.upload(index, subindex))
+
+    def pdo_timestamps(self) -> dict[int, float]:
+        """time.monotonic() of the last reception of each TPDO COB-ID."""
+        return dict(self._pdo_t)
+
+
+def _pdo_var(table: Any, index: int) -> Any:
+    """A PdoVariable from BaseNode402's pointer tables (canopen annotates them as PdoMap)."""
+    return table[index]
+
+
+def _state_of(sw: int) -> str:
+    """CiA 402 state name of a statusword (canopen's State402.SW_MASK table)."""
+    for state, (mask, bits) in State402.SW_MASK.items():
+        if sw & mask == bits:
+            return state
+    return "UNKNOWN"
+
+
+# -- probe: `rigd probe canopen ...` ---------------------------------------------------------
+def _text(raw: bytes) -> str:
+    return raw.rstrip(b"\x00").decode("latin-1", "replace")
+
+
+def probe_canopen(interface: str, channel: str, bitrate: int, limit: int = 127,
+                  listen_s: float = 0.3, sdo_timeout_s: float = 0.1) -> list[dict[str, Any]]:
+    """NMT/SDO scan: every node that answers, with 0x1000, 0x1008, 0x1018 and 0x6041.
+
+    Blocking (run it on a thread from async code). Raises Disconnected if the bus cannot be
+    opened."""
+    net = canopen.Network()
+    net.NOTIFIER_CYCLE = NOTIFIER_CYCLE_S
+    try:
+        net.connect(interface=interface, channel=channel, bitrate=bitrate)
+    except Exception as exc:  # python-can raises backend-specific errors
+        raise Disconnected("probe", f"cannot open CAN {interface}:{channel}: {exc}") from exc
+    try:
+        net.scanner.search(limit)
+        time.sleep(listen_s)
+        found = []
+        for node_id in sorted(set(net.scanner.nodes)):
+            node = canopen.RemoteNode(node_id, canopen.ObjectDictionary())
+            net.add_node(node)
+            node.sdo.RESPONSE_TIMEOUT = sdo_timeout_s
+            info: dict[str, Any] = {"node_id": node_id}
+            reads: list[tuple[str, int, int, Literal["u32", "u16", "str"]]] = [
+                ("device_type", 0x1000, 0, "u32"), ("device_name", 0x1008, 0, "str"),
+                ("vendor_id", 0x1018, 1, "u32"), ("product_code", 0x1018, 2, "u32"),
+                ("revision", 0x1018, 3, "u32"), ("serial", 0x1018, 4, "u32"),
+                ("statusword", 0x6041, 0, "u16")]
+            for key, index, sub, kind in reads:
+                try:
+                    raw = node.sdo.upload(index, sub)
+                except (SdoAbortedError, SdoCommunicationError) as exc:
+                    info[f"{key}_error"] = str(exc)
+                    continue
+                info[key] = _text(raw) if kind == "str" else int.from_bytes(raw, "little")
+            if "statusword" in info:
+                info["state"] = _state_of(info["statusword"])
+            if "device_type" in info or "statusword" in info:
+                found.append(info)
+        return found
+    finally:
+        net.disconnect()
+
+
+def canopen_probe_main(argv: Sequence[str] | None = None) -> int:
+    """``rigd probe canopen``: list the nodes that answer, with identity and CiA 402 state.
+
+    Exit status 0 when a node answered, 1 when none did, 2 when the bus cannot be opened."""
+    p = argparse.ArgumentParser(prog="rigd probe canopen",
+                                description="Scan a CAN bus for CANopen nodes.")
+    p.add_argument("--interface", default="socketcan", help="python-can interface")
+    p.add_argument("--channel", default="can0")
+    p.add_argument("--bitrate", type=int, default=500_000)
+    p.add_argument("--limit", type=int, default=127, help="highest node id to ask (1..127)")
+    p.add_argument("--json", action="store_true", help="one JSON object per node")
+    a = p.parse_args(argv)
+    try:
+        found = probe_canopen(a.interface, a.channel, a.bitrate, max(1, min(127, a.limit)))
+    except Disconnected as exc:
+        print(f"rigd probe canopen: {exc}", file=sys.stderr)
+        return 2
+    for f in found:
+        if a.json:
+            print(json.dumps(f))
+        else:
+            print("  ".join(f"{k}={v:#x}" if isinstance(v, int) and k != "node_id"
+                            else f"{k}={v}" for k, v in f.items()))
+    if not found:
+        print("no node answered", file=sys.stderr)
+    return 0 if found else 1

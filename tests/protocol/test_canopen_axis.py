@@ -1,0 +1,327 @@
+"""LinearAxis contract on the CiA 402 driver against the canopen LocalNode emulator (and the
+mock), and the drive's faults: silence/heartbeat loss, EMCY, following error, master loss."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+from collections.abc import AsyncIterator, Awaitable, Callable
+from typing import Any
+
+import pytest
+
+from rigd import devices as dev
+from rigd.drivers.canopen402 import (
+    Canopen402Axis,
+    Canopen402Settings,
+    EmcyFault,
+    canopen_probe_main,
+)
+from rigd.errors import DeviceFault, Disconnected
+from rigd.mocks.canopen_emu import (
+    EMCY_FOLLOWING_ERROR,
+    EMCY_HEARTBEAT,
+    EMCY_OVERCURRENT,
+    Canopen402Emulator,
+    start_canopen_emulator,
+)
+from rigd.mocks.devices import MockLinearAxis, MockLinearAxisSettings
+from rigd.mocks.world import SimSettings, World
+
+_channels = itertools.count()
+
+
+def quiet_world() -> World:
+    return World(SimSettings(heave_amplitude_m=0.0, roll_amplitude_rad=0.0))
+
+
+def axis_settings(emu: Canopen402Emulator, **kw: Any) -> Canopen402Settings:
+    base: dict[str, Any] = {"driver": "canopen402", "lower_m": 0.0, "upper_m": 0.1,
+                            "max_speed_m_s": 0.1, "heartbeat_timeout_s": 0.2,
+                            "homing_speed_m_s": 0.1}
+    return Canopen402Settings(**{**base, **emu.endpoint, **kw})
+
+
+async def wait_for(pred: Callable[[], Awaitable[bool]], what: str, limit_s: float = 5.0) -> None:
+    """Poll; the limit is a hang guard, not a speed assertion."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + limit_s
+    while not await pred():
+        if loop.time() > end:
+            pytest.fail(f"never happened: {what}")
+        await asyncio.sleep(0.01)
+
+
+async def assert_stopped(world: World) -> None:
+    p = world.linear_axis.position()
+    await asyncio.sleep(0.03)
+    assert world.linear_axis.position() == pytest.approx(p, abs=1e-9)
+
+
+@pytest.fixture
+async def emu() -> AsyncIterator[tuple[World, Canopen402Emulator]]:
+    world = quiet_world()
+    e = await start_canopen_emulator(world, {"channel": f"t{next(_channels)}", "node_id": 5,
+                                             "lower_m": 0.0, "upper_m": 0.1})
+    try:
+        yield world, e
+    finally:
+        await e.stop()
+
+
+@pytest.fixture(params=["mock", "canopen402"])
+async def axis(request: pytest.FixtureRequest) -> AsyncIterator[tuple[World, dev.LinearAxis]]:
+    """Every LinearAxis backend that runs here, opened."""
+    world = quiet_world()
+    if request.param == "mock":
+        async with MockLinearAxis("linear", MockLinearAxisSettings(driver="mock"), world) as m:
+            yield world, m
+        return
+    e = await start_canopen_emulator(world, {"channel": f"t{next(_channels)}", "node_id": 5})
+    try:
+        async with Canopen402Axis("linear", axis_settings(e)) as a:
+            yield world, a
+    finally:
+        await e.stop()
+
+
+async def _reached(a: dev.LinearAxis) -> bool:
+    st = await a.status()
+    return st.in_position and not st.moving
+
+
+# -- contract ------------------------------------------------------------------------------
+async def test_enable_and_move_reaches_target(axis: tuple[World, dev.LinearAxis]) -> None:
+    world, a = axis
+    await a.enable()
+    st = await a.status()
+    assert st.enabled and st.state == "OPERATION ENABLED"
+    await a.move_to(0.03, 0.1)
+    await wait_for(lambda: _reached(a), "axis in position")
+    st = await a.status()
+    assert st.position_m == pytest.approx(0.03, abs=2e-6)
+    assert world.linear_axis.position() == pytest.approx(0.03, abs=2e-6)
+
+
+async def test_move_refused_unless_enabled(axis: tuple[World, dev.LinearAxis]) -> None:
+    world, a = axis
+    with pytest.raises(DeviceFault, match="refused"):
+        await a.move_to(0.03, 0.1)
+    assert world.linear_axis.position() == 0.0
+
+
+async def test_target_outside_limits(axis: tuple[World, dev.LinearAxis]) -> None:
+    _, a = axis
+    await a.enable()
+    with pytest.raises(DeviceFault, match="outside"):
+        await a.move_to(0.5, 0.1)
+
+
+async def test_quick_stop_holds(axis: tuple[World, dev.LinearAxis]) -> None:
+    world, a = axis
+    await a.enable()
+    await a.move_to(0.09, 0.02)
+    await wait_for(lambda: _pos_gt(a, 0.001), "axis moved")
+    await a.stop(dev.StopCategory.CONTROLLED_HOLD)
+    await assert_stopped(world)
+
+    async def qsa() -> bool:
+        return (await a.status()).state == "QUICK STOP ACTIVE"
+    await wait_for(qsa, "QUICK STOP ACTIVE")
+    assert 0.0 < world.linear_axis.position() < 0.09
+
+
+async def _pos_gt(a: dev.LinearAxis, p: float) -> bool:
+    return (await a.status()).position_m > p
+
+
+async def test_stop_off_disables(axis: tuple[World, dev.LinearAxis]) -> None:
+    world, a = axis
+    await a.enable()
+    await a.move_to(0.09, 0.02)
+    await a.stop(dev.StopCategory.CONTROLLED_OFF)
+    await assert_stopped(world)
+
+    async def off() -> bool:
+        return (await a.status()).state == "SWITCH ON DISABLED"
+    await wait_for(off, "SWITCH ON DISABLED")
+
+
+async def test_clear_fault_never_moves(axis: tuple[World, dev.LinearAxis]) -> None:
+    world, a = axis
+    await a.enable()
+    await a.move_to(0.09, 0.02)
+    await wait_for(lambda: _pos_gt(a, 0.001), "axis moved")
+    await a.stop(dev.StopCategory.CONTROLLED_HOLD)
+    p = world.linear_axis.position()
+    await a.clear_fault()
+    await asyncio.sleep(0.05)
+    assert world.linear_axis.position() == p
+    assert not (await a.status()).enabled
+
+
+async def test_disable(axis: tuple[World, dev.LinearAxis]) -> None:
+    _, a = axis
+    await a.enable()
+    await a.disable()
+
+    async def off() -> bool:
+        return (await a.status()).state == "SWITCH ON DISABLED"
+    await wait_for(off, "SWITCH ON DISABLED")
+
+
+async def test_home(axis: tuple[World, dev.LinearAxis]) -> None:
+    world, a = axis
+    world.linear_axis.set_position(0.04)
+    await a.enable()
+    await a.home()
+    await wait_for(lambda: _reached(a), "homed")
+    assert (await a.status()).position_m == pytest.approx(0.0, abs=2e-6)
+    assert world.linear_axis.position() == pytest.approx(0.0, abs=2e-6)
+
+
+async def test_health_ok(axis: tuple[World, dev.LinearAxis]) -> None:
+    _, a = axis
+    h = await a.health()
+    assert h.ok
+
+
+# -- CANopen faults --------------------------------------------------------------------------
+async def test_silent_drive_is_a_fault(emu: tuple[World, Canopen402Emulator]) -> None:
+    world, e = emu
+    async with Canopen402Axis("linear", axis_settings(e)) as a:
+        await a.enable()
+        await a.move_to(0.09, 0.02)
+        e.inject("silence")
+
+        async def lost() -> bool:
+            try:
+                await a.health()
+            except Disconnected:
+                return True
+            return False
+        await wait_for(lost, "heartbeat loss noticed")
+        with pytest.raises(Disconnected, match="heartbeat"):
+            await a.status()
+        with pytest.raises(Disconnected):
+            await a.move_to(0.05, 0.01)
+        await assert_stopped(world)  # the drive's own bus-off reaction
+        with pytest.raises(Disconnected):
+            await a.stop(dev.StopCategory.CONTROLLED_HOLD)
+        e.clear()  # back on the bus, in FAULT, and says so by EMCY
+
+        async def cleared() -> bool:
+            try:
+                await a.clear_fault()
+            except (Disconnected, TimeoutError, DeviceFault):
+                return False
+            return True
+        await wait_for(cleared, "fault reset after the drive is back")
+        assert (await a.health()).ok
+        await assert_stopped(world)
+
+
+async def test_emcy_is_typed_fault(emu: tuple[World, Canopen402Emulator]) -> None:
+    world, e = emu
+    async with Canopen402Axis("linear", axis_settings(e)) as a:
+        await a.enable()
+        await a.move_to(0.09, 0.02)
+        e.inject("emcy", EMCY_OVERCURRENT)
+
+        async def faulted() -> bool:
+            return not (await a.health()).ok
+        await wait_for(faulted, "EMCY seen")
+        h = await a.health()
+        assert h.detail["emcy_code"] == EMCY_OVERCURRENT and "Current" in (h.reason or "")
+        with pytest.raises(EmcyFault) as ei:
+            await a.move_to(0.05, 0.01)
+        assert ei.value.emcy_code == EMCY_OVERCURRENT and ei.value.text == "Current"
+        assert (await a.status()).alarm == EMCY_OVERCURRENT
+        await assert_stopped(world)
+        with pytest.raises(EmcyFault):
+            await a.enable()
+        await a.clear_fault()
+        assert (await a.health()).ok
+        await a.enable()
+        await assert_stopped(world)
+
+
+async def test_following_error_when_blocked(emu: tuple[World, Canopen402Emulator]) -> None:
+    world, e = emu
+    world.linear_axis.upper = 0.2
+    async with Canopen402Axis("linear", axis_settings(e, upper_m=0.2)) as a:
+        world.linear_axis.set_position(0.11)
+        await a.enable()
+        await a.move_to(0.2, 0.1)  # past the socket at 0.120 + 0.002
+        await wait_for(lambda: _unhealthy(a), "following error")
+        h = await a.health()
+        assert h.detail["emcy_code"] == EMCY_FOLLOWING_ERROR
+        assert (await a.status()).state == "FAULT"
+        await assert_stopped(world)
+        assert world.blocked()
+
+
+async def _unhealthy(a: dev.LinearAxis) -> bool:
+    return not (await a.health()).ok
+
+
+async def test_master_heartbeat_loss_faults_the_drive(
+        emu: tuple[World, Canopen402Emulator]) -> None:
+    world, e = emu
+    a = Canopen402Axis("linear", axis_settings(e, master_heartbeat_timeout_s=0.1))
+    await a.open()
+    await a.enable()
+    await a.move_to(0.09, 0.02)
+    assert a._heartbeat_task is not None
+    a._heartbeat_task.stop()  # the daemon dies: our heartbeat stops
+
+    async def drive_faulted() -> bool:
+        return e.state == "FAULT"
+    await wait_for(drive_faulted, "drive consumer timeout")
+    assert e.error_code == EMCY_HEARTBEAT
+    await assert_stopped(world)
+    await a.close()
+
+
+@pytest.mark.parametrize(("option", "state"), [(2, "SWITCH ON DISABLED"),
+                                                (6, "QUICK STOP ACTIVE")])
+async def test_quick_stop_option_code(emu: tuple[World, Canopen402Emulator], option: int,
+                                      state: str) -> None:
+    world, e = emu
+    async with Canopen402Axis("linear", axis_settings(e, quick_stop_option=option)) as a:
+        await a.enable()
+        await a.move_to(0.09, 0.02)
+        await a.stop(dev.StopCategory.CONTROLLED_HOLD)
+        assert e.quick_stop_at is not None
+
+        async def there() -> bool:
+            return (await a.status()).state == state
+        await wait_for(there, state)
+        await assert_stopped(world)
+
+
+async def test_bad_quick_stop_option_rejected() -> None:
+    with pytest.raises(ValueError, match="quick_stop_option"):
+        Canopen402Settings(driver="canopen402", quick_stop_option=9)
+
+
+async def test_no_drive_on_the_bus() -> None:
+    a = Canopen402Axis("linear", Canopen402Settings(
+        driver="canopen402", interface="virtual", channel="empty-bus", boot_timeout_s=0.3))
+    with pytest.raises(TimeoutError):
+        await a.open()
+    await a.close()
+
+
+async def test_probe_lists_the_drive(emu: tuple[World, Canopen402Emulator],
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    _, e = emu
+    rc = await asyncio.to_thread(canopen_probe_main, ["--interface", "virtual", "--channel",
+                                                      e.spec.channel, "--json"])
+    assert rc == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    (row,) = [r for r in rows if r["node_id"] == 5]
+    assert row["device_type"] & 0xFFFF == 402
+    assert row["device_name"] == "rigd linear axis"
+    assert row["vendor_id"] == 0xD1C and row["state"] == "SWITCH ON DISABLED"

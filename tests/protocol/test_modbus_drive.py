@@ -1,0 +1,286 @@
+"""ServoDrive contract on the Modbus driver against the pymodbus emulator (TCP and RTU/pty),
+with the mock backend as reference, and the faults of a Modbus drive."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
+from typing import Any
+
+import pytest
+
+from rigd import devices as dev
+from rigd.drivers.modbus import ModbusExceptionReply, ModbusServoDrive, ModbusServoSettings
+from rigd.errors import DeviceFault, DeviceTimeout
+from rigd.mocks.devices import MockServoDrive, MockServoDriveSettings
+from rigd.mocks.modbus_emu import (
+    ALARM_COMM_LOSS,
+    ALARM_OVERLOAD,
+    EmuDrive,
+    ModbusEmulator,
+    start_modbus_emulator,
+)
+from rigd.mocks.world import Axis, World
+
+UNITS = [
+    {"unit_id": 1, "kind": "servo_drive", "axis": "feed_x", "lower_m": -0.05, "upper_m": 0.2},
+    {"unit_id": 2, "kind": "servo_drive", "axis": "feed_y", "lower_m": -0.05, "upper_m": 0.2},
+    {"unit_id": 9, "kind": "displacement"},
+]
+
+
+async def assert_stopped(axis: Axis) -> None:
+    """The axis no longer moves (judged by its position over a moment)."""
+    p = axis.position()
+    await asyncio.sleep(0.02)
+    assert axis.position() == pytest.approx(p, abs=1e-9)
+
+
+async def wait_for(pred: Callable[[], Any], what: str, limit_s: float = 5.0) -> None:
+    """Poll an async predicate; the limit is a hang guard, not a speed assertion."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + limit_s
+    while not await pred():
+        if loop.time() > end:
+            pytest.fail(f"never happened: {what}")
+        await asyncio.sleep(0.01)
+
+
+@pytest.fixture(params=["tcp", "rtu"])
+async def emu(request: pytest.FixtureRequest) -> AsyncIterator[tuple[World, ModbusEmulator]]:
+    world = World()
+    e = await start_modbus_emulator(world, {"transport": request.param, "units": UNITS})
+    try:
+        yield world, e
+    finally:
+        await e.stop()
+
+
+def drive_settings(e: ModbusEmulator, unit: int, **kw: Any) -> ModbusServoSettings:
+    base: dict[str, Any] = {"driver": "modbus", "unit_id": unit, "lower_m": -0.05,
+                            "upper_m": 0.2, "response_timeout_s": 0.05, "retries": 1,
+                            "timeout_s": 0.3, "offline_backoff_s": 0.2}
+    return ModbusServoSettings(**{**base, **e.endpoint, **kw})
+
+
+@dataclass
+class Rig:
+    drive: dev.ServoDrive
+    axis: Axis
+
+
+@pytest.fixture(params=["mock", "modbus-tcp", "modbus-rtu"])
+async def rig(request: pytest.FixtureRequest) -> AsyncIterator[Rig]:
+    """Every ServoDrive backend that runs here, opened, with the world axis it moves."""
+    world = World()
+    if request.param == "mock":
+        d: dev.ServoDrive = MockServoDrive(
+            "feed_x", MockServoDriveSettings(driver="mock", lower_m=-0.05, upper_m=0.2), world)
+        async with d:
+            yield Rig(d, world.drives["feed_x"])
+        return
+    e = await start_modbus_emulator(world, {"transport": request.param.split("-")[1],
+                                            "units": UNITS})
+    try:
+        async with ModbusServoDrive("feed_x", drive_settings(e, 1)) as md:
+            yield Rig(md, world.drives["feed_x"])
+    finally:
+        await e.stop()
+
+
+# -- contract -------------------------------------------------------------------------------
+async def test_move_reaches_target(rig: Rig) -> None:
+    await rig.drive.move_to(0.02, 0.2)
+
+    async def there() -> bool:
+        st = await rig.drive.status()
+        return st.in_position and not st.moving
+    await wait_for(there, "drive in position")
+    st = await rig.drive.status()
+    assert st.position_m == pytest.approx(0.02, abs=2e-6)
+    assert st.alarm is None
+    assert rig.axis.position() == pytest.approx(0.02, abs=2e-6)
+
+
+async def test_status_while_moving(rig: Rig) -> None:
+    await rig.drive.move_to(0.15, 0.01)
+    st = await rig.drive.status()
+    assert st.moving and not st.in_position
+    assert 0.0 <= st.position_m < 0.15
+    await rig.drive.stop(dev.StopCategory.CONTROLLED_HOLD)
+
+
+async def test_stop_holds_where_it_is(rig: Rig) -> None:
+    await rig.drive.move_to(0.15, 0.05)
+    await wait_for(lambda: _gt(rig.drive, 0.001), "drive moved")
+    await rig.drive.stop(dev.StopCategory.CONTROLLED_HOLD)
+    await assert_stopped(rig.axis)
+    p = rig.axis.position()
+    assert 0.0 < p < 0.15
+    st = await rig.drive.status()
+    assert not st.moving
+    assert st.position_m == pytest.approx(p, abs=2e-6)
+
+
+async def _gt(d: dev.ServoDrive, p: float) -> bool:
+    return (await d.status()).position_m > p
+
+
+async def test_health_ok(rig: Rig) -> None:
+    h = await rig.drive.health()
+    assert h.ok and h.reason is None
+    h.check_age("drive", 1.0)
+
+
+async def test_target_outside_limits_refused(rig: Rig) -> None:
+    with pytest.raises(DeviceFault):
+        await rig.drive.move_to(0.5, 0.1)
+    await assert_stopped(rig.axis)
+
+
+async def test_clear_fault_never_moves(rig: Rig) -> None:
+    await rig.drive.move_to(0.1, 0.05)
+    await wait_for(lambda: _gt(rig.drive, 0.001), "drive moved")
+    await rig.drive.stop(dev.StopCategory.CONTROLLED_HOLD)
+    p = rig.axis.position()
+    await rig.drive.clear_fault()
+    await asyncio.sleep(0.05)
+    await assert_stopped(rig.axis)
+    assert rig.axis.position() == p
+
+
+async def test_context_exit_stops(rig: Rig) -> None:
+    await rig.drive.move_to(0.15, 0.01)
+    await rig.drive.stop(rig.drive.settings.estop_category)
+    await assert_stopped(rig.axis)
+
+
+# -- Modbus faults -----------------------------------------------------------------------------
+async def test_alarm_is_a_fault_and_stops(emu: tuple[World, ModbusEmulator]) -> None:
+    world, e = emu
+    async with ModbusServoDrive("feed_x", drive_settings(e, 1)) as d:
+        await d.move_to(0.15, 0.02)
+        e.drive(1).inject("alarm", ALARM_OVERLOAD, persist=True)
+        st = await d.status()
+        assert st.alarm == ALARM_OVERLOAD and not st.moving
+        h = await d.health()
+        assert not h.ok and f"{ALARM_OVERLOAD:#06x}" in (h.reason or "")
+        with pytest.raises(DeviceFault, match=f"{ALARM_OVERLOAD:#06x}"):
+            await d.move_to(0.1, 0.02)
+        with pytest.raises(DeviceFault, match="persists"):
+            await d.clear_fault()
+        await assert_stopped(world.drives["feed_x"])
+        e.drive(1).clear()
+        await d.clear_fault()
+        assert (await d.health()).ok
+        await assert_stopped(world.drives["feed_x"])
+
+
+async def test_exception_code_is_typed(emu: tuple[World, ModbusEmulator]) -> None:
+    world, e = emu
+    async with ModbusServoDrive("feed_x", drive_settings(e, 1)) as d:
+        await d.move_to(0.15, 0.02)
+        e.drive(1).inject("exception", code=0x04, op="read")
+        with pytest.raises(ModbusExceptionReply) as ei:
+            await d.status()
+        assert ei.value.exception_code == 0x04 and ei.value.function_code == 3
+        assert "0x04" in str(ei.value) and "SERVER DEVICE FAILURE" in str(ei.value)
+        h = await d.health()
+        assert not h.ok and h.detail["exception_code"] == 4
+        await d.stop(dev.StopCategory.CONTROLLED_HOLD)  # writes still go through
+        await assert_stopped(world.drives["feed_x"])
+
+
+async def test_device_failure_on_every_request_stops_drive(
+        emu: tuple[World, ModbusEmulator]) -> None:
+    world, e = emu
+    async with ModbusServoDrive("feed_x", drive_settings(e, 1)) as d:
+        await d.move_to(0.15, 0.02)
+        e.drive(1).inject("exception", code=0x04)
+        with pytest.raises(ModbusExceptionReply):
+            await d.stop(dev.StopCategory.CONTROLLED_HOLD)
+        await assert_stopped(world.drives["feed_x"])
+        e.drive(1).clear()
+
+
+async def test_nonsense_gets_exception_replies(emu: tuple[World, ModbusEmulator]) -> None:
+    _, e = emu
+    async with ModbusServoDrive("feed_x", drive_settings(e, 1, lower_m=-1.0, upper_m=1.0)) as d:
+        # The driver's limits are wider than the drive's travel: the drive refuses the value.
+        with pytest.raises(ModbusExceptionReply) as ei:
+            await d.move_to(0.9, 0.1)
+        assert ei.value.exception_code == 0x03
+        # An address outside the map.
+        with pytest.raises(ModbusExceptionReply) as ei:
+            await d._transact("probe", "read_holding_registers", 1000, count=2)
+        assert ei.value.exception_code == 0x02
+        # Writing a read-only register.
+        with pytest.raises(ModbusExceptionReply) as ei:
+            await d._transact("probe", "write_register", 16, 1)
+        assert ei.value.exception_code == 0x02
+
+
+async def test_no_answer_is_timeout_and_drive_stops(emu: tuple[World, ModbusEmulator]) -> None:
+    world, e = emu
+    async with ModbusServoDrive("feed_x", drive_settings(e, 1)) as d:
+        await d.move_to(0.15, 0.02)
+        e.drive(1).inject("no_answer")
+        with pytest.raises(DeviceTimeout, match="unit 1"):
+            await d.status()
+        with pytest.raises(DeviceTimeout):
+            await d.health()
+        with pytest.raises(DeviceTimeout):
+            await d.stop(dev.StopCategory.CONTROLLED_HOLD)
+        # The emulated drive's communication watchdog stopped the axis.
+        await assert_stopped(world.drives["feed_x"])
+        e.drive(1).clear()
+        await asyncio.sleep(0.25)  # past the offline back-off
+        st = await d.status()
+        assert st.alarm == ALARM_COMM_LOSS
+        await d.clear_fault()
+        assert (await d.health()).ok
+        await assert_stopped(world.drives["feed_x"])
+
+
+async def test_dead_drive_does_not_take_the_others_down(
+        emu: tuple[World, ModbusEmulator]) -> None:
+    world, e = emu
+    d1 = ModbusServoDrive("feed_x", drive_settings(e, 1))
+    d2 = ModbusServoDrive("feed_y", drive_settings(e, 2))
+    async with d1, d2:
+        assert d1._line is d2._line  # one client for the line
+        e.drive(1).inject("no_answer")
+        for _ in range(8):  # more than pymodbus's retries+3 before it drops a TCP link
+            with pytest.raises(DeviceTimeout):
+                await d1._transact("poll", "read_holding_registers", 16, count=1, force=True)
+        await d2.move_to(0.02, 0.2)
+
+        async def there() -> bool:
+            with_dead = asyncio.gather(d1.health(), return_exceptions=True)
+            st = await d2.status()
+            assert isinstance((await with_dead)[0], DeviceTimeout)
+            return st.in_position
+        await wait_for(there, "live drive in position while the dead one is polled")
+        assert world.drives["feed_y"].position() == pytest.approx(0.02, abs=2e-6)
+        e.drive(1).clear()
+
+
+async def test_unit_that_is_not_there_fails_open(emu: tuple[World, ModbusEmulator]) -> None:
+    _, e = emu
+    d = ModbusServoDrive("ghost", drive_settings(e, 5))
+    with pytest.raises(DeviceTimeout):
+        await d.open()
+    await d.close()
+
+
+async def test_emulated_drive_status_word(emu: tuple[World, ModbusEmulator]) -> None:
+    _, e = emu
+    drv = e.drive(1)
+    assert isinstance(drv, EmuDrive)
+    async with ModbusServoDrive("feed_x", drive_settings(e, 1)) as d:
+        await d.move_to(0.05, 0.01)
+        assert drv.status_word() & 0b110 == 0b110  # enabled, moving
+        await d.stop(dev.StopCategory.UNCONTROLLED)
+        assert drv.status_word() & 0b10 == 0  # servo off
+        assert not (await d.status()).enabled
