@@ -1,9 +1,10 @@
 """E-stop latency under load: time from the ``estop`` line being written to every device
 having acknowledged its stop.
 
-The daemon runs as a subprocess on a fast copy of ``config/sim.toml``; 20 clients (in two
+The daemon runs as a subprocess on ``config/sim.toml`` (every device through its real driver
+on its emulator), a little faster; 20 clients (in two
 other processes) flood ``status`` while cycles run; the bench starts a cycle, waits a random
-0–0.6 s (so the e-stop lands in every state of the cycle), writes ``estop``, and takes the
+0–3 s (so the e-stop lands in many states of the cycle), writes ``estop``, and takes the
 latest of the per-device acknowledgement times (``t_ack`` in the reply, CLOCK_MONOTONIC, which
 the daemon and the bench share) minus the time it wrote the line. Then ``reset`` and
 ``abort`` bring the rig home for the next round. Prints p50/p99/max.
@@ -29,18 +30,15 @@ from pathlib import Path
 
 from rigd import config as cfgmod
 from rigd.client import RigClient
+from rigd.errors import CommandError
 
 
 def bench_config(tmp: Path) -> Path:
     data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
+    # the embedded sim (real drivers on their emulators, real localiser), a little faster
     data["plan"].update(velocity_scale=1.0, acceleration_scale=1.0)
-    data["arm"]["max_velocity_rad_s"] = [6.0] * 6
     data["cycle"]["steady_window_s"] = 0.1
     data["sim"]["charge_time_s"] = 0.5
-    data["platform"]["drive_speed_m_s"] = 1.0
-    data["servo_drives"]["feed"]["max_speed_m_s"] = 1.0
-    data["platform"]["axis_speed_m_s"] = 0.3
-    data["linear_axis"]["max_speed_m_s"] = 0.3
     path = tmp / "bench.toml"
     path.write_text(cfgmod.dump_toml(data))
     return path
@@ -73,17 +71,26 @@ async def wait_state(c: RigClient, states: set[str], timeout: float = 20.0) -> s
     raise TimeoutError(f"state not in {states}")
 
 
-async def rounds(sock: str, n: int) -> tuple[list[float], list[float], dict[str, int]]:
+async def rounds(sock: str, n: int
+                 ) -> tuple[list[float], list[float], dict[str, int], dict[str, list[float]]]:
     rng = random.Random(7)
     e2e: list[float] = []
     inside: list[float] = []
     where: dict[str, int] = {}
+    refused: list[str] = []
+    per_device: dict[str, list[float]] = {}
+    faults: list[str] = []
     reader, writer = await asyncio.open_unix_connection(sock, limit=1 << 20)
     async with RigClient(sock) as c:
         for i in range(n):
-            await wait_state(c, {"IDLE"})
+            st = await wait_state(c, {"IDLE", "FAULT"})
+            if st == "FAULT":  # a device fault latched during the undo path
+                faults.append((await c.call("status"))["latched"]["reason"])
+                if (await reset(c, refused)).get("held"):
+                    await c.call("abort")
+                await wait_state(c, {"IDLE"})
             await c.call("start")
-            await asyncio.sleep(rng.uniform(0.0, 0.6))
+            await asyncio.sleep(rng.uniform(0.0, 3.0))
             st = (await c.call("status"))["state"]
             where[st] = where.get(st, 0) + 1
             line = json.dumps({"id": i, "cmd": "estop"}).encode() + b"\n"
@@ -94,11 +101,27 @@ async def rounds(sock: str, n: int) -> tuple[list[float], list[float], dict[str,
             assert reply["ok"], reply
             acks = reply["result"]["t_ack"]
             e2e.append((max(acks.values()) - t_write) * 1e3)
+            for name, t_ack in acks.items():
+                per_device.setdefault(name, []).append((t_ack - t_write) * 1e3)
             inside.append(reply["result"]["stop_ms"])
-            await c.call("reset")
-            await c.call("abort")
+            if (await reset(c, refused)).get("held"):
+                await c.call("abort")
     writer.close()
-    return e2e, inside, where
+    if refused or faults:
+        print(f"resets refused {len(refused)} times (e.g. {refused[:1]}); faults latched "
+              f"{len(faults)} times (e.g. {faults[:1]})")
+    return e2e, inside, where, per_device
+
+
+async def reset(c: RigClient, refused: list[str]) -> dict[str, object]:
+    """``reset`` until the devices report healthy (under the flood one may answer late)."""
+    for _ in range(50):
+        try:
+            return await c.call("reset")
+        except CommandError as exc:
+            refused.append(exc.message)
+            await asyncio.sleep(0.2)
+    raise SystemExit(f"reset refused 50 times: {refused[-1]}")
 
 
 def pct(xs: list[float], p: float) -> float:
@@ -120,10 +143,12 @@ def main() -> int:
                                  "--socket", sock, "--state-dir", str(tmp),
                                  "--log-level", "error"])
         try:
-            for _ in range(200):
-                if os.path.exists(sock):
+            for _ in range(1200):
+                if os.path.exists(sock) or proc.poll() is not None:
                     break
                 time.sleep(0.05)
+            if not os.path.exists(sock):
+                raise SystemExit(f"the daemon did not come up (exit code {proc.poll()})")
             stop_at = time.monotonic() + 3600
             ctx = mp.get_context("spawn")
             per = [args.flooders // 2, args.flooders - args.flooders // 2]
@@ -133,7 +158,7 @@ def main() -> int:
                 p.start()
             time.sleep(1.0)
             t0 = time.monotonic()
-            e2e, inside, where = asyncio.run(rounds(sock, args.rounds))
+            e2e, inside, where, per_device = asyncio.run(rounds(sock, args.rounds))
             wall = time.monotonic() - t0
             for p in floods:
                 p.terminate()
@@ -147,6 +172,9 @@ def main() -> int:
     for name, xs in [("line written -> every device acked (ms)", e2e),
                      ("estop read -> every device acked (ms)", inside)]:
         print(f"{name:<44} {statistics.median(xs):8.3f} {pct(xs, 99):8.3f} {max(xs):8.3f}")
+    for name, xs in sorted(per_device.items()):
+        label = f"  line written -> {name} acked (ms)"
+        print(f"{label:<44} {statistics.median(xs):8.3f} {pct(xs, 99):8.3f} {max(xs):8.3f}")
     return 0
 
 

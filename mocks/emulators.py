@@ -12,9 +12,11 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from rigd.settings import Settings
 
-class _Spec(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+
+class _Spec(Settings):
+    """An emulator table (no unknown keys, no lax coercion)."""
 
 
 class DynamixelServoSpec(_Spec):
@@ -69,4 +71,46 @@ class DynamixelEmulatorSpec(_Spec):
     wire_baud: int | None = None
 
 
-EmulatorSpec = Annotated[DynamixelEmulatorSpec, Field(discriminator="kind")]
+class _Delegated(BaseModel):
+    """An emulator whose own module validates the rest of the table."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+    def spec(self) -> BaseModel:
+        """The emulator module's validated spec (raises ValidationError naming the key)."""
+        raise NotImplementedError
+
+    @model_validator(mode="after")
+    def _validate_rest(self) -> _Delegated:
+        self.spec()
+        return self
+
+
+class ModbusEmulatorConfig(_Delegated):
+    """Modbus drives and sensors on one line (RTU over a pty, or TCP on 127.0.0.1); the rest
+    of the table is :class:`rigd.mocks.modbus_emu.ModbusEmulatorSpec`."""
+
+    kind: Literal["modbus"]
+
+    def spec(self) -> BaseModel:
+        """The validated :class:`~rigd.mocks.modbus_emu.ModbusEmulatorSpec`."""
+        from rigd.mocks.modbus_emu import ModbusEmulatorSpec
+
+        return ModbusEmulatorSpec.model_validate(self.model_extra or {})
+
+
+class CanopenEmulatorConfig(_Delegated):
+    """A CiA 402 drive on a python-can virtual bus; the rest of the table is
+    :class:`rigd.mocks.canopen_emu.CanopenEmulatorSpec`."""
+
+    kind: Literal["canopen402"]
+
+    def spec(self) -> BaseModel:
+        """The validated :class:`~rigd.mocks.canopen_emu.CanopenEmulatorSpec`."""
+        from rigd.mocks.canopen_emu import CanopenEmulatorSpec
+
+        return CanopenEmulatorSpec.model_validate(self.model_extra or {})
+
+
+EmulatorSpec = Annotated[DynamixelEmulatorSpec | ModbusEmulatorConfig | CanopenEmulatorConfig,
+                         Field(discriminator="kind")]

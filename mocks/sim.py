@@ -14,7 +14,11 @@ from typing import Any
 from pydantic import BaseModel
 
 from rigd.errors import ConfigError
-from rigd.mocks.emulators import DynamixelEmulatorSpec
+from rigd.mocks.emulators import (
+    CanopenEmulatorConfig,
+    DynamixelEmulatorSpec,
+    ModbusEmulatorConfig,
+)
 from rigd.mocks.world import World
 
 
@@ -47,6 +51,20 @@ async def start_emulators(world: World, sim: Any) -> Emulators:
                 emu.start()
                 emus.handles.append(emu)
                 emus.endpoints[f"sim:{name}"] = emu.port_path
+            elif isinstance(spec, ModbusEmulatorConfig):
+                from rigd.mocks.modbus_emu import start_modbus_emulator
+
+                mb = await start_modbus_emulator(world, spec.spec())
+                emus.handles.append(mb)
+                ep = mb.endpoint
+                emus.endpoints[f"sim:{name}"] = (ep["serial_port"] if ep["transport"] == "rtu"
+                                                 else f"{ep['host']}:{ep['port']}")
+            elif isinstance(spec, CanopenEmulatorConfig):
+                from rigd.mocks.canopen_emu import start_canopen_emulator
+
+                co = await start_canopen_emulator(world, spec.spec())
+                emus.handles.append(co)
+                emus.endpoints[f"sim:{name}"] = co.endpoint["channel"]
     except BaseException:
         await emus.stop()
         raise

@@ -21,18 +21,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 from scipy.spatial.transform import Rotation
 
 from rigd.mocks.emulators import EmulatorSpec
+from rigd.settings import Settings
 
 Clock = Callable[[], float]
 
 
-class SimSettings(BaseModel):
+class SimSettings(Settings):
     """The ``[sim]`` table: the world the daemon builds before it opens any device."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     seed: int = 0
     #: Nominal plate pose in the camera frame: translation (m) and roll/pitch/yaw (rad, xyz).

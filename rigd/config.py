@@ -21,11 +21,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from rigd import devices as dev
 from rigd.errors import BackendUnavailable, ConfigError
 from rigd.mocks.world import SimSettings
+from rigd.settings import Settings
 
 #: States whose duration the cycle bounds; the keys of ``[cycle.timeouts_s]``.
 CYCLE_STATES = (
@@ -51,8 +52,8 @@ SHIP_REQUIRED = ("arm", "gripper", "camera", "localiser", "linear_axis", "displa
                  "charger")
 
 
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+class _Model(Settings):
+    """A config table (no unknown keys, no lax coercion)."""
 
 
 class DaemonSettings(_Model):
@@ -66,6 +67,9 @@ class DaemonSettings(_Model):
     log_level: Literal["debug", "info", "warning", "error"] = "info"
     #: Period of the control loop that polls device health and pings the watchdog.
     control_period_s: float = Field(default=0.05, gt=0, le=1.0)
+    #: Python's thread switch interval (sys.setswitchinterval): how long the event loop may
+    #: hold the GIL while a driver thread's reply waits.
+    gil_switch_interval_s: float = Field(default=0.0005, ge=0.0001, le=0.05)
     #: Bound on a whole shutdown (stop every device, close).
     shutdown_timeout_s: float = Field(default=5.0, gt=0, le=60)
 

@@ -123,6 +123,8 @@ class EventBus:
     def __init__(self, maxsize: int = 1000) -> None:
         self._subs: set[asyncio.Queue[dict[str, Any] | None]] = set()
         self.maxsize = maxsize
+        #: Counts published events (caches of derived state compare it).
+        self.version = 0
 
     def subscribe(self) -> asyncio.Queue[dict[str, Any] | None]:
         """A new queue receiving every later event; ``None`` means it was dropped."""
@@ -136,6 +138,7 @@ class EventBus:
 
     def publish(self, event: dict[str, Any]) -> None:
         """Send ``event`` to every subscriber now."""
+        self.version += 1
         for q in list(self._subs):
             try:
                 q.put_nowait(event)
@@ -476,14 +479,23 @@ class Cycle:
             await self.sleep()
 
     async def wait_drive(self, d: dev.ServoDrive | dev.LinearAxis, target: float) -> float:
-        """Wait until a drive is in position at ``target``; returns its position."""
-        while True:
-            st = await self.rig.call(d, d.status)
-            if st.alarm is not None:
-                raise DeviceFault(d.name, f"alarm {st.alarm} ({st.state})")
-            if st.in_position and not st.moving and abs(st.position_m - target) < 1e-3:
-                return st.position_m
-            await self.sleep()
+        """Wait until a drive is in position at ``target``; returns its position.
+
+        The displacement sensor is told the platform moves meanwhile (its frozen check)."""
+        sensor = self.rig.devices.get("displacement")
+        if isinstance(sensor, dev.DisplacementSensor):
+            sensor.note_motion(True)
+        try:
+            while True:
+                st = await self.rig.call(d, d.status)
+                if st.alarm is not None:
+                    raise DeviceFault(d.name, f"alarm {st.alarm} ({st.state})")
+                if st.in_position and not st.moving and abs(st.position_m - target) < 1e-3:
+                    return st.position_m
+                await self.sleep()
+        finally:
+            if isinstance(sensor, dev.DisplacementSensor):
+                sensor.note_motion(False)
 
     async def read_gap(self) -> float:
         """One displacement reading (m)."""

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 import os
 import signal
 import socket
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -27,7 +29,7 @@ from rigd.errors import CommandError, DeviceError, JournalError, RigError
 from rigd.journal import Journal
 from rigd.mocks.world import World
 from rigd.safety import Latch, Safety
-from rigd.server import Peer, Server
+from rigd.server import Peer, Server, _jsonable
 
 log = logging.getLogger("rigd.daemon")
 
@@ -92,6 +94,7 @@ class Daemon:
         self.t_start = time.monotonic()
         self.loop_lag_s = 0.0
         self._emulators: Any = None
+        self._status_cache: tuple[int, float, bytes] | None = None
 
     # -- start-up -------------------------------------------------------------------------
     def _restore(self) -> None:
@@ -259,6 +262,19 @@ class Daemon:
             except (TimeoutError, DeviceError, OSError) as exc:
                 log.error("%s: still cannot open: %s", name, exc)
 
+    def status_json(self) -> bytes:
+        """The ``status`` result JSON-encoded, rebuilt at most once per control period or when
+        an event (a transition, a latch, progress) has happened since."""
+        now = time.monotonic()
+        key = self.events.version
+        cached = self._status_cache
+        if cached is not None and cached[0] == key and now - cached[1] < \
+                self.config.daemon.control_period_s:
+            return cached[2]
+        data = json.dumps(self.status(), separators=(",", ":"), default=_jsonable).encode()
+        self._status_cache = (key, now, data)
+        return data
+
     def status(self) -> dict[str, Any]:
         """The ``status`` reply."""
         assert self.cycle is not None
@@ -293,6 +309,9 @@ class Daemon:
     async def run(self, ready: asyncio.Event | None = None) -> None:
         """Serve until SIGTERM/SIGINT or :meth:`request_stop`. Raises RigError at start-up."""
         loop = asyncio.get_running_loop()
+        # Driver threads (one per bus) wait on I/O and then need the GIL back; the default
+        # 5 ms switch interval would add up to 5 ms per hand-over while the loop is busy.
+        sys.setswitchinterval(self.config.daemon.gil_switch_interval_s)
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError, RuntimeError):
                 loop.add_signal_handler(sig, self.request_stop, sig.name)
@@ -315,7 +334,7 @@ class Daemon:
             d = self.config.daemon
             self.server = Server(self.config.server, d.socket_path, int(d.socket_mode, 8),
                                  self.handle, self.estop, self.events.subscribe,
-                                 self.events.unsubscribe)
+                                 self.events.unsubscribe, self.status_json)
             await self.server.start()
             control = asyncio.create_task(self._control_loop(), name="control-loop")
             log.info("rigd %s serving %s (state %s)", __version__, d.socket_path,

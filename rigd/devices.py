@@ -22,9 +22,10 @@ from types import TracebackType
 from typing import Any, ClassVar, Self
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from rigd.errors import BackendUnavailable, StaleReading
+from rigd.settings import Settings
 
 
 class StopCategory(enum.IntEnum):
@@ -41,10 +42,8 @@ class StopCategory(enum.IntEnum):
     CONTROLLED_HOLD = 2
 
 
-class DeviceSettings(BaseModel):
+class DeviceSettings(Settings):
     """Settings every device section has; backends extend this model with their own keys."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
 
     driver: str
     #: Bound on every call to the device.
@@ -338,7 +337,7 @@ class DisplacementSensor(Device):
     async def read(self) -> Displacement:
         """One reading in metres; out-of-range or frozen readings raise DeviceFault."""
 
-    def note_motion(self, moving: bool) -> None:  # noqa: B027 - optional hook
+    def note_motion(self, moving: bool) -> None:
         """Tell the sensor whether the platform is moving, so an unchanging reading while it
         moves can be judged frozen (the ship's heave leaves no signal at rest)."""
 

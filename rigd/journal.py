@@ -82,14 +82,22 @@ class Journal:
             raise JournalError(f"journal folder {folder} is not writable by uid {os.getuid()}")
         if self.path.exists() and not os.access(self.path, os.R_OK | os.W_OK):
             raise JournalError(f"journal {self.path} is not readable and writable")
+        db: sqlite3.Connection | None = None
         try:
             db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
-            db.execute("PRAGMA journal_mode=WAL")
-            db.execute("PRAGMA synchronous=FULL")
+            # checks first, read-only: a file that is refused is left exactly as it was
             ok = db.execute("PRAGMA quick_check").fetchone()[0]
             if ok != "ok":
                 raise JournalError(f"journal {self.path} is corrupt ({ok}); move it away to "
                                    "start a new one (it is never replaced automatically)")
+            tables = {r[0] for r in db.execute(
+                "SELECT name FROM sqlite_master WHERE type='table'")} - {"sqlite_sequence"}
+            if tables and "meta" not in tables:
+                raise JournalError(f"journal {self.path} is an SQLite database but not a rigd "
+                                   f"journal (tables: {', '.join(sorted(tables))}); it is never "
+                                   "taken over")
+            db.execute("PRAGMA journal_mode=WAL")
+            db.execute("PRAGMA synchronous=FULL")
             db.executescript(_SCHEMA)
             row = db.execute("SELECT value FROM meta WHERE key='schema'").fetchone()
             if row is None:
@@ -98,8 +106,14 @@ class Journal:
                 raise JournalError(f"journal {self.path} has schema {row[0]}, this rigd "
                                    f"writes {SCHEMA_VERSION}")
         except sqlite3.DatabaseError as exc:
+            if db is not None:
+                db.close()
             raise JournalError(f"journal {self.path} cannot be used: {exc} (move it away to "
                                "start a new one; it is never replaced automatically)") from None
+        except JournalError:
+            if db is not None:
+                db.close()
+            raise
         self._db = db
 
     async def close(self) -> None:

@@ -53,6 +53,8 @@ class Peer:
 
 Handler = Callable[[str, dict[str, Any], Peer], Awaitable[dict[str, Any]]]
 EstopHandler = Callable[[Peer], Awaitable[dict[str, Any]]]
+#: The ``status`` result, already JSON-encoded (the daemon caches it; see Server.status_json).
+StatusJson = Callable[[], bytes]
 Subscribe = Callable[[], "asyncio.Queue[dict[str, Any] | None]"]
 Unsubscribe = Callable[["asyncio.Queue[dict[str, Any] | None]"], None]
 
@@ -68,8 +70,12 @@ class Server:
     """Serves the command protocol on a Unix socket."""
 
     def __init__(self, settings: ServerSettings, path: str, mode: int, handler: Handler,
-                 estop: EstopHandler, subscribe: Subscribe, unsubscribe: Unsubscribe) -> None:
+                 estop: EstopHandler, subscribe: Subscribe, unsubscribe: Unsubscribe,
+                 status_json: StatusJson | None = None) -> None:
         self.settings = settings
+        #: Fast path for ``status``: answered inline from pre-encoded bytes, so a client flood
+        #: of ``status`` costs a write per request and cannot starve the devices' I/O.
+        self.status_json = status_json
         self.path = path
         self.mode = mode
         self.handler = handler
@@ -102,14 +108,16 @@ class Server:
         os.chmod(self.path, self.mode)
 
     async def close(self) -> None:
-        """Stop accepting, drop every client, remove the socket file."""
-        if self._server is not None:
-            self._server.close()
-            for c in list(self._clients):
-                c.drop("daemon stopping")
-            with contextlib.suppress(Exception):
-                await asyncio.wait_for(self._server.wait_closed(), 2.0)
-            self._server = None
+        """Stop accepting, drop every client, remove the socket file (only if this server
+        bound it: a daemon that failed to start must not unlink another daemon's socket)."""
+        if self._server is None:
+            return
+        self._server.close()
+        for c in list(self._clients):
+            c.drop("daemon stopping")
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(self._server.wait_closed(), 2.0)
+        self._server = None
         with contextlib.suppress(FileNotFoundError):
             os.unlink(self.path)
 
@@ -170,7 +178,13 @@ class Client:
         """Queue one line; a client that lets its output pile up is dropped."""
         if self.closed:
             return
-        data = json.dumps(obj, separators=(",", ":"), default=_jsonable).encode() + b"\n"
+        self.send_bytes(json.dumps(obj, separators=(",", ":"), default=_jsonable).encode()
+                        + b"\n")
+
+    def send_bytes(self, data: bytes) -> None:
+        """Queue one encoded line (see :meth:`send`)."""
+        if self.closed:
+            return
         try:
             self.writer.write(data)
         except (ConnectionError, RuntimeError):
@@ -282,6 +296,11 @@ class Client:
             log.warning("estop from %s", self.peer)
             result = await self.server.estop(self.peer)
             self.send({"id": rid, "ok": True, "result": result})
+            return
+        if cmd == "status" and not args and self.server.status_json is not None:
+            rid_json = json.dumps(rid).encode()
+            self.send_bytes(b'{"id":' + rid_json + b',"ok":true,"result":'
+                            + self.server.status_json() + b"}\n")
             return
         log.info("%s from %s", cmd, self.peer)
         if cmd in PRIVILEGED and not self.server.allowed(self.peer):

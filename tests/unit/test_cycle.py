@@ -40,8 +40,6 @@ def fast_config(tmp: Path, **sim: Any) -> cfgmod.Config:
     data["sim"].update(sim)
     data["platform"]["drive_speed_m_s"] = 2.0
     data["platform"]["axis_speed_m_s"] = 0.5
-    data["servo_drives"]["feed"]["max_speed_m_s"] = 2.0
-    data["linear_axis"]["max_speed_m_s"] = 0.5
     # the state machine is under test here, not the drivers or the vision stage: the arm and
     # gripper are in-process mocks (the Dynamixel path has its own protocol and system tests)
     # and frames carry truth only
@@ -53,6 +51,11 @@ def fast_config(tmp: Path, **sim: Any) -> cfgmod.Config:
     data["gripper"] = {"driver": "mock", "estop_category": 2, "open_m": 0.06,
                        "closed_m": 0.02, "speed_m_s": 0.5}
     data["sim"]["emulators"] = {}
+    data["servo_drives"] = {"feed": {"driver": "mock", "estop_category": 1, "lower_m": 0.0,
+                                     "upper_m": 0.2, "max_speed_m_s": 2.0}}
+    data["linear_axis"] = {"driver": "mock", "estop_category": 1, "lower_m": 0.0,
+                           "upper_m": 0.05, "max_speed_m_s": 0.5}
+    data["displacement"] = {"driver": "mock", "range_min_m": -0.005, "range_max_m": 0.2}
     data["camera"].update(render=False, fps=60.0)
     data["localiser"] = {"driver": "mock", "timeout_s": 1.0}
     return cfgmod.parse(data, "fast-sim")

@@ -1,0 +1,65 @@
+"""The base of every settings model: unknown keys refused, and no lax type coercion.
+
+pydantic's lax mode would take the TOML string ``"0.5"`` for a number and ``true`` for a
+number, or ``"yes"`` for a flag. A config with such a value is wrong and must say so: this base
+refuses a string or a boolean where a number is expected and anything but a boolean where a
+flag is expected, with pydantic's usual per-key error. Lists still fill tuple fields and
+integers still fill float fields, as TOML gives them.
+"""
+
+from __future__ import annotations
+
+import enum
+import types
+import typing
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+from pydantic_core import InitErrorDetails
+
+
+def _kinds(annotation: Any) -> set[str]:
+    """What scalar kinds an annotation admits: "number", "bool", "other"."""
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        out: set[str] = set()
+        for a in typing.get_args(annotation):
+            if a is not type(None):
+                out |= _kinds(a)
+        return out
+    if origin is typing.Annotated:
+        return _kinds(typing.get_args(annotation)[0])
+    if annotation is bool:
+        return {"bool"}
+    if annotation in (int, float) or (isinstance(annotation, type)
+                                       and issubclass(annotation, enum.IntEnum)):
+        return {"number"}
+    return {"other"}
+
+
+class Settings(BaseModel):
+    """A frozen settings table with no unknown keys and no string-to-number coercion."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_lax_scalars(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        errors: list[InitErrorDetails] = []
+        for name, field in cls.model_fields.items():
+            key = field.alias or name
+            if key not in data:
+                continue
+            value = data[key]
+            kinds = _kinds(field.annotation)
+            if "other" in kinds:
+                continue
+            if kinds == {"number"} and isinstance(value, (str, bool)):
+                errors.append({"type": "float_type", "loc": (key,), "input": value})
+            elif kinds == {"bool"} and not isinstance(value, bool):
+                errors.append({"type": "bool_type", "loc": (key,), "input": value})
+        if errors:
+            raise ValidationError.from_exception_data(cls.__name__, errors)
+        return data
