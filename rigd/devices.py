@@ -417,6 +417,11 @@ REGISTRY: dict[tuple[str, str], str] = {
     ("servo_drive", "modbus"): "rigd.drivers.modbus:ModbusServoDrive",
     ("displacement", "modbus"): "rigd.drivers.modbus:ModbusDisplacementSensor",
     ("linear_axis", "canopen402"): "rigd.drivers.canopen402:Canopen402Axis",
+    ("camera", "realsense"): "rigd.drivers.camera_realsense:RealSenseCamera",
+    ("camera", "depthai"): "rigd.drivers.camera_depthai:DepthAiCamera",
+    ("camera", "opencv"): "rigd.drivers.camera_uvc:UvcCamera",
+    ("camera", "replay"): "rigd.drivers.camera_replay:ReplayCamera",
+    ("camera", "mock_rgbd"): "rigd.mocks.rgbd:MockRgbdCamera",
 }
 
 FAMILIES: dict[str, type[Device]] = {

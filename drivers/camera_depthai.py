@@ -1,0 +1,223 @@
+"""``driver = "depthai"``: Luxonis OAK cameras through DepthAI v3, a thin adapter.
+
+The pipeline: ``Camera`` on the colour socket (CAM_A) → ``requestOutput((w, h), BGR888i)``;
+the stereo pair (CAM_B, CAM_C) → ``StereoDepth`` with ``setDepthAlign(CAM_A)`` and
+``setOutputSize(w, h)``, so depth is aligned to colour at its size; both into a ``Sync`` node
+whose group is read from a host queue. Intrinsics come from the device calibration
+(``readCalibration().getCameraIntrinsics(CAM_A, w, h)`` and its distortion coefficients).
+
+Everything that turns DepthAI objects into rigd's is a pure function on objects shaped like
+depthai's (:class:`ImgFrameLike`, :class:`CalibrationLike`, typed with ``typing.Protocol``),
+tested without a device: :func:`intrinsics_from_calibration`, :func:`depth_to_m`,
+:func:`frame_from_messages`, :func:`map_error`. DepthAI stamps messages on the host's
+steady clock (``getTimestamp()``, a ``timedelta``), which on Linux is CLOCK_MONOTONIC, the
+clock of ``time.monotonic()``.
+
+Needs ``pip install rigd[depthai]``.
+"""
+
+from __future__ import annotations
+
+import datetime
+import time
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import numpy as np
+from pydantic import Field
+
+from rigd import devices as dev
+from rigd.drivers.camera_common import (
+    CameraSettings,
+    RawFrame,
+    StreamSource,
+    ThreadedCamera,
+    require,
+)
+from rigd.errors import ConfigError, DeviceError, DeviceFault, Disconnected
+
+#: Substrings of depthai's RuntimeError messages that mean the device link is gone
+#: (XLink errors, as depthai-core words them).
+DISCONNECT_MARKERS = ("X_LINK", "XLINK", "Communication exception", "device was disconnected",
+                      "Device already closed", "No available devices", "Couldn't find device")
+
+
+class ImgFrameLike(Protocol):
+    """The part of ``dai.ImgFrame`` the adapter uses."""
+
+    def getCvFrame(self) -> np.ndarray: ...
+
+    def getFrame(self) -> np.ndarray: ...
+
+    def getTimestamp(self) -> datetime.timedelta: ...
+
+    def getSequenceNum(self) -> int: ...
+
+    def getWidth(self) -> int: ...
+
+    def getHeight(self) -> int: ...
+
+
+class CalibrationLike(Protocol):
+    """The part of ``dai.CalibrationHandler`` the adapter uses."""
+
+    def getCameraIntrinsics(self, cameraId: Any, resizeWidth: int = -1,
+                            resizeHeight: int = -1) -> Sequence[Sequence[float]]: ...
+
+    def getDistortionCoefficients(self, cameraId: Any) -> Sequence[float]: ...
+
+
+def dai_module() -> Any:
+    """depthai, or BackendUnavailable naming ``pip install rigd[depthai]``."""
+    return require("depthai", "depthai", "DepthAI")
+
+
+def intrinsics_from_calibration(calib: CalibrationLike, socket: Any, width: int,
+                                height: int) -> dev.CameraIntrinsics:
+    """Colour intrinsics at ``width``×``height`` from the device calibration.
+
+    DepthAI gives 14 coefficients in OpenCV's order (k1 k2 p1 p2 k3 k4 k5 k6 s1–s4 τx τy):
+    plumb_bob when k4… are zero, else ``rational_polynomial`` with 8. Raises ConfigError for
+    a malformed matrix, a non-positive focal length, or thin-prism/tilt terms (unsupported).
+    """
+    K = np.asarray(calib.getCameraIntrinsics(socket, width, height), np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ConfigError(f"depthai: bad calibration intrinsics {K.tolist()}")
+    D = np.asarray(list(calib.getDistortionCoefficients(socket)), np.float64)
+    D = np.concatenate([D, np.zeros(max(0, 14 - D.size))])
+    if np.any(np.abs(D[8:14]) > 1e-9):
+        raise ConfigError("depthai: the calibration uses thin-prism or tilt distortion terms, "
+                          "which rigd does not support")
+    if np.any(np.abs(D[5:8]) > 1e-9):
+        return dev.CameraIntrinsics(width=width, height=height, K=K, D=D[:8].copy(),
+                                    distortion_model="rational_polynomial")
+    return dev.CameraIntrinsics(width=width, height=height, K=K, D=D[:5].copy())
+
+
+def depth_to_m(depth: np.ndarray, scale_m: float = 0.001) -> np.ndarray:
+    """DepthAI depth (uint16, mm) → float32 metres; 0 stays 0 (no depth). Raises
+    DeviceFault for another dtype or shape."""
+    d = np.asarray(depth)
+    if d.dtype != np.uint16 or d.ndim != 2:
+        raise DeviceFault("depthai", f"depth frame must be H×W uint16, got {d.dtype} {d.shape}")
+    return d.astype(np.float32) * np.float32(scale_m)
+
+
+def timestamp_s(ts: datetime.timedelta) -> float:
+    """A DepthAI host timestamp (steady clock, ``timedelta``) → ``time.monotonic()`` s."""
+    return ts.total_seconds()
+
+
+def frame_from_messages(color: ImgFrameLike, depth: ImgFrameLike | None,
+                        arrival_mono: float | None = None) -> RawFrame:
+    """A synchronised colour (+ aligned depth) pair → RawFrame.
+
+    Raises DeviceFault when the colour is not H×W×3 uint8 or the depth is not at the colour's
+    size (not aligned)."""
+    img = np.asarray(color.getCvFrame())
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+        raise DeviceFault("depthai", f"colour frame must be H×W×3 uint8 BGR, got "
+                                     f"{img.dtype} {img.shape}")
+    depth_m = None
+    if depth is not None:
+        depth_m = depth_to_m(depth.getFrame())
+        if depth_m.shape != img.shape[:2]:
+            raise DeviceFault("depthai", f"depth {depth_m.shape[::-1]} is not aligned to "
+                                         f"colour {img.shape[1::-1]}")
+    t = timestamp_s(color.getTimestamp())
+    if arrival_mono is not None:
+        t = min(t, arrival_mono)
+    return RawFrame(color=img, t=t, depth_m=depth_m,
+                    meta={"sequence": int(color.getSequenceNum())})
+
+
+def map_error(name: str, exc: BaseException) -> DeviceError:
+    """A depthai exception → Disconnected (link gone) or DeviceFault (anything else)."""
+    msg = f"{type(exc).__name__}: {exc}"
+    if any(m.lower() in str(exc).lower() for m in DISCONNECT_MARKERS):
+        return Disconnected(name, msg)
+    return DeviceFault(name, msg)
+
+
+class DepthAiSettings(CameraSettings):
+    """An OAK device: ``device_id`` (None = the first found), colour size and rate, whether
+    to stream stereo depth aligned to colour."""
+
+    device_id: str | None = None
+    width: int = Field(default=640, gt=0)
+    height: int = Field(default=480, gt=0)
+    fps: float = Field(default=30.0, gt=0, le=120)
+    depth: bool = True
+
+
+class DepthAiSource(StreamSource):
+    """The DepthAI v3 pipeline on a device (not runnable here: needs an OAK)."""
+
+    def __init__(self, name: str, s: DepthAiSettings) -> None:
+        self.name = name
+        self.s = s
+        self._pipeline: Any = None
+        self._queue: Any = None
+
+    def open(self) -> dev.CameraIntrinsics:
+        """Build and start the pipeline. Raises Disconnected (no device), DeviceFault,
+        ConfigError, BackendUnavailable."""
+        dai = dai_module()
+        s = self.s
+        try:
+            device = dai.Device(dai.DeviceInfo(s.device_id)) if s.device_id else dai.Device()
+            pipeline = dai.Pipeline(device)
+            cam = pipeline.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_A)
+            rgb = cam.requestOutput((s.width, s.height), dai.ImgFrame.Type.BGR888i, fps=s.fps)
+            sync = pipeline.create(dai.node.Sync)
+            rgb.link(sync.inputs["rgb"])
+            if s.depth:
+                left = pipeline.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_B)
+                right = pipeline.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_C)
+                stereo = pipeline.create(dai.node.StereoDepth)
+                left.requestOutput((640, 400), fps=s.fps).link(stereo.left)
+                right.requestOutput((640, 400), fps=s.fps).link(stereo.right)
+                stereo.setDepthAlign(dai.CameraBoardSocket.CAM_A)
+                stereo.setOutputSize(s.width, s.height)
+                stereo.depth.link(sync.inputs["depth"])
+            self._queue = sync.out.createOutputQueue()
+            calib = device.readCalibration()
+            intr = intrinsics_from_calibration(calib, dai.CameraBoardSocket.CAM_A, s.width,
+                                               s.height)
+            pipeline.start()
+        except RuntimeError as exc:
+            raise map_error(self.name, exc) from exc
+        self._pipeline = pipeline
+        return intr
+
+    def read(self, timeout_s: float) -> RawFrame | None:
+        """The next synchronised group or None. Raises Disconnected when the link is gone."""
+        try:
+            if self._pipeline is None or not self._pipeline.isRunning():
+                raise Disconnected(self.name, "DepthAI pipeline is not running")
+            group = self._queue.tryGet()
+            if group is None:
+                time.sleep(min(timeout_s, 0.005))
+                return None
+            color = group["rgb"]
+            depth = group["depth"] if self.s.depth else None
+        except RuntimeError as exc:
+            raise map_error(self.name, exc) from exc
+        return frame_from_messages(color, depth, time.monotonic())
+
+    def close(self) -> None:
+        """Stop the pipeline."""
+        if self._pipeline is not None:
+            p, self._pipeline = self._pipeline, None
+            p.stop()
+
+
+class DepthAiCamera(ThreadedCamera):
+    """An OAK RGB-D camera (see the module docstring)."""
+
+    Settings = DepthAiSettings
+
+    def make_source(self) -> StreamSource:
+        """A source over the configured device."""
+        assert isinstance(self.settings, DepthAiSettings)
+        return DepthAiSource(self.name, self.settings)

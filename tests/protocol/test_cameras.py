@@ -1,0 +1,497 @@
+"""Camera backends: each one's frame path and its stall / disconnect handling.
+
+- replay: a folder of PNGs with uint16 depth PNGs and a camera_info YAML;
+- opencv (UVC): a video file written here with cv2.VideoWriter, opened as a capture device;
+- realsense: the real pyrealsense2 frame path (align to colour, depth scale, intrinsics,
+  timestamps) over ``pyrealsense2.software_device`` with synthetic frames;
+- depthai: the pure conversion and error functions on objects shaped like depthai's.
+
+Stalls and disconnects are provoked, and the tests wait for their reports (never time them).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import datetime
+import itertools
+import shutil
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from rigd import devices as dev
+from rigd.calibration.camera import save_camera_info
+from rigd.drivers.camera_common import (
+    RawFrame,
+    StreamSource,
+    ThreadedCamera,
+    TimestampMapper,
+    wall_to_monotonic,
+)
+from rigd.drivers.camera_replay import ReplayCamera, ReplaySettings, ReplaySource
+from rigd.drivers.camera_uvc import UvcCamera, UvcSettings
+from rigd.errors import BackendUnavailable, ConfigError, DeviceFault, DeviceTimeout, Disconnected
+
+W, H = 64, 48
+INTR = dev.CameraIntrinsics(width=W, height=H, K=np.array([[60.0, 0, 31.5], [0, 60.0, 23.5],
+                                                            [0, 0, 1]]), D=np.zeros(5))
+
+
+async def _until(cond: Callable[[], bool], what: str, limit_s: float = 10.0) -> None:
+    """Wait until ``cond()`` holds (a generous bound only against hanging)."""
+    end = time.monotonic() + limit_s
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"gave up waiting for {what}")
+        await asyncio.sleep(0.01)
+
+
+def _kinds(cam: ThreadedCamera) -> list[str]:
+    return [k for _, k, _ in cam.events]
+
+
+def _recording(folder: Path, n: int = 5) -> Path:
+    folder.mkdir()
+    (folder / "depth").mkdir()
+    for i in range(n):
+        img = np.full((H, W, 3), 10 * i, np.uint8)
+        cv2.imwrite(str(folder / f"{i:04d}.png"), img)
+        cv2.imwrite(str(folder / "depth" / f"{i:04d}.png"), np.full((H, W), 500 + i, np.uint16))
+    save_camera_info(folder / "camera_info.yaml", INTR)
+    return folder
+
+
+# -- replay ------------------------------------------------------------------------------------
+
+async def test_replay_folder_frames_depth_and_end(tmp_path: Path) -> None:
+    rec = _recording(tmp_path / "rec")
+    cam = ReplayCamera("camera", ReplaySettings(driver="replay", path=str(rec), fps=200))
+    async with cam:
+        intr = cam.intrinsics()
+        assert (intr.width, intr.height) == (W, H) and intr.K[0, 0] == 60.0
+        frames = [await cam.capture() for _ in range(5)]
+        assert [f.seq for f in frames] == [1, 2, 3, 4, 5]
+        assert all(a.t < b.t for a, b in itertools.pairwise(frames))
+        assert frames[-1].t <= time.monotonic()
+        assert [int(f.color[0, 0, 0]) for f in frames] == [0, 10, 20, 30, 40]
+        assert frames[2].depth_m is not None and frames[2].depth_m.dtype == np.float32
+        assert frames[2].depth_m[0, 0] == pytest.approx(0.502)
+        assert frames[0].meta["source"] == "0000.png"
+        with pytest.raises(Disconnected, match="end of"):
+            await cam.capture()
+        assert "ended" in _kinds(cam)
+
+
+async def test_replay_loops(tmp_path: Path) -> None:
+    rec = _recording(tmp_path / "rec", 3)
+    cam = ReplayCamera("camera", ReplaySettings(driver="replay", path=str(rec), fps=500,
+                                                loop=True))
+    async with cam:
+        got = [int((await cam.capture()).meta["index"]) for _ in range(7)]
+    assert got[:3] == [0, 1, 2] and len(got) == 7 and set(got) == {0, 1, 2}
+
+
+class _Gate(StreamSource):
+    """Wraps a source; while ``paused`` is set it yields no frames (a stalled stream)."""
+
+    def __init__(self, inner: StreamSource, paused: threading.Event) -> None:
+        self.inner, self.paused = inner, paused
+
+    def open(self) -> dev.CameraIntrinsics:
+        return self.inner.open()
+
+    def read(self, timeout_s: float) -> RawFrame | None:
+        if self.paused.is_set():
+            time.sleep(min(timeout_s, 0.01))
+            return None
+        return self.inner.read(timeout_s)
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+class _GatedReplay(ReplayCamera):
+    paused = threading.Event()
+
+    def make_source(self) -> StreamSource:
+        return _Gate(super().make_source(), self.paused)
+
+
+async def test_replay_stall_is_reported_and_reopened(tmp_path: Path) -> None:
+    rec = _recording(tmp_path / "rec", 3)
+    s = ReplaySettings(driver="replay", path=str(rec), fps=200, loop=True, stall_s=0.15,
+                       reopen_backoff_s=0.02, timeout_s=0.1)
+    cam = _GatedReplay("camera", s)
+    cam.paused = threading.Event()
+    seen: list[str] = []
+    cam.on_event = lambda kind, msg: seen.append(kind)
+    async with cam:
+        await cam.capture()
+        cam.paused.set()
+        await _until(lambda: cam.reopens >= 1 and cam.stalls >= 1, "a stall and a reopen")
+        h = await cam.health()
+        assert not h.ok and "stalled" in (h.reason or "")
+        with pytest.raises(DeviceTimeout):
+            await cam.capture()
+        cam.paused.clear()
+        f = await cam.capture()
+        await _until(lambda: cam.cs.stall_s > time.monotonic() - f.t, "fresh frames")
+        assert (await cam.health()).ok
+    assert "stall" in seen and "reopen" in seen
+
+
+async def test_replay_disconnect_then_recovery(tmp_path: Path) -> None:
+    rec = _recording(tmp_path / "rec", 4)
+    s = ReplaySettings(driver="replay", path=str(rec), fps=100, loop=True, stall_s=0.3,
+                       reopen_backoff_s=0.02, reopen_backoff_max_s=0.05, timeout_s=0.5)
+    cam = ReplayCamera("camera", s)
+    async with cam:
+        await cam.capture()
+        backup = tmp_path / "backup"
+        shutil.move(str(rec), str(backup))  # the "device" goes away mid-stream
+        await _until(lambda: "disconnect" in _kinds(cam), "the disconnect report")
+        with pytest.raises(Disconnected):
+            await cam.capture()
+        assert not (await cam.health()).ok
+        shutil.move(str(backup), str(rec))  # and comes back
+        await _until(lambda: "recovered" in _kinds(cam), "recovery")
+        assert (await cam.capture()).color is not None
+
+
+async def test_replay_errors(tmp_path: Path) -> None:
+    cam = ReplayCamera("camera", ReplaySettings(driver="replay", path=str(tmp_path / "none")))
+    with pytest.raises(Disconnected, match="not found"):
+        await cam.open()
+    rec = _recording(tmp_path / "rec", 2)
+    save_camera_info(rec / "camera_info.yaml", dev.CameraIntrinsics(
+        width=32, height=24, K=INTR.K, D=INTR.D))
+    cam = ReplayCamera("camera", ReplaySettings(driver="replay", path=str(rec)))
+    with pytest.raises(Disconnected, match="frame 0 is 64×48"):
+        await cam.open()
+    with pytest.raises(ValueError, match="extra"):
+        ReplaySettings.model_validate({"driver": "replay", "path": "x", "bogus": 1})
+    src = ReplaySource("camera", ReplaySettings(driver="replay", path=str(rec),
+                                                depth_path=str(tmp_path / "nodepth")))
+    with pytest.raises(ConfigError, match="depth folder not found"):
+        src.open()
+
+
+# -- UVC through OpenCV ------------------------------------------------------------------------
+
+def _video(path: Path, n: int = 12) -> Path:
+    wr = cv2.VideoWriter(str(path), cv2.VideoWriter.fourcc(*"MJPG"), 30.0, (W, H))
+    assert wr.isOpened()
+    for i in range(n):
+        wr.write(np.full((H, W, 3), 15 * i, np.uint8))
+    wr.release()
+    return path
+
+
+async def test_uvc_frames_then_stall_at_end_and_reopen(tmp_path: Path) -> None:
+    vid = _video(tmp_path / "cam.avi")
+    save_camera_info(tmp_path / "cam.yaml", INTR)
+    s = UvcSettings(driver="opencv", device=str(vid), camera_file=str(tmp_path / "cam.yaml"),
+                    stall_s=0.15, reopen_backoff_s=0.02, timeout_s=1.0)
+    cam = UvcCamera("camera", s)
+    async with cam:
+        assert cam.intrinsics().width == W
+        f1, f2 = await cam.capture(), await cam.capture()
+        assert f1.color is not None and f1.color.shape == (H, W, 3) and f2.seq > f1.seq
+        assert f1.t < f2.t <= time.monotonic()
+        # the file ends: grabs fail, which is a stall; the reopen starts it again
+        await _until(lambda: cam.stalls >= 1 and cam.reopens >= 1, "a stall and a reopen")
+        assert (await cam.capture()).color is not None
+
+
+async def test_uvc_disconnect_and_size_mismatch(tmp_path: Path) -> None:
+    vid = _video(tmp_path / "cam.avi", 4)
+    save_camera_info(tmp_path / "cam.yaml", INTR)
+    s = UvcSettings(driver="opencv", device=str(vid), camera_file=str(tmp_path / "cam.yaml"),
+                    stall_s=0.1, reopen_backoff_s=0.02, reopen_backoff_max_s=0.05)
+    cam = UvcCamera("camera", s)
+    async with cam:
+        vid.unlink()  # unplugged: the stream runs dry and the device cannot be reopened
+        await _until(lambda: "disconnect" in _kinds(cam), "the disconnect report")
+        with pytest.raises(Disconnected, match="cannot open video device"):
+            await cam.capture()
+    with pytest.raises(Disconnected):
+        await UvcCamera("camera", s).open()
+    _video(vid, 2)
+    save_camera_info(tmp_path / "small.yaml", dev.CameraIntrinsics(width=32, height=24,
+                                                                   K=INTR.K, D=INTR.D))
+    bad = UvcSettings(driver="opencv", device=str(vid), camera_file=str(tmp_path / "small.yaml"))
+    with pytest.raises(ConfigError, match="calibrated for 32×24"):
+        await UvcCamera("camera", bad).open()
+
+
+# -- RealSense over pyrealsense2.software_device -----------------------------------------------
+
+class _SoftRig:
+    """The 'hardware': a software device's frames pushed by a thread, its presence, a pause."""
+
+    def __init__(self) -> None:
+        self.present = True
+        self.paused = threading.Event()
+        self.sessions = 0
+
+
+def _soft_session_class() -> type:
+    rs = pytest.importorskip("pyrealsense2")
+    from rigd.drivers.camera_realsense import RsSession
+
+    class SoftSession(RsSession):
+        """A software device (depth fx 50 px, colour fx 60 px, 1 mm units) streaming 1.000 +
+        k/1000 m of depth and grey k colour at ~60 Hz into a syncer."""
+
+        def __init__(self, rig: _SoftRig) -> None:
+            self.rig = rig
+            self._stop = threading.Event()
+            self._thread: threading.Thread | None = None
+
+        def start(self) -> tuple[Any, float]:
+            if not self.rig.present:
+                from rigd.errors import Disconnected as Disc
+
+                raise Disc("camera", "no RealSense device (No device connected)")
+            self.rig.sessions += 1
+            sd = rs.software_device()
+            ds, cs = sd.add_sensor("Depth"), sd.add_sensor("Color")
+
+            def stream(kind: Any, uid: int, fx: float, bpp: int, fmt: Any) -> Any:
+                i = rs.intrinsics()
+                i.width, i.height, i.fx, i.fy, i.ppx, i.ppy = W, H, fx, fx, 31.5, 23.5
+                i.model, i.coeffs = rs.distortion.none, [0.0] * 5
+                v = rs.video_stream()
+                v.type, v.index, v.uid, v.width, v.height = kind, 0, uid, W, H
+                v.fps, v.bpp, v.fmt, v.intrinsics = 30, bpp, fmt, i
+                return v
+
+            dp = ds.add_video_stream(stream(rs.stream.depth, 0, 50.0, 2, rs.format.z16))
+            cp = cs.add_video_stream(stream(rs.stream.color, 1, 60.0, 3, rs.format.bgr8))
+            ds.add_read_only_option(rs.option.depth_units, 0.001)
+            ex = rs.extrinsics()
+            ex.rotation, ex.translation = [1, 0, 0, 0, 1, 0, 0, 0, 1], [0.0, 0.0, 0.0]
+            dp.register_extrinsics_to(cp, ex)
+            sd.create_matcher(rs.matchers.dlr_c)
+            self.sync = rs.syncer()
+            ds.open(dp)
+            cs.open(cp)
+            ds.start(self.sync)
+            cs.start(self.sync)
+            self._dev, self._sensors, self._profiles = sd, (ds, cs), (dp, cp)
+            self._thread = threading.Thread(target=self._push, daemon=True)
+            self._thread.start()
+            intr = cp.as_video_stream_profile().get_intrinsics()
+            return intr, float(ds.as_depth_sensor().get_depth_scale())
+
+        def _push(self) -> None:
+            ds, cs = self._sensors
+            dp, cp = self._profiles
+            keep: list[np.ndarray] = []
+            k = 0
+            while not self._stop.wait(1 / 60):
+                if self.rig.paused.is_set() or not self.rig.present:
+                    continue
+                k += 1
+                ts = time.time() * 1000.0
+                for sensor, prof, data, bpp in (
+                        (ds, dp, np.full((H, W), 1000 + k % 100, np.uint16), 2),
+                        (cs, cp, np.full((H, W, 3), k % 250, np.uint8), 3)):
+                    keep.append(data)
+                    f = rs.software_video_frame()
+                    f.pixels, f.bpp, f.stride = data, bpp, bpp * W
+                    f.timestamp, f.domain = ts, rs.timestamp_domain.system_time
+                    f.frame_number, f.profile = k, prof.as_video_stream_profile()
+                    sensor.on_video_frame(f)
+                del keep[:-20]
+
+        def wait(self, timeout_ms: int) -> Any | None:
+            ok, fs = self.sync.try_wait_for_frames(timeout_ms)
+            return fs if ok else None
+
+        def connected(self) -> bool:
+            return self.rig.present
+
+        def stop(self) -> None:
+            self._stop.set()
+            if self._thread is not None:
+                self._thread.join(2.0)
+            for s in self._sensors:
+                s.stop()
+                s.close()
+
+    return SoftSession
+
+
+def _soft_camera(rig: _SoftRig, **kw: Any) -> Any:
+    from rigd.drivers.camera_realsense import RealSenseCamera, RealSenseSettings
+
+    session_cls = _soft_session_class()
+
+    class SoftRealSense(RealSenseCamera):
+        def make_session(self) -> Any:
+            return session_cls(rig)
+
+    return SoftRealSense("camera", RealSenseSettings(driver="realsense", **kw))
+
+
+async def test_realsense_frame_path_over_software_device() -> None:
+    rig = _SoftRig()
+    cam = _soft_camera(rig, timeout_s=1.0)
+    async with cam:
+        intr = cam.intrinsics()
+        assert intr.K[0, 0] == pytest.approx(60.0) and (intr.width, intr.height) == (W, H)
+        frames = [await cam.capture() for _ in range(4)]
+        for f in frames:
+            assert f.color.shape == (H, W, 3) and f.depth_m.shape == (H, W)
+            d = f.depth_m[H // 2, W // 2]
+            assert 1.0 <= d <= 1.1  # 1 mm units → metres, aligned to the colour stream
+            assert f.meta["timestamp_domain"] == "system_time"
+            assert time.monotonic() - 1.0 < f.t <= time.monotonic()
+        assert all(a.t <= b.t and a.seq < b.seq for a, b in itertools.pairwise(frames))
+
+
+async def test_realsense_stall_reopen_and_disconnect() -> None:
+    rig = _SoftRig()
+    cam = _soft_camera(rig, stall_s=0.2, reopen_backoff_s=0.02, reopen_backoff_max_s=0.05,
+                       timeout_s=1.0)
+    async with cam:
+        await cam.capture()
+        rig.paused.set()
+        await _until(lambda: cam.stalls >= 1 and cam.reopens >= 1, "a stall and a reopen")
+        assert rig.sessions >= 2
+        rig.paused.clear()
+        await _until(lambda: "recovered" in _kinds(cam) or cam.stalls >= 1, "frames")
+        assert (await cam.capture()).depth_m is not None
+        rig.present = False  # unplugged
+        await _until(lambda: "disconnect" in _kinds(cam), "the disconnect report")
+        with pytest.raises(Disconnected, match=r"removed|No device"):
+            await cam.capture()
+
+
+def test_realsense_conversions_and_missing_sdk(monkeypatch: pytest.MonkeyPatch) -> None:
+    from rigd.drivers import camera_realsense as crs
+
+    class Intr:
+        width, height, fx, fy, ppx, ppy = 640, 480, 615.0, 616.0, 320.0, 240.0
+        model = "distortion.inverse_brown_conrady"
+        coeffs = (0.01, -0.02, 0.001, 0.002, 0.003)
+
+    ci = crs.intrinsics_from_rs(Intr())
+    assert ci.K[1, 1] == 616.0 and ci.D.tolist() == list(Intr.coeffs)
+    Intr.model = "distortion.kannala_brandt4"
+    with pytest.raises(ConfigError, match="kannala_brandt4"):
+        crs.intrinsics_from_rs(Intr())
+    m = TimestampMapper()
+    assert crs.frame_time(5000.0, "hardware_clock", 100.0, m) == pytest.approx(100.0)
+    assert crs.frame_time(5100.0, "hardware_clock", 100.2, m) == pytest.approx(100.1)
+    monkeypatch.setitem(sys.modules, "pyrealsense2", None)
+    with pytest.raises(BackendUnavailable, match=r"pip install rigd\[realsense\]"):
+        crs.rs_module()
+
+
+def test_timestamp_helpers() -> None:
+    m = TimestampMapper(reset_s=1.0)
+    assert m.map(10.0, 50.03) == pytest.approx(50.03)
+    assert m.map(10.1, 50.12) == pytest.approx(50.12)  # less delayed: offset shrinks
+    assert m.map(10.2, 50.25) == pytest.approx(50.22)  # this one arrived late
+    assert m.map(0.0, 51.0) == pytest.approx(51.0)  # the device clock reset
+    assert wall_to_monotonic(99.5, 1000.0, wall_now=100.0, mono_now=1000.0) == 999.5
+    assert wall_to_monotonic(101.0, 1000.0, wall_now=100.0, mono_now=1000.0) == 1000.0
+
+
+# -- DepthAI: pure conversions on depthai-shaped objects ---------------------------------------
+
+class FakeImgFrame:
+    def __init__(self, data: np.ndarray, ts_s: float, seq: int = 7) -> None:
+        self.data, self.ts, self.seq = data, ts_s, seq
+
+    def getCvFrame(self) -> np.ndarray:
+        return self.data
+
+    def getFrame(self) -> np.ndarray:
+        return self.data
+
+    def getTimestamp(self) -> datetime.timedelta:
+        return datetime.timedelta(seconds=self.ts)
+
+    def getSequenceNum(self) -> int:
+        return self.seq
+
+    def getWidth(self) -> int:
+        return int(self.data.shape[1])
+
+    def getHeight(self) -> int:
+        return int(self.data.shape[0])
+
+
+class FakeCalibration:
+    def __init__(self, coeffs: list[float]) -> None:
+        self.coeffs = coeffs
+        self.asked: tuple[Any, int, int] | None = None
+
+    def getCameraIntrinsics(self, cameraId: Any, resizeWidth: int = -1,
+                            resizeHeight: int = -1) -> list[list[float]]:
+        self.asked = (cameraId, resizeWidth, resizeHeight)
+        s = resizeWidth / 1920
+        return [[1500.0 * s, 0.0, 960.0 * s], [0.0, 1500.0 * s, 540.0 * s], [0.0, 0.0, 1.0]]
+
+    def getDistortionCoefficients(self, cameraId: Any) -> list[float]:
+        return self.coeffs
+
+
+def test_depthai_intrinsics_from_calibration() -> None:
+    from rigd.drivers.camera_depthai import intrinsics_from_calibration
+
+    cal = FakeCalibration([0.1, -0.05, 0.001, 0.002, 0.01] + [0.0] * 9)
+    ci = intrinsics_from_calibration(cal, "CAM_A", 640, 360)
+    assert cal.asked == ("CAM_A", 640, 360)
+    assert ci.K[0, 0] == pytest.approx(500.0) and ci.K[0, 2] == pytest.approx(320.0)
+    assert ci.distortion_model == "plumb_bob" and ci.D.tolist() == [0.1, -0.05, 0.001, 0.002,
+                                                                     0.01]
+    rat = intrinsics_from_calibration(FakeCalibration([0.1, 0, 0, 0, 0, 0.2, 0, 0] + [0.0] * 6),
+                                      "CAM_A", 640, 360)
+    assert rat.distortion_model == "rational_polynomial" and rat.D.size == 8
+    with pytest.raises(ConfigError, match="thin-prism"):
+        intrinsics_from_calibration(FakeCalibration([0.0] * 8 + [0.1] + [0.0] * 5), "CAM_A",
+                                    640, 360)
+
+
+def test_depthai_frame_conversion_and_errors() -> None:
+    from rigd.drivers.camera_depthai import depth_to_m, frame_from_messages, map_error
+
+    color = FakeImgFrame(np.zeros((H, W, 3), np.uint8), ts_s=123.25, seq=9)
+    depth = FakeImgFrame(np.full((H, W), 750, np.uint16), ts_s=123.25)
+    raw = frame_from_messages(color, depth, arrival_mono=200.0)
+    assert raw.t == 123.25 and raw.meta["sequence"] == 9
+    assert raw.depth_m is not None and raw.depth_m[3, 3] == pytest.approx(0.75)
+    assert frame_from_messages(color, None, arrival_mono=100.0).t == 100.0
+    with pytest.raises(DeviceFault, match="not aligned"):
+        frame_from_messages(color, FakeImgFrame(np.zeros((10, 10), np.uint16), 1.0))
+    with pytest.raises(DeviceFault, match="uint8 BGR"):
+        frame_from_messages(FakeImgFrame(np.zeros((H, W), np.uint8), 1.0), None)
+    with pytest.raises(DeviceFault, match="uint16"):
+        depth_to_m(np.zeros((4, 4), np.float32))
+    gone = map_error("camera", RuntimeError(
+        "Communication exception - possible device error/misconfiguration. Original message "
+        "'Couldn't read data from stream: 'rgb' (X_LINK_ERROR)'"))
+    assert isinstance(gone, Disconnected)
+    assert isinstance(map_error("camera", RuntimeError("bad config")), DeviceFault)
+
+
+async def test_depthai_missing_sdk_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    from rigd.drivers.camera_depthai import DepthAiCamera, DepthAiSettings
+
+    monkeypatch.setitem(sys.modules, "depthai", None)
+    cam = DepthAiCamera("camera", DepthAiSettings(driver="depthai", open_timeout_s=2.0))
+    with pytest.raises(BackendUnavailable, match=r"pip install rigd\[depthai\]"):
+        await cam.open()
+    with pytest.raises(Disconnected, match="not open"):
+        await cam.capture()
