@@ -131,7 +131,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     setup_logging("warning")
     try:
         return asyncio.run(_demo(args.config, args.quiet))
-    except (RigError, OSError) as exc:
+    except (RigError, OSError, ImportError) as exc:
         print(f"rigd demo: {exc}", file=sys.stderr)
         return EXIT_REFUSED
 

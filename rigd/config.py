@@ -14,6 +14,7 @@ Device tables: ``[arm]``, ``[gripper]``, ``[base]``, ``[camera]``, ``[localiser]
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.resources
 import math
 import tomllib
@@ -28,10 +29,12 @@ from rigd.errors import BackendUnavailable, ConfigError
 from rigd.mocks.world import SimSettings
 from rigd.settings import Settings
 
-#: States whose duration the cycle bounds; the keys of ``[cycle.timeouts_s]``.
+#: States whose duration the cycle bounds; the keys of ``[cycle.timeouts_s]`` (ship profile,
+#: then the ugv profile's own).
 CYCLE_STATES = (
     "ACQUIRE", "LOCALISE", "PLAN", "APPROACH", "PLACE", "RELEASE", "RETRACT", "INSERT",
     "CHARGING", "WITHDRAW", "RETRIEVE", "STOW",
+    "ALIGN_BASE", "DETECT", "POSE", "DOCK", "UNDOCK",
 )
 
 #: Top-level tables that hold exactly one device, and their device family.
@@ -47,9 +50,6 @@ SINGLE_DEVICES = {
 }
 #: Tables of named devices (``[servo_drives.feed]``) and their family.
 MULTI_DEVICES = {"servo_drives": "servo_drive"}
-#: Devices the ship profile needs.
-SHIP_REQUIRED = ("arm", "gripper", "camera", "localiser", "linear_axis", "displacement",
-                 "charger")
 
 
 class _Model(Settings):
@@ -100,7 +100,7 @@ class ServerSettings(_Model):
 class CycleSettings(_Model):
     """``[cycle]``: the charge cycle's pace and bounds."""
 
-    profile: Literal["ship"] = "ship"
+    profile: Literal["ship", "ugv"] = "ship"
     #: Period at which states poll their devices.
     poll_period_s: float = Field(default=0.02, gt=0, le=1.0)
     #: LOCALISE: the pose must stay within these bounds over the window to count as steady.
@@ -206,6 +206,8 @@ class Config:
     sim: SimSettings | None
     devices: dict[str, DeviceSpec]
     raw: dict[str, Any]
+    #: ``[ugv]`` (rigd.ugv.UgvSettings) for the ugv profile, else None.
+    ugv: Any = None
 
     def with_overrides(self, socket_path: str | None = None,
                        state_dir: str | None = None) -> Config:
@@ -217,14 +219,16 @@ class Config:
             update["state_dir"] = state_dir
         if not update:
             return self
-        return Config(self.path, self.daemon.model_copy(update=update), self.server, self.cycle,
-                      self.plan, self.platform, self.sim, self.devices, self.raw)
+        return dataclasses.replace(self, daemon=self.daemon.model_copy(update=update))
 
 
-def _describe(err: dict[str, Any]) -> str:
+def _describe(err: dict[str, Any], model: type[BaseModel] | None = None) -> str:
     typ = err.get("type", "")
     msg = str(err.get("msg", "invalid"))
     if typ == "extra_forbidden":
+        loc = err.get("loc", ())
+        if model is not None and len(loc) == 1:
+            return f"unknown key (keys: {', '.join(sorted(model.model_fields))})"
         return "unknown key"
     if typ == "missing":
         return "missing key"
@@ -242,7 +246,7 @@ def _validate(model: type[BaseModel], data: Any, path: str, section: str) -> Any
             loc = ".".join(str(p) for p in err.get("loc", ()))
             key = f"{section}.{loc}" if loc else section
             lines.append(f"{path}: [{section}] {key.removeprefix(section + '.')}: "
-                         f"{_describe(dict(err))}")
+                         f"{_describe(dict(err), model)}")
         raise ConfigError("\n".join(lines)) from None
 
 
@@ -263,7 +267,7 @@ def _device(path: str, section: str, family: str, table: Any) -> DeviceSpec:
 
 def parse(data: dict[str, Any], path: str = "<config>") -> Config:
     """Validate a decoded TOML document. Raises ConfigError naming the key."""
-    known = {"daemon", "server", "cycle", "plan", "platform", "sim", *SINGLE_DEVICES,
+    known = {"daemon", "server", "cycle", "plan", "platform", "sim", "ugv", *SINGLE_DEVICES,
              *MULTI_DEVICES}
     for key in data:
         if key not in known:
@@ -289,19 +293,38 @@ def parse(data: dict[str, Any], path: str = "<config>") -> Config:
         sim=_validate(SimSettings, data["sim"], path, "sim") if "sim" in data else None,
         devices=devices,
         raw=data,
+        ugv=_ugv(data, path),
     )
     _cross_check(cfg)
     return cfg
 
 
+def _ugv(data: dict[str, Any], path: str) -> Any:
+    """The ``[ugv]`` table, validated by the ugv profile's own settings model."""
+    if "ugv" not in data:
+        return None
+    from rigd.ugv import UgvSettings
+
+    return _validate(UgvSettings, data["ugv"], path, "ugv")
+
+
 def _cross_check(cfg: Config) -> None:
     path = cfg.path
-    if cfg.cycle.profile == "ship":
-        for name in SHIP_REQUIRED:
-            if name not in cfg.devices:
-                raise ConfigError(f"{path}: [{name}]: missing table (the ship profile needs it)")
-        if cfg.plan is None:
-            raise ConfigError(f"{path}: [plan]: missing table (the ship profile needs it)")
+    from rigd.cycle import load_profile
+
+    try:
+        profile = load_profile(cfg.cycle.profile)
+    except ImportError as exc:
+        raise ConfigError(f"{path}: [cycle] profile: {cfg.cycle.profile!r} is not "
+                          f"available ({exc})") from None
+    for name in profile.devices:
+        if name not in cfg.devices:
+            raise ConfigError(f"{path}: [{name}]: missing table (the {profile.name} profile "
+                              "needs it)")
+    if cfg.plan is None and profile.name == "ship":
+        raise ConfigError(f"{path}: [plan]: missing table (the ship profile needs it)")
+    if cfg.ugv is None and profile.name == "ugv":
+        raise ConfigError(f"{path}: [ugv]: missing table (the ugv profile needs it)")
     drives = {n.split(".", 1)[1] for n in cfg.devices if n.startswith("servo_drives.")}
     for key in ("connect_positions_m", "home_positions_m"):
         names = set(getattr(cfg.platform, key))

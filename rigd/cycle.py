@@ -79,6 +79,50 @@ UNDO_PATH = frozenset({WITHDRAW, RETRIEVE, STOW})
 STATES = (IDLE, *NEXT.keys(), ESTOPPED, FAULT)
 
 
+Handler = Callable[["Cycle"], Awaitable[None]]
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A cycle profile as tables: its first state, forward and undo transitions, handlers.
+
+    ``undo[s]`` is the first state of the undo path from ``s`` (``IDLE``: nothing to undo);
+    the undo path then follows ``next``. States in ``undo_path`` are the undo path itself:
+    abort there changes nothing."""
+
+    name: str
+    first: str
+    next: dict[str, str]
+    undo: dict[str, str]
+    handlers: dict[str, Handler]
+    undo_path: frozenset[str]
+    #: Device sections the profile needs.
+    devices: tuple[str, ...]
+
+    @property
+    def states(self) -> tuple[str, ...]:
+        """Every state of the profile, IDLE first."""
+        return (IDLE, *self.next)
+
+
+#: Where each profile lives (imported when a config asks for it).
+PROFILES: dict[str, str] = {"ship": "rigd.cycle:SHIP", "ugv": "rigd.ugv:UGV"}
+
+
+def load_profile(name: str) -> Profile:
+    """The profile called ``name``. Raises ConfigError for an unknown one."""
+    import importlib
+
+    try:
+        module, _, attr = PROFILES[name].partition(":")
+    except KeyError:
+        raise ConfigError(f"unknown cycle profile {name!r} (profiles: "
+                          f"{', '.join(PROFILES)})") from None
+    prof = getattr(importlib.import_module(module), attr)
+    assert isinstance(prof, Profile)
+    return prof
+
+
 @dataclass(frozen=True)
 class Transition:
     """One row of the transition table."""
@@ -88,13 +132,14 @@ class Transition:
     target: str
 
 
-def transition_table() -> list[Transition]:
-    """The whole state machine as rows (documentation and tests read it)."""
-    rows = [Transition(IDLE, "start", ACQUIRE)]
-    rows += [Transition(s, "done", n) for s, n in NEXT.items()]
-    rows += [Transition(s, "abort", u) for s, u in UNDO.items()]
-    rows += [Transition(s, "fail", u) for s, u in UNDO.items()]
-    for s in (IDLE, *NEXT):
+def transition_table(profile: Profile | None = None) -> list[Transition]:
+    """The whole state machine of a profile (default ship) as rows (docs and tests read it)."""
+    p = profile or SHIP
+    rows = [Transition(IDLE, "start", p.first)]
+    rows += [Transition(s, "done", n) for s, n in p.next.items()]
+    rows += [Transition(s, "abort", u) for s, u in p.undo.items()]
+    rows += [Transition(s, "fail", u) for s, u in p.undo.items()]
+    for s in (IDLE, *p.next):
         rows.append(Transition(s, "estop", ESTOPPED))
         rows.append(Transition(s, "fault", FAULT))
     rows.append(Transition(FAULT, "estop", ESTOPPED))
@@ -212,7 +257,8 @@ class Cycle:
         safety.on_latch.append(self._on_latch)
         #: Joint targets of the present plan (preplace, near, place), rad.
         self.joint_plan: dict[str, np.ndarray] = {}
-        self.planner = make_planner(config)
+        self.profile = load_profile(config.cycle.profile)
+        self.planner = make_planner(config) if self.profile.name == "ship" else None
         #: Simulation only: the world's true placement error (m, rad) of the plug tip now.
         self.truth_placement: Callable[[], tuple[float, float] | None] | None = None
         self.pose: dev.PoseEstimate | None = None
@@ -251,9 +297,16 @@ class Cycle:
             raise CommandError("bad_args", f"profile {profile!r} is not configured "
                                f"(this station runs {self.cfg.profile!r})")
         cycle = await self.journal.begin_cycle(profile)
+        if self.safety.latch is not None or self.running or self.held is not None:
+            # an estop (or another start) came in while the journal was writing
+            reason = (self.safety.latch.reason if self.safety.latch is not None
+                      else "another command moved the rig first")
+            await self.journal.end_cycle(cycle, "estopped" if self.safety.latch is not None
+                                         else "aborted", reason, {}, [])
+            raise Latched(f"not started: {reason}")
         self.record = CycleRecord(cycle, profile, time.monotonic())
         self.undoing = False
-        self.task = asyncio.create_task(self._run(ACQUIRE, "start command"),
+        self.task = asyncio.create_task(self._run(self.profile.first, "start command"),
                                         name=f"cycle-{cycle}")
         return cycle
 
@@ -269,7 +322,8 @@ class Cycle:
                                       recovery=True)
             self.undoing = True
             self.state = held
-            self.task = asyncio.create_task(self._run(UNDO[held], f"{reason} (from held {held})"),
+            self.task = asyncio.create_task(self._run(self.profile.undo[held],
+                                                      f"{reason} (from held {held})"),
                                             name=f"recovery-{cycle}")
             return {"undo_from": held, "cycle": cycle}
         if not self.running:
@@ -290,7 +344,8 @@ class Cycle:
         self.undoing = True
         if self.record is not None:
             self.record.faults.append(f"abort in {state}: {reason}")
-        self.task = asyncio.create_task(self._run(UNDO[state], f"{reason} in {state}"),
+        self.task = asyncio.create_task(self._run(self.profile.undo[state],
+                                                  f"{reason} in {state}"),
                                         name=f"undo-{self.record.cycle if self.record else 0}")
 
     def _on_latch(self, latch: Latch) -> None:
@@ -325,7 +380,7 @@ class Cycle:
         try:
             while state != IDLE:
                 await self._enter(state, why)
-                handler = HANDLERS[state]
+                handler = self.profile.handlers[state]
                 limit = self.cfg.timeout(state)
                 bound = asyncio.timeout(limit)
                 try:
@@ -336,7 +391,7 @@ class Cycle:
                         raise  # a device's own timeout (DeviceTimeout), not the state's
                     raise CycleError(state, f"did not finish within {limit:.1f} s") from None
                 why = "done"
-                state = NEXT[state]
+                state = self.profile.next[state]
             await self._enter(IDLE, why)
             rec = self.record
             self.record = None
@@ -357,7 +412,7 @@ class Cycle:
     async def _failed(self, state: str, exc: RigError) -> None:
         is_device = isinstance(exc, DeviceError)
         timed_out = isinstance(exc, CycleError) and "did not finish" in exc.reason
-        if is_device or timed_out or self.undoing or UNDO[state] == state:
+        if is_device or timed_out or self.undoing or self.profile.undo[state] == state:
             device = exc.device if isinstance(exc, DeviceError) else None
             await self.safety.fault(device, str(exc), state)
             return
@@ -366,7 +421,8 @@ class Cycle:
         if self.record is not None:
             self.record.faults.append(str(exc))
         self.undoing = True
-        self.task = asyncio.create_task(self._run(UNDO[state], f"{state} failed: {exc}"))
+        self.task = asyncio.create_task(self._run(self.profile.undo[state],
+                                                  f"{state} failed: {exc}"))
 
     async def _enter(self, state: str, reason: str) -> None:
         prev = self.state
@@ -792,3 +848,8 @@ HANDLERS: dict[str, Callable[[Cycle], Awaitable[None]]] = {
     RELEASE: _release, RETRACT: _retract, INSERT: _insert, CHARGING: _charging,
     WITHDRAW: _withdraw, RETRIEVE: _retrieve, STOW: _stow,
 }
+
+SHIP = Profile("ship", ACQUIRE, NEXT, UNDO, HANDLERS, UNDO_PATH,
+               ("arm", "gripper", "camera", "localiser", "linear_axis", "displacement",
+                "charger"))
+

@@ -88,7 +88,8 @@ class Journal:
             # checks first, read-only: a file that is refused is left exactly as it was
             ok = db.execute("PRAGMA quick_check").fetchone()[0]
             if ok != "ok":
-                raise JournalError(f"journal {self.path} is corrupt ({ok}); move it away to "
+                first = str(ok).splitlines()[0] if str(ok) else "?"
+                raise JournalError(f"journal {self.path} is corrupt ({first}); move it away to "
                                    "start a new one (it is never replaced automatically)")
             tables = {r[0] for r in db.execute(
                 "SELECT name FROM sqlite_master WHERE type='table'")} - {"sqlite_sequence"}

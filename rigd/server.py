@@ -298,6 +298,7 @@ class Client:
             self.send({"id": rid, "ok": True, "result": result})
             return
         if cmd == "status" and not args and self.server.status_json is not None:
+            log.debug("status from %s", self.peer)  # debug: status is polled
             rid_json = json.dumps(rid).encode()
             self.send_bytes(b'{"id":' + rid_json + b',"ok":true,"result":'
                             + self.server.status_json() + b"}\n")

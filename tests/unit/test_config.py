@@ -1,0 +1,230 @@
+"""rigd.config: every shipped config loads; every kind of bad config is a ConfigError that names
+the file, the ``[section] key`` and what was expected; ``rigd run --check-config``."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tomllib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from rigd import config as cfgmod
+from rigd.cycle import load_profile
+from rigd.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[2]
+SIM_TOML = REPO / "config" / "sim.toml"
+STATION_TOML = REPO / "config" / "station.example.toml"
+
+
+LoadBad = Callable[[dict[str, Any]], str]
+
+
+@pytest.fixture
+def load_bad(tmp_path: Path, tools: Any) -> LoadBad:
+    """``load_bad(overrides)``: sim.toml with ``overrides`` must not load; the message."""
+    def load(overrides: dict[str, Any]) -> str:
+        path = tools.write_config(tmp_path / "bad.toml", overrides)
+        with pytest.raises(ConfigError) as info:
+            cfgmod.load(path)
+        msg = str(info.value)
+        assert str(path) in msg, f"message does not name the file: {msg}"
+        return msg
+    return load
+
+
+# -- the helper the other tests build their configs with ------------------------------------
+def test_toml_writer_round_trips_sim_toml(tools: Any) -> None:
+    data = tools.sim_data()
+    assert tomllib.loads(tools.dumps_toml(data)) == data
+
+
+def test_merge_overrides_and_deletes(tools: Any) -> None:
+    base = {"a": {"x": 1, "y": 2}, "b": 3}
+    assert tools.merged(base, {"a": {"x": 9, "y": tools.DELETE}, "c": {"z": 1}}) == {
+        "a": {"x": 9}, "b": 3, "c": {"z": 1}}
+    assert base == {"a": {"x": 1, "y": 2}, "b": 3}
+
+
+# -- shipped configs ------------------------------------------------------------------------
+def test_sim_toml_loads() -> None:
+    cfg = cfgmod.load(SIM_TOML)
+    assert cfg.sim is not None
+    assert cfg.plan is not None
+    assert cfg.server.allow_daemon_user is True
+    for name in load_profile("ship").devices:
+        assert name in cfg.devices
+    assert "servo_drives.feed" in cfg.devices
+    assert cfg.sim.charge_time_s == pytest.approx(2.0)
+    assert cfg.cycle.timeout("CHARGING") == pytest.approx(30.0)
+
+
+def test_station_example_loads() -> None:
+    if not STATION_TOML.exists():
+        pytest.skip("config/station.example.toml not written yet")
+    try:
+        cfg = cfgmod.load(STATION_TOML)
+    except ConfigError as exc:
+        if "which is not installed" in str(exc):  # an optional SDK, or a driver not landed
+            pytest.skip(f"a backend of the example is not available here: {exc}")
+        raise
+    assert cfg.sim is None, "the station example describes real hardware, not the simulation"
+    assert cfg.devices
+
+
+def test_with_overrides_sets_socket_and_state_dir() -> None:
+    cfg = cfgmod.load(SIM_TOML).with_overrides("/tmp/x.sock", "/tmp/state")
+    assert cfg.daemon.socket_path == "/tmp/x.sock"
+    assert cfg.daemon.state_dir == "/tmp/state"
+
+
+# -- each kind of error ---------------------------------------------------------------------
+def test_wrong_type(load_bad: LoadBad) -> None:
+    msg = load_bad({"arm": {"timeout_s": "fast"}})
+    assert "[arm] timeout_s" in msg
+    assert "number" in msg and "'fast'" in msg
+
+
+def test_wrong_type_in_named_device(load_bad: LoadBad) -> None:
+    msg = load_bad({"servo_drives": {"feed": {"max_speed_m_s": [1, 2]}}})
+    assert "[servo_drives.feed] max_speed_m_s" in msg
+    assert "number" in msg
+
+
+def test_wrong_type_in_list(load_bad: LoadBad) -> None:
+    msg = load_bad({"server": {"allow_uids": ["root"]}})
+    assert "[server] allow_uids" in msg
+    assert "integer" in msg and "'root'" in msg
+
+
+def test_missing_key(load_bad: LoadBad, tools: Any) -> None:
+    msg = load_bad({"plan": {"home_joints_rad": tools.DELETE}})
+    assert "[plan] home_joints_rad" in msg
+    assert "missing" in msg
+
+
+def test_missing_driver(load_bad: LoadBad, tools: Any) -> None:
+    msg = load_bad({"arm": {"driver": tools.DELETE}})
+    assert "[arm] driver" in msg
+    assert "missing" in msg and "mock" in msg
+
+
+def test_missing_device_table(load_bad: LoadBad, tools: Any) -> None:
+    msg = load_bad({"charger": tools.DELETE})
+    assert "[charger]" in msg and "missing" in msg
+
+
+def test_unknown_driver(load_bad: LoadBad) -> None:
+    msg = load_bad({"gripper": {"driver": "warp"}})
+    assert "[gripper] driver" in msg and "warp" in msg
+
+
+@pytest.mark.parametrize("section,key", [("daemon", "bogus"), ("arm", "speed"),
+                                         ("sim", "gravity_m_s2")])
+def test_unknown_key(load_bad: LoadBad, section: str, key: str) -> None:
+    msg = load_bad({section: {key: 1}})
+    assert f"[{section}] {key}" in msg
+    assert "unknown key" in msg
+
+
+@pytest.mark.parametrize("section,key,value,expect", [
+    ("server", "max_clients", 0, "greater than or equal to 1"),
+    ("sim", "charge_time_s", -1.0, "greater than 0"),
+    ("arm", "timeout_s", 1000.0, "less than or equal to 30"),
+    ("daemon", "control_period_s", 0.0, "greater than 0"),
+    ("daemon", "socket_mode", "999", "octal"),
+    ("daemon", "log_level", "loud", "'debug'"),
+])
+def test_out_of_range(load_bad: LoadBad, section: str, key: str, value: Any, expect: str) -> None:
+    msg = load_bad({section: {key: value}})
+    assert f"[{section}] {key}" in msg
+    assert expect in msg
+    assert repr(value) in msg, f"message does not show the value given: {msg}"
+
+
+def test_unknown_state_in_timeouts(load_bad: LoadBad) -> None:
+    msg = load_bad({"cycle": {"timeouts_s": {"DANCE": 1.0}}})
+    assert "[cycle] timeouts_s" in msg
+    assert "DANCE" in msg and "CHARGING" in msg
+
+
+def test_unknown_table(load_bad: LoadBad) -> None:
+    msg = load_bad({"turbo": {"on": True}})
+    assert "[turbo]" in msg and "unknown table" in msg
+    assert "daemon" in msg  # lists the tables it expected
+
+
+def test_platform_positions_must_match_drives(load_bad: LoadBad) -> None:
+    msg = load_bad({"platform": {"connect_positions_m": {"feed": 0.1, "lift": 0.2}}})
+    assert "[platform] connect_positions_m" in msg and "feed" in msg
+
+
+def test_bad_toml(tmp_path: Path) -> None:
+    path = tmp_path / "broken.toml"
+    path.write_text(SIM_TOML.read_text(encoding="utf-8") + "\n[arm\ndriver = \n",
+                    encoding="utf-8")
+    with pytest.raises(ConfigError) as info:
+        cfgmod.load(path)
+    msg = str(info.value)
+    assert str(path) in msg and "TOML" in msg
+    assert "line" in msg  # tomllib says where
+
+
+def test_not_utf8(tmp_path: Path) -> None:
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(b"[daemon]\nsocket_path = \"/run/r\xe9gd.sock\"\n")
+    with pytest.raises(ConfigError) as info:
+        cfgmod.load(path)
+    assert str(path) in str(info.value) and "UTF-8" in str(info.value)
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    path = tmp_path / "nope.toml"
+    with pytest.raises(ConfigError) as info:
+        cfgmod.load(path)
+    assert str(path) in str(info.value)
+
+
+def test_several_errors_all_reported(load_bad: LoadBad) -> None:
+    msg = load_bad({"server": {"max_clients": 0, "bogus": 1}})
+    assert "[server] max_clients" in msg and "[server] bogus" in msg
+
+
+# Wrong types that pydantic's lax mode would turn into values (a quoted number, a word or a
+# number for a flag, a flag for a number) are refused by rigd.settings.Settings.
+@pytest.mark.parametrize("section,key,value", [
+    ("arm", "timeout_s", "0.5"),
+    ("server", "max_clients", "5"),
+    ("server", "allow_daemon_user", "yes"),
+    ("arm", "timeout_s", True),
+])
+def test_coercible_wrong_type_is_refused(load_bad: LoadBad, section: str, key: str,
+                                         value: Any) -> None:
+    msg = load_bad({section: {key: value}})
+    assert f"[{section}] {key}" in msg
+
+
+# -- rigd run --check-config ----------------------------------------------------------------
+def _check_config(path: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "rigd.cli", "run", "--check-config",
+                           "--config", str(path)], capture_output=True, text=True, timeout=60)
+
+
+def test_check_config_ok() -> None:
+    r = _check_config(SIM_TOML)
+    assert r.returncode == 0, r.stderr
+    assert "ok" in r.stdout and str(SIM_TOML) in r.stdout
+
+
+def test_check_config_bad_exits_2_with_the_message(tmp_path: Path, tools: Any) -> None:
+    path = tools.write_config(tmp_path / "bad.toml", {"linear_axis": {"max_speed_m_s": "quick"}})
+    r = _check_config(path)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    assert str(path) in r.stderr
+    assert "[linear_axis] max_speed_m_s" in r.stderr
+    assert "number" in r.stderr
+    assert "Traceback" not in r.stderr

@@ -1,0 +1,277 @@
+"""rigd.journal: refuses corrupt, foreign and unwritable journals without touching them; WAL
+with synchronous=FULL; history order and limits; the last rig state."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import os
+import random
+import sqlite3
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import pytest
+
+from rigd.errors import JournalError
+from rigd.journal import Journal
+
+NOBODY = 65534
+
+
+@pytest.fixture
+async def journal(tmp_path: Path) -> AsyncIterator[Journal]:
+    """An open journal in tmp_path."""
+    j = Journal(tmp_path / "journal.sqlite3")
+    j.open_sync()
+    yield j
+    await j.close()
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in folder.iterdir()}
+
+
+# -- refusing to open -----------------------------------------------------------------------
+def test_random_bytes_refused_and_left_alone(tmp_path: Path) -> None:
+    path = tmp_path / "journal.sqlite3"
+    path.write_bytes(random.Random(7).randbytes(16384))
+    before = _files(tmp_path)
+    j = Journal(path)
+    with pytest.raises(JournalError) as info:
+        j.open_sync()
+    assert str(path) in str(info.value)
+    assert "never replaced" in str(info.value)
+    assert _files(tmp_path) == before, "a refused journal was modified (or files were added)"
+
+
+def test_corrupt_pages_refused_and_left_alone(tmp_path: Path) -> None:
+    path = tmp_path / "journal.sqlite3"
+
+    async def fill() -> None:
+        j = Journal(path)
+        j.open_sync()
+        for _ in range(150):
+            c = await j.begin_cycle("ship")
+            await j.transition(c, "IDLE", "ACQUIRE", "x" * 200)
+        await j.close()
+
+    asyncio.run(fill())
+    data = bytearray(path.read_bytes())
+    rnd = random.Random(3)
+    for off in range(2 * 4096, len(data), 4096):  # keep the header page, spoil the others
+        data[off + 40:off + 400] = rnd.randbytes(360)
+    path.write_bytes(bytes(data))
+    before = _files(tmp_path)
+    with pytest.raises(JournalError) as info:
+        Journal(path).open_sync()
+    assert str(path) in str(info.value)
+    assert _files(tmp_path) == before
+
+
+def test_foreign_sqlite_database_refused_and_left_alone(tmp_path: Path) -> None:
+    path = tmp_path / "journal.sqlite3"
+    db = sqlite3.connect(path)
+    db.execute("CREATE TABLE recipes (name TEXT)")
+    db.execute("INSERT INTO recipes VALUES ('soup')")
+    db.commit()
+    db.close()
+    before = _files(tmp_path)
+    with pytest.raises(JournalError) as info:
+        Journal(path).open_sync()
+    assert str(path) in str(info.value) and "not a rigd journal" in str(info.value)
+    assert _files(tmp_path) == before
+    db = sqlite3.connect(path)
+    tables = {r[0] for r in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    db.close()
+    assert tables == {"recipes"}
+
+
+def test_other_schema_version_refused(tmp_path: Path) -> None:
+    path = tmp_path / "journal.sqlite3"
+    j = Journal(path)
+    j.open_sync()
+    assert j._db is not None
+    j._db.execute("UPDATE meta SET value='99' WHERE key='schema'")
+    j._close()
+    with pytest.raises(JournalError) as info:
+        Journal(path).open_sync()
+    assert "schema 99" in str(info.value)
+
+
+def test_missing_folder(tmp_path: Path) -> None:
+    folder = tmp_path / "no" / "such"
+    with pytest.raises(JournalError) as info:
+        Journal(folder / "journal.sqlite3").open_sync()
+    assert str(folder) in str(info.value) and "does not exist" in str(info.value)
+    assert not folder.exists(), "the journal created its folder instead of refusing"
+
+
+def _open_as_nobody(path: Path) -> tuple[int, str]:
+    """Open a journal at ``path`` in a forked child that dropped to uid nobody (root writes
+    anywhere, so only an unprivileged process sees the check). Returns (exit code, message)."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        code = 0
+        try:
+            os.close(r)
+            os.setgroups([])
+            os.setgid(NOBODY)
+            os.setuid(NOBODY)
+            try:
+                Journal(path).open_sync()
+                msg = "opened"
+            except JournalError as exc:
+                msg, code = str(exc), 7
+            os.write(w, msg.encode())
+        except BaseException as exc:
+            os.write(w, repr(exc).encode())
+            code = 1
+        finally:
+            os._exit(code)
+    os.close(w)
+    with os.fdopen(r, "rb") as f:
+        out = f.read().decode()
+    _, status = os.waitpid(pid, 0)
+    return os.waitstatus_to_exitcode(status), out
+
+
+def test_unwritable_folder(short_tmp: Path) -> None:
+    tmp_path = short_tmp  # /tmp/rigd-t-…: a path uid nobody can reach
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    if os.getuid() == 0:
+        # root may write anywhere: ask as an unprivileged user instead
+        os.chmod(tmp_path, 0o755)
+        os.chmod(folder, 0o755)
+        code, msg = _open_as_nobody(folder / "journal.sqlite3")
+        assert code == 7, msg
+    else:
+        os.chmod(folder, 0o500)
+        try:
+            with pytest.raises(JournalError) as info:
+                Journal(folder / "journal.sqlite3").open_sync()
+        finally:
+            os.chmod(folder, 0o700)
+        msg = str(info.value)
+    assert str(folder) in msg and "not writable" in msg
+    assert list(folder.iterdir()) == []
+
+
+def test_unwritable_file(short_tmp: Path) -> None:
+    tmp_path = short_tmp
+    path = tmp_path / "journal.sqlite3"
+    j = Journal(path)
+    j.open_sync()
+    j._close()
+    os.chmod(path, 0o444)
+    if os.getuid() == 0:
+        os.chmod(tmp_path, 0o777)  # the folder is writable; the file is not
+        code, msg = _open_as_nobody(path)
+        assert code == 7, msg
+    else:
+        with pytest.raises(JournalError) as info:
+            Journal(path).open_sync()
+        msg = str(info.value)
+    assert str(path) in msg
+
+
+# -- durability settings --------------------------------------------------------------------
+async def test_wal_and_synchronous_full(journal: Journal) -> None:
+    db = journal._db
+    assert db is not None
+    assert db.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert db.execute("PRAGMA synchronous").fetchone()[0] == 2  # FULL
+    other = sqlite3.connect(journal.path)  # WAL is a property of the file, not the connection
+    try:
+        assert other.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    finally:
+        other.close()
+
+
+async def test_a_write_that_returned_is_visible_to_another_reader(journal: Journal) -> None:
+    cycle = await journal.begin_cycle("ship")
+    await journal.set_state("INSERT", cycle, None, None)
+    other = sqlite3.connect(journal.path)
+    try:
+        row = other.execute("SELECT state, cycle, running FROM rig_state").fetchone()
+    finally:
+        other.close()
+    assert row == ("INSERT", cycle, 1)
+
+
+# -- history --------------------------------------------------------------------------------
+async def test_history_newest_first_with_limit_and_before(journal: Journal) -> None:
+    numbers = []
+    for i in range(7):
+        c = await journal.begin_cycle("ship")
+        numbers.append(c)
+        if i < 6:
+            await journal.end_cycle(c, "completed" if i % 2 == 0 else "aborted", f"r{i}",
+                                    {"ACQUIRE": 0.1 * i, "CHARGING": 2.0}, [f"f{i}"] if i else [])
+    assert numbers == sorted(numbers) and len(set(numbers)) == 7
+    h = await journal.history()
+    assert [c["cycle"] for c in h] == numbers[::-1]
+    assert h[0]["outcome"] == "running" and h[0]["ended"] is None
+    assert h[1]["reason"] == "r5"
+    assert [c["outcome"] for c in h[1:]] == ["aborted", "completed"] * 3
+    assert h[1]["durations_s"] == {"ACQUIRE": pytest.approx(0.5), "CHARGING": 2.0}
+    assert h[1]["faults"] == ["f5"] and h[-1]["faults"] == []
+    assert all(c["profile"] == "ship" for c in h)
+    assert [c["cycle"] for c in await journal.history(3)] == numbers[:-4:-1]
+    assert [c["cycle"] for c in await journal.history(2, before=numbers[4])] == \
+        [numbers[3], numbers[2]]
+    assert await journal.history(5, before=numbers[0]) == []
+    assert len(await journal.history(1000)) == 7
+
+
+async def test_close_open_cycles(journal: Journal) -> None:
+    done = await journal.begin_cycle("ship")
+    await journal.end_cycle(done, "completed", "", {"STOW": 0.3}, [])
+    open_ = await journal.begin_cycle("ship")
+    await journal.close_open_cycles("fault", "the daemon ended during the cycle")
+    h = {c["cycle"]: c for c in await journal.history()}
+    assert h[open_]["outcome"] == "fault" and "ended during" in h[open_]["reason"]
+    assert h[done]["outcome"] == "completed" and h[done]["durations_s"] == {"STOW": 0.3}
+
+
+async def test_transitions_in_order(journal: Journal) -> None:
+    c = await journal.begin_cycle("ship")
+    path = ["IDLE", "ACQUIRE", "LOCALISE", "PLAN"]
+    for a, b in itertools.pairwise(path):
+        await journal.transition(c, a, b, "done")
+    await journal.transition(None, "PLAN", "FAULT", "other cycle")
+    tr = await journal.transitions(c)
+    assert [(t["from"], t["to"]) for t in tr] == list(itertools.pairwise(path))
+    assert [t["t"] for t in tr] == sorted(t["t"] for t in tr)
+
+
+async def test_last_state_survives_reopen(tmp_path: Path) -> None:
+    path = tmp_path / "journal.sqlite3"
+    j = Journal(path)
+    j.open_sync()
+    assert j.last_state_sync() is None
+    c = await j.begin_cycle("ship")
+    await j.set_state("CHARGING", c, {"kind": "fault", "reason": "x", "device": "arm"},
+                      "CHARGING", running=False)
+    await j.close()
+    j2 = Journal(path)
+    j2.open_sync()
+    try:
+        last = j2.last_state_sync()
+        assert last is not None
+        assert last["state"] == "CHARGING" and last["cycle"] == c
+        assert last["latched"] == {"kind": "fault", "reason": "x", "device": "arm"}
+        assert last["held"] == "CHARGING" and last["running"] is False
+    finally:
+        await j2.close()
+
+
+async def test_write_after_close_is_a_journal_error(tmp_path: Path) -> None:
+    j = Journal(tmp_path / "journal.sqlite3")
+    j.open_sync()
+    j._pool.submit(j._close).result()
+    with pytest.raises(JournalError):
+        await j.begin_cycle("ship")
+    await j.close()
