@@ -23,6 +23,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 import dynamixel_sdk as sdk
+
 from rigd.drivers import dynamixel as dxl
 from rigd.drivers import dynamixel_tables as T
 from rigd.mocks.dynamixel_emu import DynamixelEmulator, EmulatedServo

@@ -63,10 +63,10 @@ from typing import Any, ClassVar, Literal, TypeVar
 import dynamixel_sdk as sdk
 import serial
 from pydantic import Field, model_validator
-from rigd.drivers import dynamixel_tables as T
-from rigd.drivers.dynamixel_tables import ControlTable, OperatingMode
 
 from rigd import devices as dev
+from rigd.drivers import dynamixel_tables as T
+from rigd.drivers.dynamixel_tables import ControlTable, OperatingMode
 from rigd.errors import (
     ConfigError,
     DeviceError,
