@@ -417,6 +417,7 @@ REGISTRY: dict[tuple[str, str], str] = {
     ("servo_drive", "modbus"): "rigd.drivers.modbus:ModbusServoDrive",
     ("displacement", "modbus"): "rigd.drivers.modbus:ModbusDisplacementSensor",
     ("linear_axis", "canopen402"): "rigd.drivers.canopen402:Canopen402Axis",
+    ("charger", "timer"): "rigd.drivers.charger_timer:TimerCharger",
     ("camera", "realsense"): "rigd.drivers.camera_realsense:RealSenseCamera",
     ("camera", "depthai"): "rigd.drivers.camera_depthai:DepthAiCamera",
     ("camera", "opencv"): "rigd.drivers.camera_uvc:UvcCamera",
