@@ -130,7 +130,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
     """``rigd demo``: one full simulated charge cycle through the socket."""
     setup_logging("warning")
     try:
-        return asyncio.run(_demo(args.config, args.quiet))
+        config = args.config
+        if config is None and args.profile == "ugv":
+            from rigd import config as cfgmod
+
+            config = str(cfgmod.embedded_path("sim-ugv.toml"))
+        return asyncio.run(_demo(config, args.quiet))
     except (RigError, OSError, ImportError) as exc:
         print(f"rigd demo: {exc}", file=sys.stderr)
         return EXIT_REFUSED
@@ -183,7 +188,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     r.add_argument("--check-config", action="store_true", help="validate the config and exit")
     r.add_argument("--log-level", choices=["debug", "info", "warning", "error"])
     d = sub.add_parser("demo", help="run one full simulated charge cycle")
-    d.add_argument("--config", help="simulation config (default: the embedded sim.toml)")
+    d.add_argument("--config", help="simulation config (default: the embedded sim.toml, or "
+                   "sim-ugv.toml with --profile ugv)")
+    d.add_argument("--profile", choices=["ship", "ugv"], default="ship",
+                   help="which charge cycle to run (default ship)")
     d.add_argument("--quiet", action="store_true")
     sub.add_parser("localise", help="localise the plate in images", add_help=False)
     pr = sub.add_parser("probe", help="scan a bus and list what answers", add_help=False)
