@@ -31,14 +31,19 @@ from pathlib import Path
 from rigd import config as cfgmod
 from rigd.client import RigClient
 from rigd.errors import CommandError
+from rigd.mocks.sim import with_mock_devices
 
 
-def bench_config(tmp: Path) -> Path:
+def bench_config(tmp: Path, drivers: bool) -> Path:
     data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
-    # the embedded sim (real drivers on their emulators, real localiser), a little faster
+    # the embedded sim (rendered frames, the real localiser, IK), a little faster; the devices
+    # are in-process mocks, or with --drivers the real drivers on their emulators
     data["plan"].update(velocity_scale=1.0, acceleration_scale=1.0)
     data["cycle"]["steady_window_s"] = 0.1
     data["sim"]["charge_time_s"] = 0.5
+    if not drivers:
+        data = with_mock_devices(data)
+    data["daemon"]["log_level"] = "error"
     path = tmp / "bench.toml"
     path.write_text(cfgmod.dump_toml(data))
     return path
@@ -134,10 +139,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--rounds", type=int, default=200)
     ap.add_argument("--flooders", type=int, default=20)
+    ap.add_argument("--drivers", action="store_true",
+                    help="every device through its real driver on its emulator")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="rigd-bench-") as tmpd:
         tmp = Path(tmpd)
-        cfg = bench_config(tmp)
+        cfg = bench_config(tmp, args.drivers)
         sock = str(tmp / "rigd.sock")
         proc = subprocess.Popen([sys.executable, "-m", "rigd.cli", "run", "--config", str(cfg),
                                  "--socket", sock, "--state-dir", str(tmp),
@@ -165,12 +172,13 @@ def main() -> int:
         finally:
             proc.terminate()
             proc.wait(10)
-    print(f"e-stop latency, {args.rounds} rounds, {args.flooders} clients flooding status, "
-          f"{wall:.0f} s, {os.cpu_count()} CPUs")
+    kind = "real drivers on emulators" if args.drivers else "in-process mock devices"
+    print(f"e-stop latency, {kind}, {args.rounds} rounds, {args.flooders} clients flooding "
+          f"status, {wall:.0f} s, {os.cpu_count()} CPUs")
     print("states hit: " + ", ".join(f"{k} {v}" for k, v in sorted(where.items())))
     print(f"{'measure':<44} {'p50':>8} {'p99':>8} {'max':>8}")
     for name, xs in [("line written -> every device acked (ms)", e2e),
-                     ("estop read -> every device acked (ms)", inside)]:
+                     ("estop read -> reply sent (ms)", inside)]:
         print(f"{name:<44} {statistics.median(xs):8.3f} {pct(xs, 99):8.3f} {max(xs):8.3f}")
     for name, xs in sorted(per_device.items()):
         label = f"  line written -> {name} acked (ms)"

@@ -29,6 +29,7 @@ from typing import Any
 
 from rigd import config as cfgmod
 from rigd.daemon import Daemon
+from rigd.mocks.sim import with_mock_devices
 from rigd.server import Peer
 
 ME = Peer(os.getpid(), os.getuid(), os.getgid())
@@ -41,19 +42,7 @@ def bench_config(tmp: Path, drivers: bool, heave_m: float, seed: int) -> cfgmod.
     data["sim"].update(charge_time_s=0.2, heave_amplitude_m=heave_m, seed=seed)
     data["plan"].update(velocity_scale=1.0, acceleration_scale=1.0)
     if not drivers:
-        arm = data["arm"]
-        data["arm"] = {"driver": "mock", "timeout_s": 0.5, "estop_category": 2,
-                       "joints": arm["joints"], "home_rad": data["plan"]["home_joints_rad"],
-                       "lower_rad": arm["lower_rad"], "upper_rad": arm["upper_rad"],
-                       "max_velocity_rad_s": arm["max_velocity_rad_s"]}
-        data["gripper"] = {"driver": "mock", "estop_category": 2, "open_m": 0.06,
-                           "closed_m": 0.02, "speed_m_s": 0.5}
-        data["sim"]["emulators"] = {}
-        data["servo_drives"] = {"feed": {"driver": "mock", "estop_category": 1, "lower_m": 0.0,
-                                         "upper_m": 0.2, "max_speed_m_s": 0.5}}
-        data["linear_axis"] = {"driver": "mock", "estop_category": 1, "lower_m": 0.0,
-                               "upper_m": 0.05, "max_speed_m_s": 0.1}
-        data["displacement"] = {"driver": "mock", "range_min_m": -0.005, "range_max_m": 0.2}
+        data = with_mock_devices(data)
     return cfgmod.parse(data, str(cfgmod.embedded_path("sim.toml")))
 
 

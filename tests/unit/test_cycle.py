@@ -21,6 +21,7 @@ from rigd import cycle as cy
 from rigd.daemon import Daemon
 from rigd.errors import CommandError, LocaliseError
 from rigd.mocks.devices import MockDevice
+from rigd.mocks.sim import with_mock_devices
 from rigd.mocks.world import World
 from rigd.server import Peer
 
@@ -43,19 +44,10 @@ def fast_config(tmp: Path, **sim: Any) -> cfgmod.Config:
     # the state machine is under test here, not the drivers or the vision stage: the arm and
     # gripper are in-process mocks (the Dynamixel path has its own protocol and system tests)
     # and frames carry truth only
-    arm = data["arm"]
-    data["arm"] = {"driver": "mock", "timeout_s": 0.5, "estop_category": 2,
-                   "joints": arm["joints"], "home_rad": data["plan"]["home_joints_rad"],
-                   "lower_rad": arm["lower_rad"], "upper_rad": arm["upper_rad"],
-                   "max_velocity_rad_s": [6.0] * 6}
-    data["gripper"] = {"driver": "mock", "estop_category": 2, "open_m": 0.06,
-                       "closed_m": 0.02, "speed_m_s": 0.5}
-    data["sim"]["emulators"] = {}
-    data["servo_drives"] = {"feed": {"driver": "mock", "estop_category": 1, "lower_m": 0.0,
-                                     "upper_m": 0.2, "max_speed_m_s": 2.0}}
-    data["linear_axis"] = {"driver": "mock", "estop_category": 1, "lower_m": 0.0,
-                           "upper_m": 0.05, "max_speed_m_s": 0.5}
-    data["displacement"] = {"driver": "mock", "range_min_m": -0.005, "range_max_m": 0.2}
+    data = with_mock_devices(data)
+    data["arm"]["max_velocity_rad_s"] = [6.0] * 6
+    data["servo_drives"]["feed"]["max_speed_m_s"] = 2.0
+    data["linear_axis"]["max_speed_m_s"] = 0.5
     data["camera"].update(render=False, fps=60.0)
     data["localiser"] = {"driver": "mock", "timeout_s": 1.0}
     return cfgmod.parse(data, "fast-sim")
