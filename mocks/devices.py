@@ -149,6 +149,23 @@ class MockDevice:
         """Clear the device's own fault report; an injected fault that persists stays."""
         await self._call("clear_fault")
 
+    # Defaults for the Device methods; a mock overrides those it does more in.
+    async def open(self) -> None:
+        """Attach to the world."""
+        await self._open()
+
+    async def close(self) -> None:
+        """Detach."""
+        await self._close()
+
+    async def stop(self, category: dev.StopCategory) -> None:
+        """Record the stop (nothing moves in this device)."""
+        await self._stop(category)
+
+    async def health(self) -> dev.Health:
+        """Healthy unless a fault is injected."""
+        return await self._health()
+
 
 # ---------------------------------------------------------------------------------------
 class MockArmSettings(MockSettings):
@@ -198,10 +215,6 @@ class MockArm(MockDevice, dev.Arm):
         await self._open()
         self._axes = self.world.add_joints(self.s.joints, self.s.home_rad, self.s.lower_rad,
                                            self.s.upper_rad)
-
-    async def close(self) -> None:
-        """Detach."""
-        await self._close()
 
     async def stop(self, category: dev.StopCategory) -> None:
         """Hold every joint where it is; category 0 also removes torque."""
@@ -278,18 +291,10 @@ class MockGripper(MockDevice, dev.Gripper):
         if self.world.plug_in_gripper():
             g.set_position(self.s.closed_m)
 
-    async def close(self) -> None:
-        """Detach."""
-        await self._close()
-
     async def stop(self, category: dev.StopCategory) -> None:
         """Hold the fingers where they are (the plug stays gripped)."""
         await self._stop(category)
         self.world.gripper.hold()
-
-    async def health(self) -> dev.Health:
-        """Healthy unless a fault is injected."""
-        return await self._health()
 
     async def grip(self) -> None:
         """Close the fingers; the world hands over the plug if it lies under them."""
@@ -335,10 +340,6 @@ class MockBase(MockDevice, dev.MobileBase):
         assert isinstance(self.settings, MockBaseSettings)
         return self.settings
 
-    async def open(self) -> None:
-        """Attach to the world."""
-        await self._open()
-
     async def close(self) -> None:
         """Detach (the base is stopped first by the context manager)."""
         await self._close()
@@ -347,10 +348,6 @@ class MockBase(MockDevice, dev.MobileBase):
         """Zero velocity."""
         await self._stop(category)
         self.world.base_command(0.0, 0.0)
-
-    async def health(self) -> dev.Health:
-        """Healthy unless a fault is injected."""
-        return await self._health()
 
     async def command(self, v_m_s: float, omega_rad_s: float) -> None:
         """Set the twist, clipped to the configured limits."""
@@ -396,18 +393,10 @@ class MockServoDrive(MockDevice, dev.ServoDrive):
         await self._open()
         self._axis = self.world.add_drive(self.name, 0.0, self.s.lower_m, self.s.upper_m)
 
-    async def close(self) -> None:
-        """Detach."""
-        await self._close()
-
     async def stop(self, category: dev.StopCategory) -> None:
         """Stop where it is."""
         await self._stop(category)
         self._axis.hold()
-
-    async def health(self) -> dev.Health:
-        """Healthy unless a fault is injected."""
-        return await self._health()
 
     async def move_to(self, position_m: float, speed_m_s: float) -> None:
         """Start a move (speed capped by config; outside the limits is an alarm)."""
@@ -460,10 +449,6 @@ class MockLinearAxis(MockDevice, dev.LinearAxis):
         await self._open()
         a = self.world.linear_axis
         a.lower, a.upper = self.s.lower_m, self.s.upper_m
-
-    async def close(self) -> None:
-        """Detach."""
-        await self._close()
 
     def _check_blocked(self) -> None:
         if self.world.blocked():
@@ -562,22 +547,6 @@ class MockDisplacementSensor(MockDevice, dev.DisplacementSensor):
         assert isinstance(self.settings, MockDisplacementSettings)
         return self.settings
 
-    async def open(self) -> None:
-        """Attach to the world."""
-        await self._open()
-
-    async def close(self) -> None:
-        """Detach."""
-        await self._close()
-
-    async def stop(self, category: dev.StopCategory) -> None:
-        """Nothing moves in a sensor; the stop is recorded."""
-        await self._stop(category)
-
-    async def health(self) -> dev.Health:
-        """Healthy unless a fault is injected."""
-        return await self._health()
-
     async def read(self) -> dev.Displacement:
         """The gap in metres; out of range raises DeviceFault."""
         await self._call("read")
@@ -597,14 +566,6 @@ class MockCharger(MockDevice, dev.Charger):
     def __init__(self, name: str, settings: dev.DeviceSettings, context: Any = None) -> None:
         super().__init__(name, settings, context)
         self._mock_init()
-
-    async def open(self) -> None:
-        """Attach to the world."""
-        await self._open()
-
-    async def close(self) -> None:
-        """Detach."""
-        await self._close()
 
     async def stop(self, category: dev.StopCategory) -> None:
         """Any stop cuts the charging power."""
@@ -688,10 +649,6 @@ class MockCamera(MockDevice, dev.Camera):
     async def close(self) -> None:
         """Stop the stream."""
         await self._close()
-
-    async def stop(self, category: dev.StopCategory) -> None:
-        """Nothing moves in a camera; the stop is recorded."""
-        await self._stop(category)
 
     async def health(self) -> dev.Health:
         """Healthy unless a fault is injected."""

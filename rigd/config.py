@@ -16,7 +16,9 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
+import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -366,39 +368,47 @@ def embedded_path(name: str = "sim.toml") -> Path:
     return Path(str(res))
 
 
+def _toml_key(key: str) -> str:
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
+
+
 def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
-    if isinstance(v, (int, float)):
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
         return repr(v)
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return json.dumps(v)  # JSON string escapes are valid TOML basic-string escapes
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
-    raise ConfigError(f"cannot write {type(v).__name__} to TOML")
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise ConfigError(f"cannot write {type(v).__name__} as TOML")
 
 
 def dump_toml(data: dict[str, Any]) -> str:
-    """Write a config document (tables of scalars, arrays and nested tables) as TOML.
+    """Write a config document as TOML (tables as ``[a.b]`` headers, scalars and arrays
+    inline); ``tomllib.loads(dump_toml(d)) == d``. Used by tools and tests that derive a config
+    from another. Raises ConfigError for a value TOML cannot hold."""
+    out: list[str] = []
 
-    Used by tools and tests that derive a config from another; ``load(dump_toml(d))``
-    gives ``d`` back."""
-    lines: list[str] = []
-
-    def table(prefix: str, d: dict[str, Any]) -> None:
-        scalars = {k: v for k, v in d.items() if not isinstance(v, dict)}
-        subs = {k: v for k, v in d.items() if isinstance(v, dict)}
+    def table(prefix: list[str], tbl: dict[str, Any]) -> None:
+        scalars = {k: v for k, v in tbl.items() if not isinstance(v, dict)}
+        subs = {k: v for k, v in tbl.items() if isinstance(v, dict)}
         if prefix and (scalars or not subs):
-            lines.append(f"[{prefix}]")
+            out.append("[" + ".".join(_toml_key(p) for p in prefix) + "]")
         for k, v in scalars.items():
-            lines.append(f"{k} = {_toml_value(v)}")
-        if prefix and scalars:
-            lines.append("")
+            out.append(f"{_toml_key(k)} = {_toml_value(v)}")
+        if scalars:
+            out.append("")
         for k, v in subs.items():
-            table(f"{prefix}.{k}" if prefix else k, v)
+            table([*prefix, k], v)
 
-    table("", data)
-    return "\n".join(lines) + "\n"
-
+    table([], data)
+    return "\n".join(out) + "\n"

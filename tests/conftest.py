@@ -17,9 +17,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
-import math
 import os
-import re
 import shutil
 import signal
 import socket
@@ -69,48 +67,7 @@ class _Delete:
 DELETE: Any = _Delete()
 
 
-def _toml_key(key: str) -> str:
-    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # JSON string escapes are valid TOML basic-string escapes
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(f"cannot write {type(v).__name__} as TOML")
-
-
-def dumps_toml(data: dict[str, Any]) -> str:
-    """A TOML document for ``data`` (tables as ``[a.b]`` headers, scalars and arrays inline)."""
-    out: list[str] = []
-
-    def table(prefix: list[str], tbl: dict[str, Any]) -> None:
-        scalars = {k: v for k, v in tbl.items() if not isinstance(v, dict)}
-        subs = {k: v for k, v in tbl.items() if isinstance(v, dict)}
-        if prefix and (scalars or not subs):
-            out.append("[" + ".".join(_toml_key(p) for p in prefix) + "]")
-        for k, v in scalars.items():
-            out.append(f"{_toml_key(k)} = {_toml_value(v)}")
-        if scalars:
-            out.append("")
-        for k, v in subs.items():
-            table([*prefix, k], v)
-
-    table([], data)
-    return "\n".join(out) + "\n"
+dumps_toml = cfgmod.dump_toml
 
 
 def merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
