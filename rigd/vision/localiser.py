@@ -6,7 +6,8 @@
 1. coarse: the detector's boxes (:mod:`rigd.vision.detect`);
 2. match: which boxes are which targets (:func:`rigd.vision.pose.match_targets`);
 3. fine: a sub-pixel ellipse per target, in ideal (undistorted) pixels
-   (:func:`rigd.vision.subpixel.refine_target`);
+   (:func:`rigd.vision.subpixel.refine_target`), then refined on the grey values
+   (:func:`rigd.vision.subpixel.fit_photometric`);
 4. pose: IPPE, both solutions LM-refined, the better kept; then the perspective bias of the
    ellipse centres is predicted from the pose and removed, and the pose refined again
    (``bias_iterations`` times); optionally a fit to all edge points; the symmetric layout's
@@ -21,7 +22,7 @@ import asyncio
 import concurrent.futures
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal, Self
 
@@ -47,6 +48,7 @@ from rigd.vision.subpixel import (
     TargetFit,
     centre_bias_px,
     distort_px,
+    fit_photometric,
     imaged_circle,
     refine_target,
     undistort_px,
@@ -91,19 +93,24 @@ class Pipeline:
 
     ``bias_iterations`` pose → bias → pose rounds remove the perspective bias of the centres;
     ``edge_refine`` adds a final fit of the pose to all edge points (slower, and on the
-    benchmark no better than the bias-corrected centres); ``limits`` bound what counts as a
-    plausible pose. Thread-safe for one call at a time.
+    benchmark no better than the bias-corrected centres); ``photometric`` refines each
+    target's ellipse on the grey values (:func:`~rigd.vision.subpixel.fit_photometric`)
+    after the Zernike fit (on the benchmark it cuts the translation p95 by about a third,
+    mostly in depth); ``limits`` bound what counts as a plausible pose. Thread-safe for one
+    call at a time.
     """
 
     def __init__(self, plate: Plate, detector: Detector | None = None, *,
                  limits: PoseLimits | None = None, bias_iterations: int = 2,
-                 max_size_mismatch: float = 0.3, edge_refine: bool = False) -> None:
+                 max_size_mismatch: float = 0.3, edge_refine: bool = False,
+                 photometric: bool = True) -> None:
         self.plate = plate
         self.detector = detector or ContourDetector()
         self.limits = limits or PoseLimits()
         self.bias_iterations = bias_iterations
         self.max_size_mismatch = max_size_mismatch
         self.edge_refine = edge_refine
+        self.photometric = photometric
 
     def coarse(self, image: np.ndarray, intrinsics: CameraIntrinsics) -> list[Detection]:
         """Coarse stage only: the detections in ``image``. Raises LocaliseError."""
@@ -146,7 +153,11 @@ class Pipeline:
         fits: list[TargetFit] = []
         for i, j in enumerate(match.detections):
             try:
-                fits.append(refine_target(grey, dets[j].box, K, D))
+                fit = refine_target(grey, dets[j].box, K, D)
+                if self.photometric:
+                    pf = fit_photometric(grey, fit.ellipse.C, K, D)
+                    fit = replace(fit, centre_px=pf.centre_px, ellipse=pf.ellipse)
+                fits.append(fit)
             except LocaliseError as exc:
                 raise LocaliseError(f"target {i}: {exc}") from exc
         t3 = time.perf_counter()

@@ -402,3 +402,177 @@ def centre_bias_px(K: np.ndarray, T_camera_plate: np.ndarray, centres_m: np.ndar
         C, p = imaged_circle(K, T_camera_plate, (float(c[0]), float(c[1])), radius_m)
         out[i] = np.asarray(conic_centre(C)) - p
     return out
+
+
+@dataclass(frozen=True)
+class PhotometricFit:
+    """Result of :func:`fit_photometric`: ellipse centre (ideal px), its conic, the 2×2
+    covariance of the centre (px²), the fitted dark and light grey levels, the edge blur
+    (Gaussian σ, px), the residual noise (grey) and the number of pixels used."""
+
+    centre_px: tuple[float, float]
+    ellipse: Ellipse
+    cov_px2: np.ndarray
+    dark_grey: float
+    light_grey: float
+    blur_px: float
+    noise_grey: float
+    n_pixels: int
+
+
+def _conic_to_centre_form(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Conic → (centre c, symmetric A) with the ellipse ``(x − c)ᵀ A (x − c) = 1``."""
+    A = C[:2, :2]
+    b = C[:2, 2]
+    c = -np.linalg.solve(A, b)
+    kappa = float(b @ c + C[2, 2])  # value of the conic at its centre
+    An = A / -kappa if kappa != 0 else np.zeros((2, 2))
+    if not np.all(np.linalg.eigvalsh(An) > 0):
+        raise LocaliseError("conic is not an ellipse")
+    return c, An
+
+
+def fit_photometric(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.ndarray, *,
+                    blur0_px: float = 1.0, iterations: int = 6, band_sigmas: float = 3.5,
+                    robust: float = 4.685) -> PhotometricFit:
+    """Maximum-likelihood refinement of one target's ellipse on the grey values themselves.
+
+    Every pixel within ``band_sigmas`` blur σ of the ellipse ``C0`` (ideal px of ``K``) is
+    modelled as a blurred step across the ellipse under a linear illumination gradient,
+    ``I = (a + (b − a) Φ(d / s)) (1 + gᵀ(x − x̄))``, with ``d`` the Sampson distance of the
+    pixel's ideal position to the ellipse, dark and light levels ``a``, ``b``, blur ``s``
+    (Gaussian σ including the pixel's area) and relative gradient ``g``; Gauss–Newton on all
+    of them (10 parameters), robustly weighted against
+    flakes, streaks and speckle (Huber, then from the fourth iteration Tukey's biweight, both
+    at ``robust`` × the residuals' robust σ; ``robust = 0`` turns the weighting off).
+    Unlike sub-pixel edge points, this uses every pixel of the edge profile with its proper
+    weight, and the profile's width is estimated rather than assumed, so it needs no
+    blur-factor correction; the Sampson distance's distortion of the profile is point-symmetric
+    about the centre and so leaves the centre unbiased. Raises LocaliseError if the fit fails.
+    """
+    h, w = grey.shape[:2]
+    c, A = _conic_to_centre_form(np.asarray(C0, np.float64))
+    ev = np.linalg.eigvalsh(A)
+    if ev[0] <= 0:
+        raise LocaliseError("conic is not an ellipse")
+    R0 = float(1.0 / math.sqrt(ev[0]))  # semi-major axis: the local length unit
+    margin = band_sigmas * max(blur0_px, 1.0) + 2.0
+    cd = distort_px(c[None], K, D)[0]
+    rr = R0 + margin + 2.0
+    x0, x1 = max(int(cd[0] - rr), 0), min(int(cd[0] + rr) + 2, w)
+    y0, y1 = max(int(cd[1] - rr), 0), min(int(cd[1] + rr) + 2, h)
+    if x1 - x0 < 6 or y1 - y0 < 6:
+        raise LocaliseError("target is at the image border")
+    uu, vv = np.meshgrid(np.arange(x0, x1), np.arange(y0, y1))
+    pix = np.stack([uu.ravel(), vv.ravel()], axis=1)
+    # preselect the band through the local affine model of the distortion (generous margin),
+    # then undistort only those pixels exactly
+    e = 2.0
+    cj = distort_px(np.array([c, c + np.array([e, 0.0]), c + np.array([0.0, e])]), K, D)
+    Jd = np.column_stack([cj[1] - cj[0], cj[2] - cj[0]]) / e
+    approx = (pix - cj[0]) @ np.linalg.inv(Jd).T + c
+    za = (approx - c) / R0
+    qa = za @ (A * R0 * R0)
+    da = (np.sum(za * qa, axis=1) - 1.0) / np.maximum(2.0 * np.hypot(qa[:, 0], qa[:, 1]),
+                                                      1e-12) * R0
+    pix = pix[np.abs(da) <= margin + 1.5]
+    und = undistort_px(pix.astype(np.float64), K, D)
+    # local coordinates in units of R0 about the initial centre
+    z0 = (und - c) / R0
+    An = A * R0 * R0
+    q = z0 @ An
+    F = np.sum(z0 * q, axis=1) - 1.0
+    G = 2.0 * np.hypot(q[:, 0], q[:, 1])
+    d0 = F / np.maximum(G, 1e-12) * R0
+    sel = np.abs(d0) <= margin
+    if sel.sum() < 30:
+        raise LocaliseError("too few pixels around the target")
+    X = z0[sel]
+    vals = np.asarray(grey[pix[sel, 1], pix[sel, 0]], np.float64)
+    d0 = d0[sel]
+    inner, outer = d0 < -1.5, d0 > 1.5
+    a = float(np.median(vals[inner])) if inner.sum() >= 5 else float(vals.min())
+    b = float(np.median(vals[outer])) if outer.sum() >= 5 else float(vals.max())
+    xm = X.mean(axis=0)
+    Xc = X - xm
+    # parameters: centre offset (2, R0 units), A (3), a, b, log s (s in R0 units), g (2)
+    p = np.array([0.0, 0.0, An[0, 0], An[0, 1], An[1, 1]])
+    ls = math.log(max(blur0_px, 0.3) / R0)
+    g = np.zeros(2)  # relative illumination gradient (per R0, along u, v)
+    wts = np.ones(len(vals))
+    H = np.eye(10)
+    sigma = 1.0
+    for it in range(iterations):
+        z = X - p[:2]
+        qx = p[2] * z[:, 0] + p[3] * z[:, 1]
+        qy = p[3] * z[:, 0] + p[4] * z[:, 1]
+        F = z[:, 0] * qx + z[:, 1] * qy - 1.0
+        qn = np.maximum(np.hypot(qx, qy), 1e-12)
+        G = 2.0 * qn
+        d = F / G
+        s = math.exp(ls)
+        t = d / s
+        Phi = 0.5 * (1.0 + _erf(t / math.sqrt(2.0)))
+        phi = np.exp(-0.5 * t * t) * (1.0 / math.sqrt(2.0 * math.pi))
+        light_f = 1.0 + g[0] * Xc[:, 0] + g[1] * Xc[:, 1]
+        base = a + (b - a) * Phi
+        res = vals - base * light_f
+        # ∂d/∂θ = ∂F/∂θ / G − F ∂G/∂θ / G²,  G = 2|q|, q = A z
+        fg = F / (G * G)
+        # centre: ∂F/∂c = −2q, ∂|q|/∂c = −A q / |q|
+        aqx = p[2] * qx + p[3] * qy
+        aqy = p[3] * qx + p[4] * qy
+        dcx = -2.0 * qx / G + fg * 2.0 * aqx / qn
+        dcy = -2.0 * qy / G + fg * 2.0 * aqy / qn
+        d11 = z[:, 0] ** 2 / G - fg * 2.0 * qx * z[:, 0] / qn
+        d12 = 2.0 * z[:, 0] * z[:, 1] / G - fg * 2.0 * (qx * z[:, 1] + qy * z[:, 0]) / qn
+        d22 = z[:, 1] ** 2 / G - fg * 2.0 * qy * z[:, 1] / qn
+        dm = (b - a) * phi / s * light_f
+        J = np.column_stack([dcx * dm, dcy * dm, d11 * dm, d12 * dm, d22 * dm,
+                             (1.0 - Phi) * light_f, Phi * light_f, -dm * d,
+                             base * Xc[:, 0], base * Xc[:, 1]])
+        sigma = max(1.4826 * float(np.median(np.abs(res))), 1e-3)
+        if robust > 0 and it > 0:
+            e = np.abs(res) / (robust * sigma)
+            if it >= 3:
+                wts = np.where(e < 1.0, (1.0 - e * e) ** 2, 0.0)
+            else:
+                wts = np.where(e <= 1.0, 1.0, 1.0 / np.maximum(e, 1e-12))
+        Jw = J * wts[:, None]
+        H = Jw.T @ J
+        try:
+            step = np.linalg.solve(H + np.diag(np.diag(H)) * 1e-9, Jw.T @ res)
+        except np.linalg.LinAlgError as exc:
+            raise LocaliseError("photometric fit is singular") from exc
+        if not np.all(np.isfinite(step)):
+            raise LocaliseError("photometric fit diverged")
+        step[7] = float(np.clip(step[7], -0.5, 0.5))
+        p += step[:5]
+        a += float(step[5])
+        b += float(step[6])
+        ls += float(step[7])
+        g += step[8:]
+        if abs(step[0]) + abs(step[1]) < 1e-6 and it > 0:
+            break
+    An = np.array([[p[2], p[3]], [p[3], p[4]]])
+    if np.linalg.eigvalsh(An)[0] <= 0 or not b > a:
+        raise LocaliseError("photometric fit found no dark ellipse")
+    centre = c + p[:2] * R0
+    A_px = An / (R0 * R0)
+    Cm = np.block([[A_px, (-A_px @ centre)[:, None]],
+                   [(-A_px @ centre)[None, :], np.array([[float(centre @ A_px @ centre) - 1]])]])
+    try:
+        cov = np.linalg.inv(H)[:2, :2] * sigma * sigma * R0 * R0
+    except np.linalg.LinAlgError:
+        cov = np.full((2, 2), np.nan)
+    return PhotometricFit(centre_px=(float(centre[0]), float(centre[1])),
+                          ellipse=Ellipse(Cm / np.linalg.norm(Cm)), cov_px2=cov,
+                          dark_grey=a, light_grey=b, blur_px=math.exp(ls) * R0,
+                          noise_grey=sigma, n_pixels=len(vals))
+
+
+def _erf(x: np.ndarray) -> np.ndarray:
+    """Vectorised error function (scipy's, imported lazily)."""
+    from scipy.special import erf
+
+    return np.asarray(erf(x))

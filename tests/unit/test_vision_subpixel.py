@@ -17,6 +17,7 @@ from rigd.vision.subpixel import (
     conic_centre,
     conic_distance,
     fit_ellipse_lsq,
+    fit_photometric,
     imaged_circle,
     refine_target,
     zernike_edges,
@@ -85,6 +86,43 @@ def test_subpixel_edges_on_rendered_discs(dist: float, tilt_deg: float, blur: fl
         assert abs(float(np.mean(d))) < 0.25
         err = np.hypot(*(np.asarray(fit.centre_px) - conic_centre(C_true)))
         assert err < 0.02 + 0.012 * noise
+
+
+@pytest.mark.parametrize(("dist", "tilt_deg", "blur", "weather"),
+                         [(0.6, 10, 0.7, "clear"), (1.4, 35, 1.1, "clear"),
+                          (1.3, 20, 1.0, "fog"), (1.2, 25, 0.9, "overcast")])
+def test_photometric_centres_on_rendered_discs(dist: float, tilt_deg: float, blur: float,
+                                               weather: str) -> None:
+    # the grey-value fit recovers the ellipse centre, and over several noisy renders it is
+    # no less precise than the Zernike-edge fit it starts from
+    T = plate_pose(dist, math.radians(tilt_deg), 0.3, 1.1, (-40, 25))
+    err_z, err_p = [], []
+    for seed in range(4):
+        img = render_scene(INTR, PLATE, SceneSpec(T, 10 + seed, weather=weather, blur_px=blur,
+                                                  noise_grey=3.0, distractors=0,
+                                                  fresh_noise=True)).image
+        grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+        for c in PLATE.targets_m:
+            C_true, _ = imaged_circle(K, T, c, PLATE.radius_m)
+            exact = np.asarray(conic_centre(C_true))
+            fit = refine_target(grey, _box(T, c), K, D)
+            pf = fit_photometric(grey, fit.ellipse.C, K, D)
+            assert 0.5 * blur < pf.blur_px < 2.0 * blur + 0.5
+            assert pf.light_grey > pf.dark_grey
+            assert np.all(np.linalg.eigvalsh(pf.cov_px2) > 0)
+            err_z.append(np.hypot(*(np.asarray(fit.centre_px) - exact)))
+            err_p.append(np.hypot(*(np.asarray(pf.centre_px) - exact)))
+    rms_z = float(np.sqrt(np.mean(np.square(err_z))))
+    rms_p = float(np.sqrt(np.mean(np.square(err_p))))
+    assert max(err_p) < 0.06
+    assert rms_p < 1.1 * rms_z + 0.003
+
+
+def test_photometric_rejects_non_ellipse() -> None:
+    grey = np.full((100, 100), 128, np.uint8)
+    hyperbola = np.array([[1.0, 0, -50], [0, -1.0, 50], [-50, 50, -100.0]])
+    with pytest.raises(LocaliseError):
+        fit_photometric(grey, hyperbola, K, D)
 
 
 def test_centre_bias_removed() -> None:
