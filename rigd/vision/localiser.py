@@ -103,8 +103,12 @@ class Pipeline:
     def __init__(self, plate: Plate, detector: Detector | None = None, *,
                  limits: PoseLimits | None = None, bias_iterations: int = 2,
                  max_size_mismatch: float = 0.3, edge_refine: bool = False,
-                 photometric: bool = True) -> None:
+                 photometric: bool = True, fine_workers: int = 2) -> None:
         self.plate = plate
+        #: The fine stage refines the targets on this many threads (its numpy and OpenCV
+        #: work releases the GIL); 1 runs them one after the other.
+        self.fine_workers = max(1, fine_workers)
+        self._pool: concurrent.futures.ThreadPoolExecutor | None = None
         self.detector = detector or ContourDetector()
         self.limits = limits or PoseLimits()
         self.bias_iterations = bias_iterations
@@ -150,16 +154,24 @@ class Pipeline:
         match = match_targets(rough, [d.diameter_px for d in dets], self.plate, K,
                               max_tilt_rad=self.limits.max_tilt_rad)
         t2 = time.perf_counter()
-        fits: list[TargetFit] = []
-        for i, j in enumerate(match.detections):
+        def refine(i: int, j: int) -> TargetFit:
             try:
                 fit = refine_target(grey, dets[j].box, K, D)
                 if self.photometric:
                     pf = fit_photometric(grey, fit.ellipse.C, K, D)
                     fit = replace(fit, centre_px=pf.centre_px, ellipse=pf.ellipse)
-                fits.append(fit)
+                return fit
             except LocaliseError as exc:
                 raise LocaliseError(f"target {i}: {exc}") from exc
+
+        jobs = list(enumerate(match.detections))
+        if self.fine_workers > 1 and len(jobs) > 1:
+            if self._pool is None:
+                self._pool = concurrent.futures.ThreadPoolExecutor(
+                    self.fine_workers, thread_name_prefix="vision-fine")
+            fits = list(self._pool.map(lambda ij: refine(*ij), jobs))
+        else:
+            fits = [refine(i, j) for i, j in jobs]
         t3 = time.perf_counter()
         obj = self.plate.points_m
         measured = np.array([f.centre_px for f in fits])
@@ -221,6 +233,8 @@ class MonoLocaliserSettings(DeviceSettings):
     max_radius_px: float = Field(default=120.0, gt=0)
     bias_iterations: int = Field(default=2, ge=0, le=5)
     edge_refine: bool = False
+    #: Threads of the fine stage (one target each at a time).
+    fine_workers: int = Field(default=2, ge=1, le=16)
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:
@@ -246,7 +260,7 @@ def build_pipeline(s: MonoLocaliserSettings) -> Pipeline:
     limits = PoseLimits(max_rms_px=s.max_rms_px, min_distance_m=s.min_distance_m,
                         max_distance_m=s.max_distance_m, max_tilt_rad=s.max_tilt_rad)
     return Pipeline(plate, detector, limits=limits, bias_iterations=s.bias_iterations,
-                    edge_refine=s.edge_refine)
+                    edge_refine=s.edge_refine, fine_workers=s.fine_workers)
 
 
 class MonoLocaliser(Localiser):
