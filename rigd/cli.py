@@ -118,7 +118,8 @@ async def _demo(config_path: str | None, quiet: bool) -> int:
                           f"{last['placement_error_deg']:.2f}° from the seat (arm's own "
                           f"reading: {last['arm_error_mm']:.3f} mm)")
                 if "vision_error_mm" in last:
-                    print(f"plate localised within {last['vision_error_mm']:.3f} mm / "
+                    target = "port" if last.get("profile") == "ugv" else "plate"
+                    print(f"{target} localised within {last['vision_error_mm']:.3f} mm / "
                           f"{last['vision_error_deg']:.3f}° of the simulated truth")
         finally:
             daemon.request_stop("demo done")

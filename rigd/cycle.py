@@ -34,6 +34,7 @@ from rigd.errors import (
     CommandError,
     ConfigError,
     CycleError,
+    CycleTimeout,
     DeviceError,
     DeviceFault,
     DeviceTimeout,
@@ -389,7 +390,7 @@ class Cycle:
                 except TimeoutError:
                     if not bound.expired():
                         raise  # a device's own timeout (DeviceTimeout), not the state's
-                    raise CycleError(state, f"did not finish within {limit:.1f} s") from None
+                    raise CycleTimeout(state, f"did not finish within {limit:.1f} s") from None
                 why = "done"
                 state = self.profile.next[state]
             await self._enter(IDLE, why)
@@ -411,7 +412,7 @@ class Cycle:
 
     async def _failed(self, state: str, exc: RigError) -> None:
         is_device = isinstance(exc, DeviceError)
-        timed_out = isinstance(exc, CycleError) and "did not finish" in exc.reason
+        timed_out = isinstance(exc, CycleTimeout)
         if is_device or timed_out or self.undoing or self.profile.undo[state] == state:
             device = exc.device if isinstance(exc, DeviceError) else None
             await self.safety.fault(device, str(exc), state)

@@ -77,6 +77,13 @@ class CycleError(RigError):
         self.reason = message
 
 
+class CycleTimeout(CycleError, TimeoutError):
+    """A state of the cycle overran its configured timeout (a FAULT: where the rig is, is not
+    known)."""
+
+    code = "cycle_timeout"
+
+
 class LocaliseError(RigError, ValueError):
     """The vision stage found no valid pose: the message says why."""
 

@@ -1,0 +1,269 @@
+"""The ugv profile (paper 001): Algorithm 1 on synthetic data with known truth, and the whole
+cycle on the simulated station (in-process daemon, a 320×240 camera to keep it light)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import tomllib
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from rigd import config as cfgmod
+from rigd import cycle as cy
+from rigd import ugv
+from rigd.daemon import Daemon
+from rigd.errors import CycleError
+from rigd.kinematics import load_arm_file
+from rigd.mocks import ugv_sim
+from rigd.mocks.rgbd import UgvBody, UgvScene
+from rigd.mocks.world import World
+from rigd.server import Peer
+
+ME = Peer(os.getpid(), os.getuid(), os.getgid())
+CONFIG = Path(__file__).resolve().parents[2] / "config" / "sim-ugv.toml"
+
+
+def settings(**kw: Any) -> ugv.UgvSettings:
+    """[ugv] of sim-ugv.toml with overrides."""
+    data = tomllib.loads(CONFIG.read_text())["ugv"]
+    data.update(kw)
+    return ugv.UgvSettings.model_validate(data)
+
+
+# -- Algorithm 1 on a synthetic unicycle --------------------------------------------------------
+def simulate(s: ugv.UgvSettings, start: tuple[float, float, float], dt: float = 0.1,
+             steps: int = 2000) -> tuple[list[ugv.AlignCommand], ugv.PlanarPose]:
+    """Run the controller on an exact unicycle (the truth) until it reports done."""
+    ctl = ugv.HeadingController(s)
+    x, y, th = start
+    out = []
+    for k in range(steps):
+        cmd = ctl.step(ugv.PlanarPose(x, y, th), k * dt)
+        out.append(cmd)
+        if cmd.done:
+            return out, ugv.PlanarPose(x, y, th)
+        x += cmd.v * math.cos(th) * dt
+        y += cmd.v * math.sin(th) * dt
+        th = ugv.wrap(th + cmd.omega * dt)
+    raise AssertionError("Algorithm 1 never finished")
+
+
+@pytest.mark.parametrize("start", [(1.0, 0.1, 0.2), (1.2, -0.15, -0.3), (0.9, 0.0, 0.0),
+                                   (1.1, 0.2, -0.4)])
+def test_algorithm1_reaches_the_target_in_three_stages(start: tuple[float, float, float]) -> None:
+    s = settings()
+    cmds, end = simulate(s, start)
+    stages = [c.stage for c in cmds]
+    assert stages == sorted(stages) and stages[-1] == 2  # 0 → 1 → 2, never back
+    assert all(abs(c.v) <= s.v_max_m_s + 1e-12 and abs(c.omega) <= s.omega_max_rad_s + 1e-12
+               for c in cmds)
+    assert all(c.v <= 0 for c in cmds)  # reverse: the UGV backs toward the station
+    assert all(c.v == 0 for c in cmds if c.stage != 1)  # stages 0 and 2 turn in place
+    # the target is just inside d_front behind the base, and the port (rear) faces it
+    dx, dy = s.target_xy_m[0] - end.x, s.target_xy_m[1] - end.y
+    ahead = -(math.cos(end.theta) * dx + math.sin(end.theta) * dy)
+    assert s.d_front_m - 0.02 < ahead < s.d_front_m
+    assert abs(ugv.wrap(math.atan2(-dy, -dx) - end.theta)) < s.epsilon_rad
+
+
+def test_algorithm1_clips_and_turns_to_a_fixed_final_heading() -> None:
+    s = settings(final_heading_rad=0.3, omega_max_rad_s=0.2, v_max_m_s=0.05)
+    cmds, end = simulate(s, (1.2, 0.0, -1.0))
+    assert max(abs(c.omega) for c in cmds) == pytest.approx(0.2)  # clipped, not exceeded
+    assert max(abs(c.v) for c in cmds) == pytest.approx(0.05)
+    assert abs(ugv.wrap(end.theta - 0.3)) < s.epsilon_rad
+
+
+def test_algorithm1_forward_frame_drives_forward() -> None:
+    s = settings(reverse=False, target_xy_m=(2.0, 0.0), d_front_m=0.5)
+    cmds, end = simulate(s, (0.0, 0.3, 0.5))
+    assert all(c.v >= 0 for c in cmds) and any(c.v > 0 for c in cmds)
+    assert 1.45 < end.x < 1.52
+
+
+def test_algorithm1_stage_timeout() -> None:
+    s = settings(stage_timeouts_s=(1.0, 30.0, 15.0))
+    ctl = ugv.HeadingController(s)
+    p = ugv.PlanarPose(1.0, 0.0, 1.5)  # far off heading and never turning (a stuck base)
+    ctl.step(p, 0.0)
+    ctl.step(p, 0.9)
+    with pytest.raises(CycleError, match=r"stage 0 .* timed out"):
+        ctl.step(p, 1.1)
+
+
+def test_base_pose_from_port_is_exact_on_truth() -> None:
+    scene, s = UgvScene(), settings()
+    assert np.allclose(s.T_base_port(), UgvBody().T_base_port(), atol=1e-9)
+    for x, y, th in [(0.7, 0.05, 0.1), (1.1, -0.2, -0.4)]:
+        p = ugv.base_pose_from_port(scene.T_station_port(x, y, th), s.T_base_port())
+        assert (p.x, p.y, p.theta) == pytest.approx((x, y, th), abs=1e-9)
+
+
+def test_four_joint_approach_is_projected_into_the_arm_plane() -> None:
+    model = load_arm_file(Path(__file__).resolve().parents[2] / "config" / "arm_omx.toml")
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])  # z along +x
+    T[:3, 3] = [0.3, 0.05, 0.08]
+    out, angle = ugv.project_approach(model, T)
+    radial = np.array([0.3 - 0.012, 0.05, 0.0])
+    assert angle == pytest.approx(math.atan2(0.05, 0.288), abs=1e-6)
+    assert float(np.cross(radial, out[:3, 2])[2]) == pytest.approx(0.0, abs=1e-9)
+    assert np.allclose(out[:3, :3].T @ out[:3, :3], np.eye(3))
+
+
+# -- the cycle on the simulated station --------------------------------------------------------
+def light_config(tmp: Path, start: tuple[float, float, float]) -> cfgmod.Config:
+    """sim-ugv.toml with a 320×240 camera, a short charge and a private socket/journal."""
+    data = tomllib.loads(CONFIG.read_text())
+    data["daemon"].update(socket_path=str(tmp / "rigd.sock"), state_dir=str(tmp))
+    data["camera"] = {"driver": "mock_ugv_rgbd", "scale": 0.5, "fps": 10.0, "timeout_s": 5.0,
+                      "max_age_s": 2.5, "estop_category": 2}
+    data["base"].update(start_xy_m=list(start[:2]), start_theta_rad=start[2])
+    data["sim"]["charge_time_s"] = 0.3
+    return cfgmod.parse(data, str(CONFIG))
+
+
+class Station:
+    """A running in-process daemon on the light config."""
+
+    def __init__(self, d: Daemon) -> None:
+        self.d = d
+        self.paused = asyncio.Event()
+        self.resume = asyncio.Event()
+        self.pause_at: str | None = None
+
+    @property
+    def world(self) -> World:
+        assert self.d.world is not None
+        return self.d.world
+
+    @property
+    def cycle(self) -> cy.Cycle:
+        assert self.d.cycle is not None
+        return self.d.cycle
+
+    async def hook(self, state: str) -> None:
+        if state == self.pause_at:
+            self.pause_at = None
+            self.paused.set()
+            await self.resume.wait()
+
+    async def cmd(self, cmd: str, **args: Any) -> dict[str, Any]:
+        return await self.d.handle(cmd, args, ME)
+
+    async def until(self, pred: Any, timeout: float = 30.0) -> None:
+        async with asyncio.timeout(timeout):
+            while not pred():
+                await asyncio.sleep(0.02)
+
+    async def until_idle(self, timeout: float = 40.0) -> None:
+        await self.until(lambda: not self.cycle.running and self.cycle.state == cy.IDLE,
+                         timeout)
+
+    async def last(self) -> dict[str, Any]:
+        for _ in range(200):
+            h = (await self.cmd("history", limit=1))["cycles"][0]
+            if h["outcome"] != "running":
+                return h
+            await asyncio.sleep(0.02)
+        raise AssertionError("cycle never ended")
+
+    def base_moving(self) -> bool:
+        b = self.world.base_pose()
+        return b.v != 0.0 or b.omega != 0.0
+
+    def arm_home(self) -> bool:
+        q = [self.world.joints[f"joint{i}"].position() for i in range(1, 5)]
+        return bool(np.allclose(q, [0.0, -1.0, 0.3, 0.7], atol=0.006))
+
+
+async def station(tmp: Path, start: tuple[float, float, float]) -> AsyncIterator[Station]:
+    d = Daemon(light_config(tmp, start))
+    ready = asyncio.Event()
+    task = asyncio.create_task(d.run(ready))
+    await asyncio.wait_for(ready.wait(), 20)
+    st = Station(d)
+    st.cycle.enter_hook = st.hook
+    yield st
+    st.resume.set()
+    d.request_stop("test done")
+    await asyncio.wait_for(task, 20)
+
+
+@pytest.fixture
+async def near(tmp_path: Path) -> AsyncIterator[Station]:
+    """The UGV a short way out, a little off to the side and turned."""
+    async for st in station(tmp_path, (0.85, 0.04, 0.08)):
+        yield st
+
+
+async def test_full_ugv_cycle_completes(near: Station) -> None:
+    await near.cmd("start")
+    await near.until_idle(60.0)
+    h = await near.last()
+    assert h["outcome"] == "completed", h
+    assert list(h["durations_s"]) == [ugv.ALIGN_BASE, ugv.DETECT, ugv.POSE, cy.PLAN, ugv.DOCK,
+                                      cy.CHARGING, ugv.UNDOCK]
+    assert h["placement_error_mm"] <= 8.0 and h["energy_kwh"] > 0
+    assert h["alignment_s"] > 0 and h["docking_s"] > 0
+    assert not near.base_moving() and near.arm_home()
+    charger = near.d.devices["charger"]
+    assert isinstance(charger, ugv_sim.UgvCharger) and not charger.charging
+
+
+async def test_lost_target_stops_the_base(near: Station) -> None:
+    await near.cmd("start")
+    await near.until(near.base_moving)
+    # the UGV is spun round (its port out of view) while it keeps rolling
+    b = near.world.base_pose()
+    ugv_sim.place_base(near.world, b.x, b.y, b.theta + math.pi)
+    near.world.base_command(-0.05, 0.0)
+    await near.until_idle()
+    h = await near.last()
+    assert h["outcome"] == "aborted" and "target lost" in h["reason"], h
+    assert not near.base_moving()
+
+
+async def test_abort_during_align_base_stops_the_base(near: Station) -> None:
+    await near.cmd("start")
+    await near.until(near.base_moving)
+    assert near.cycle.state == ugv.ALIGN_BASE
+    base = near.d.devices["base"]
+    assert isinstance(base, ugv_sim.UgvBase)
+    stops_before = len(base.stops)
+    await near.cmd("abort")
+    await near.until_idle()
+    assert (await near.last())["outcome"] == "aborted"
+    assert not near.base_moving()
+    assert len(base.stops) == stops_before  # the zero command did it, not a safety stop
+
+
+async def test_abort_during_dock_undocks(near: Station) -> None:
+    near.pause_at = ugv.DOCK
+    await near.cmd("start")
+    await asyncio.wait_for(near.paused.wait(), 40)
+    near.resume.set()
+    await near.until(lambda: not near.arm_home(), 10)
+    await near.cmd("abort")
+    await near.until_idle()
+    h = await near.last()
+    assert h["outcome"] == "aborted" and "abort in DOCK" in " ".join(h["faults"]), h
+    assert near.arm_home()
+    assert ugv.UNDOCK in h["durations_s"] and cy.CHARGING not in h["durations_s"]
+
+
+async def test_estop_during_align_base_leaves_the_base_at_zero(near: Station) -> None:
+    await near.cmd("start")
+    await near.until(near.base_moving)
+    await near.d.estop(ME)
+    await near.until(lambda: not near.cycle.running, 10)
+    assert near.cycle.shown_state == cy.ESTOPPED
+    await asyncio.sleep(0.3)  # nothing restarts it
+    assert not near.base_moving()
+    assert (await near.last())["outcome"] == "estopped"
