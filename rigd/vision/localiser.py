@@ -31,7 +31,7 @@ from pydantic import Field, model_validator
 
 from rigd.calibration.plate import SIM_PLATE_FILE, Plate, load_plate
 from rigd.devices import CameraIntrinsics, DeviceSettings, Frame, Localiser, PoseEstimate
-from rigd.errors import DeviceTimeout, LocaliseError
+from rigd.errors import ConfigError, DeviceTimeout, LocaliseError
 from rigd.vision.detect import ContourDetector, Detection, Detector, OnnxDetector, to_grey
 from rigd.vision.pose import (
     PoseLimits,
@@ -233,6 +233,8 @@ class MonoLocaliserSettings(DeviceSettings):
     max_radius_px: float = Field(default=120.0, gt=0)
     bias_iterations: int = Field(default=2, ge=0, le=5)
     edge_refine: bool = False
+    #: onnxruntime intra-op threads of the ONNX detector.
+    onnx_threads: int = Field(default=2, ge=1, le=16)
     #: Threads of the fine stage (one target each at a time).
     fine_workers: int = Field(default=2, ge=1, le=16)
 
@@ -247,14 +249,34 @@ class MonoLocaliserSettings(DeviceSettings):
         return self
 
 
+def packaged_file(name: str) -> Path:
+    """``name`` as given if it exists, else the file of that name shipped in rigd.calibration
+    (``models/targets_yolo.onnx``). Raises ConfigError when neither exists."""
+    p = Path(name)
+    if p.exists() or p.is_absolute():
+        if not p.exists():
+            raise ConfigError(f"[localiser] model_file: {p} does not exist")
+        return p
+    import importlib.resources
+
+    shipped = Path(str(importlib.resources.files("rigd.calibration").joinpath(name)))
+    if shipped.exists():
+        return shipped
+    raise ConfigError(f"[localiser] model_file: {name!r} not found (nor shipped in "
+                      "rigd.calibration)")
+
+
 def build_pipeline(s: MonoLocaliserSettings) -> Pipeline:
     """Load the plate and the detector named by ``s``. Raises ConfigError for bad files."""
     plate = load_plate(Path(s.plate_file) if s.plate_file else SIM_PLATE_FILE)
     detector: Detector
     if s.detector == "onnx":
         assert s.model_file is not None
-        detector = OnnxDetector(s.model_file, conf=s.score_threshold, iou=s.iou_threshold,
+        detector = OnnxDetector(packaged_file(s.model_file), conf=s.score_threshold,
+                                iou=s.iou_threshold, threads=s.onnx_threads,
                                 classes=None if s.target_class is None else [s.target_class])
+        # run it once now: a model of another layout is a start-up error, not a frame's
+        detector.detect(np.zeros((64, 64, 3), np.uint8))
     else:
         detector = ContourDetector(min_radius_px=s.min_radius_px, max_radius_px=s.max_radius_px)
     limits = PoseLimits(max_rms_px=s.max_rms_px, min_distance_m=s.min_distance_m,

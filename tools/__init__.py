@@ -1,0 +1,1 @@
+"""Offline tools of rigd (data set generation, detector training); not part of the daemon."""
