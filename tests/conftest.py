@@ -47,14 +47,6 @@ WAIT_S = 30.0
 FORWARD = ["ACQUIRE", "LOCALISE", "PLAN", "APPROACH", "PLACE", "RELEASE", "RETRACT", "INSERT",
            "CHARGING", "WITHDRAW", "RETRIEVE", "STOW", "IDLE"]
 
-#: Overrides that spare the CPU where vision is not the point: the mock camera sends frames
-#: with the world's truth only, and the truth localiser stands in for the vision stage.
-LIGHT: dict[str, Any] = {"camera": {"render": False}, "localiser": {"driver": "mock"}}
-
-#: LIGHT plus a quick cycle (short charge, short steady window), for tests that need cycles but
-#: do not test sim.toml itself.
-FAST: dict[str, Any] = {**LIGHT, "sim": {"charge_time_s": 0.3},
-                        "cycle": {"steady_window_s": 0.15}}
 
 
 # -- config files ---------------------------------------------------------------------------
@@ -66,16 +58,39 @@ class _Delete:
 #: An override value that removes the key (or table) from the copy.
 DELETE: Any = _Delete()
 
+#: Overrides that spare the CPU where vision is not the point: the mock camera sends frames
+#: with the world's truth only, and the truth localiser stands in for the vision stage (the
+#: whole [localiser] table is replaced: the mono localiser's keys are not the mock's).
+LIGHT: dict[str, Any] = {"camera": {"render": False},
+                         "localiser": {"__replace__": True, "driver": "mock", "timeout_s": 1.0}}
 
-dumps_toml = cfgmod.dump_toml
+#: LIGHT plus a quick cycle (short charge, short steady window), for tests that need cycles but
+#: do not test sim.toml itself.
+FAST: dict[str, Any] = {**LIGHT, "sim": {"charge_time_s": 0.3},
+                        "cycle": {"steady_window_s": 0.15}}
+
+
+def unflagged(data: Any) -> Any:
+    """``data`` without the ``__replace__`` flags :func:`merged` keeps."""
+    if isinstance(data, dict):
+        return {k: unflagged(v) for k, v in data.items() if k != "__replace__"}
+    return data
+
+
+def dumps_toml(data: dict[str, Any]) -> str:
+    """The TOML text of a config document (rigd's own writer, flags removed)."""
+    return cfgmod.dump_toml(unflagged(data))
 
 
 def merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
-    """``base`` with ``overrides`` merged in depth; a :data:`DELETE` value removes the key."""
+    """``base`` with ``overrides`` merged in depth; a :data:`DELETE` value removes the key, a
+    table with ``"__replace__": True`` replaces the table instead of merging into it."""
     out = dict(base)
     for k, v in overrides.items():
         if v is DELETE:
             out.pop(k, None)
+        elif isinstance(v, dict) and v.get("__replace__"):
+            out[k] = dict(v)  # the flag stays until the document is written (unflagged)
         elif isinstance(v, dict) and isinstance(out.get(k), dict):
             out[k] = merged(out[k], v)
         else:

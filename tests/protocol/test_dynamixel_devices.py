@@ -281,6 +281,7 @@ async def test_gripper_grasp_and_release(emu: DynamixelEmulator, world: World,
         assert not st.grasped
         assert st.opening_m == pytest.approx(0.06, abs=1e-3)
         assert not world.plug_in_gripper()
+        world.plug = world.PLUG_DROPPED  # the plug is taken away from under the fingers
         await g.grip()  # nothing to hold now: closes fully, no grasp
         st = await wait_still(g.read)
         assert not st.grasped and st.opening_m == pytest.approx(0.0, abs=1e-3)

@@ -15,7 +15,8 @@ from rigd.cycle import SHIP
 CYCLE_STATES = tuple(SHIP.next)
 
 #: A charge that lasts, so the daemon can be killed while CHARGING.
-LONG_CHARGE: dict[str, Any] = {"camera": {"render": False}, "localiser": {"driver": "mock"},
+LONG_CHARGE: dict[str, Any] = {"camera": {"render": False},
+                               "localiser": {"__replace__": True, "driver": "mock"},
                                "sim": {"charge_time_s": 600.0},
                                "cycle": {"steady_window_s": 0.15,
                                          "timeouts_s": {"CHARGING": 900.0}}}
