@@ -65,6 +65,8 @@ async def run(n: int, drivers: bool, heave_m: float) -> list[dict[str, Any]]:
                     await asyncio.sleep(0.02)
                 await d.handle("start", {}, ME)
                 while (d.cycle.running or d.cycle.state != "IDLE") and d.safety.latch is None:
+                    if task.done():  # the daemon took a SIGTERM/SIGINT: stop here
+                        raise SystemExit("the daemon stopped")
                     await asyncio.sleep(0.02)
                 await asyncio.sleep(0.05)
                 h = (await d.handle("history", {"limit": 1}, ME))["cycles"][0]
