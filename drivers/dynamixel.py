@@ -1189,6 +1189,13 @@ class DynamixelArm(_DynamixelDevice, dev.Arm):
         s = self.s
         return T.rad_to_ticks((rad - s.joint_offsets()[j]) / s.joint_directions()[j])
 
+    def _tick_window(self, j: int) -> tuple[int, int]:
+        """The joint's limits in ticks, rounded inward: no goal tick lies beyond a limit."""
+        s = self.s
+        exact = [((r - s.joint_offsets()[j]) / s.joint_directions()[j]) / T.RAD_PER_TICK
+                 + T.CENTER_TICK for r in (s.lower_rad[j], s.upper_rad[j])]
+        return math.ceil(min(exact) - 1e-9), math.floor(max(exact) + 1e-9)
+
     def _to_rad(self, j: int, ticks: int) -> float:
         s = self.s
         return s.joint_directions()[j] * T.ticks_to_rad(ticks) + s.joint_offsets()[j]
@@ -1208,9 +1215,9 @@ class DynamixelArm(_DynamixelDevice, dev.Arm):
                 raise ConfigError(f"{self.name}: {m} has no {s.operating_mode} mode")
             eeprom: dict[str, int] = {"operating_mode": int(mode)}
             if s.write_position_limits and mode == OperatingMode.POSITION:
-                a, b = self._to_ticks(j, s.lower_rad[j]), self._to_ticks(j, s.upper_rad[j])
-                eeprom["min_position_limit"] = max(0, min(a, b))
-                eeprom["max_position_limit"] = min(T.TICKS_PER_REV - 1, max(a, b))
+                a, b = self._tick_window(j)
+                eeprom["min_position_limit"] = max(0, a)
+                eeprom["max_position_limit"] = min(T.TICKS_PER_REV - 1, b)
             eeprom["velocity_limit"] = max(table.initial("velocity_limit"),
                                            T.profile_velocity_units(s.max_velocity_rad_s[j]))
             ram = _common_ram(s, table, T.profile_velocity_units(s.max_velocity_rad_s[j]))
@@ -1260,8 +1267,10 @@ class DynamixelArm(_DynamixelDevice, dev.Arm):
                 raise ValueError(f"{self.name}: joint {s.joints[j]} goal {p} is not finite")
             p = min(max(float(p), s.lower_rad[j]), s.upper_rad[j])
             speed = min(abs(v), s.max_velocity_rad_s[j]) if v else s.max_velocity_rad_s[j]
+            lo, hi = self._tick_window(j)
             goals[sp.dxl_id] = GoalBlock(0, sp.ram["profile_acceleration"],
-                                         T.profile_velocity_units(speed), self._to_ticks(j, p))
+                                         T.profile_velocity_units(speed),
+                                         min(max(self._to_ticks(j, p), lo), hi))
         await bus.set_goals(goals, self.name, s.timeout_s)
 
     async def set_torque(self, enabled: bool) -> None:

@@ -50,19 +50,126 @@ def _mock(family: str, settings: dict[str, Any], world: World | None = None) -> 
     return factory
 
 
+def _dynamixel(family: str, chain: list[tuple[int, str, Any]], settings: dict[str, Any],
+               ids: list[int]) -> Factory:
+    """A Dynamixel backend through dynamixel-sdk on the Protocol 2.0 emulator (a pty)."""
+    @contextlib.asynccontextmanager
+    async def factory() -> AsyncIterator[Subject]:
+        from rigd.mocks.dynamixel_emu import DynamixelEmulator
+
+        w = _world()
+        emu = DynamixelEmulator.from_world(w, chain).start()
+        try:
+            cls = dev.backend_class(family, "dynamixel")
+            d = cls(family, cls.Settings.model_validate(
+                {"driver": "dynamixel", "port": emu.port_path, "watchdog_s": 0.0,
+                 "timeout_s": 0.5, **settings}), w)
+
+            def silence() -> None:
+                for i in ids:
+                    emu.inject(i, "mute")
+
+            await d.open()
+            try:
+                yield Subject(d, w, silence)
+            finally:
+                await d.close()
+        finally:
+            emu.stop()
+
+    return factory
+
+
+def _modbus(family: str, unit: dict[str, Any], settings: dict[str, Any]) -> Factory:
+    """A Modbus backend through pymodbus on the emulated line (TCP on 127.0.0.1)."""
+    @contextlib.asynccontextmanager
+    async def factory() -> AsyncIterator[Subject]:
+        from rigd.mocks.modbus_emu import start_modbus_emulator
+
+        w = _world()
+        emu = await start_modbus_emulator(w, {"transport": "tcp", "units": [unit]})
+        try:
+            cls = dev.backend_class(family, "modbus")
+            d = cls(family, cls.Settings.model_validate(
+                {"driver": "modbus", "unit_id": unit["unit_id"], "response_timeout_s": 0.05,
+                 "retries": 1, "timeout_s": 0.3, **emu.endpoint, **settings}), w)
+            part = emu.drive if unit["kind"] == "servo_drive" else emu.sensor
+            await d.open()
+            try:
+                yield Subject(d, w, lambda: part(unit["unit_id"]).inject("no_answer",
+                                                                         persist=True))
+            finally:
+                await d.close()
+        finally:
+            await emu.stop()
+
+    return factory
+
+
+_channels = iter(range(10**6))
+
+
+def _canopen() -> Factory:
+    """The CiA 402 backend through canopen on the emulated drive (python-can virtual bus)."""
+    @contextlib.asynccontextmanager
+    async def factory() -> AsyncIterator[Subject]:
+        from rigd.mocks.canopen_emu import start_canopen_emulator
+
+        w = _world()
+        emu = await start_canopen_emulator(w, {"channel": f"contract{next(_channels)}",
+                                               "node_id": 5, "lower_m": 0.0, "upper_m": 0.05})
+        try:
+            cls = dev.backend_class("linear_axis", "canopen402")
+            d = cls("linear_axis", cls.Settings.model_validate(
+                {"driver": "canopen402", "lower_m": 0.0, "upper_m": 0.05,
+                 "max_speed_m_s": 0.5, "heartbeat_timeout_s": 0.2, "timeout_s": 0.3,
+                 **emu.endpoint}), w)
+            await d.open()
+            try:
+                yield Subject(d, w, lambda: emu.inject("silence"))
+            finally:
+                await d.close()
+        finally:
+            await emu.stop()
+
+    return factory
+
+
 ARM_SETTINGS = {"joints": ["a", "b", "c"], "home_rad": [0.0, 0.0, 0.0],
                 "lower_rad": [-1.0, -1.0, -1.0], "upper_rad": [1.0, 1.0, 1.0],
                 "max_velocity_rad_s": [4.0, 4.0, 4.0], "timeout_s": 0.2}
 
+_ARM_JOINTS = {k: ARM_SETTINGS[k] for k in ("joints", "lower_rad", "upper_rad",
+                                             "max_velocity_rad_s")}
+_GRIP = {"closed_rad": -0.6, "open_rad": 0.6, "closed_m": 0.0, "open_m": 0.06}
+
 BACKENDS: dict[str, dict[str, Factory]] = {
-    "arm": {"mock": _mock("arm", ARM_SETTINGS)},
-    "gripper": {"mock": _mock("gripper", {"timeout_s": 0.2})},
-    "base": {"mock": _mock("base", {"timeout_s": 0.2})},
+    "arm": {"mock": _mock("arm", ARM_SETTINGS),
+            "dynamixel": _dynamixel(
+                "arm", [(i + 1, "XM430-W350", {"joint": j, "lower_rad": -1.0, "upper_rad": 1.0})
+                        for i, j in enumerate(ARM_SETTINGS["joints"])],
+                {**_ARM_JOINTS, "ids": [1, 2, 3], "model": "XM430-W350"}, [1, 2, 3])},
+    "gripper": {"mock": _mock("gripper", {"timeout_s": 0.2}),
+                "dynamixel": _dynamixel("gripper", [(4, "XL330-M288", {"gripper": True,
+                                                                        **_GRIP})],
+                                        {"id": 4, **_GRIP}, [4])},
+    "base": {"mock": _mock("base", {"timeout_s": 0.2}),
+             "dynamixel": _dynamixel("base", [(10, "XL430-W250", {"wheel": "left"}),
+                                              (11, "XL430-W250", {"wheel": "right",
+                                                                  "direction": -1})],
+                                     {"left_id": 10, "right_id": 11}, [10, 11])},
     "servo_drive": {"mock": _mock("servo_drive", {"lower_m": 0.0, "upper_m": 0.2,
-                                                  "max_speed_m_s": 1.0, "timeout_s": 0.2})},
+                                                  "max_speed_m_s": 1.0, "timeout_s": 0.2}),
+                    "modbus": _modbus("servo_drive", {"unit_id": 1, "kind": "servo_drive",
+                                                      "axis": "feed", "lower_m": 0.0,
+                                                      "upper_m": 0.2, "max_speed_m_s": 1.0},
+                                      {"lower_m": 0.0, "upper_m": 0.2, "max_speed_m_s": 1.0})},
     "linear_axis": {"mock": _mock("linear_axis", {"lower_m": 0.0, "upper_m": 0.05,
-                                                  "max_speed_m_s": 0.5, "timeout_s": 0.2})},
-    "displacement": {"mock": _mock("displacement", {"timeout_s": 0.2, "noise_m": 0.0})},
+                                                  "max_speed_m_s": 0.5, "timeout_s": 0.2}),
+                    "canopen402": _canopen()},
+    "displacement": {"mock": _mock("displacement", {"timeout_s": 0.2, "noise_m": 0.0}),
+                     "modbus": _modbus("displacement", {"unit_id": 9, "kind": "displacement"},
+                                       {})},
     "charger": {"mock": _mock("charger", {"timeout_s": 0.2})},
     "camera": {"mock": _mock("camera", {"timeout_s": 0.2, "fps": 60.0})},
 }

@@ -38,14 +38,18 @@ async def check_common(s: Subject) -> None:
 
 
 async def check_silence(s: Subject, call: Callable[[], Coroutine[Any, Any, Any]]) -> None:
-    """A device that stops answering raises DeviceTimeout within its bound, never hangs."""
+    """A device that stops answering turns into an error within a bound and never hangs: a
+    call may still return cached values until the silence is noticed (a heartbeat that stops),
+    but not for longer than a few of its timeouts."""
     s.silence()
-    limit = s.device.settings.timeout_s
+    limit = s.device.settings.timeout_s * 5 + 1
     t0 = time.monotonic()
     with pytest.raises((DeviceTimeout, DeviceError)):
-        async with asyncio.timeout(limit * 5 + 1):
-            await call()
-    assert time.monotonic() - t0 < limit * 5 + 1
+        async with asyncio.timeout(limit):
+            while True:
+                await call()
+                await asyncio.sleep(0.02)
+    assert time.monotonic() - t0 < limit
 
 
 # -- Arm ---------------------------------------------------------------------------------
@@ -89,8 +93,9 @@ async def _not_moving(arm: dev.Arm) -> bool:
 async def test_gripper_release_and_grip(subject: Subject) -> None:
     g: dev.Gripper = subject.device
     await check_common(subject)
-    st = await g.read()
-    assert st.grasped  # the plug starts in the gripper
+    await g.grip()  # the plug starts under the fingers
+    await eventually(lambda: _settled(g))
+    assert (await g.read()).grasped
     await g.release()
     await eventually(lambda: _settled(g))
     st = await g.read()
