@@ -58,13 +58,15 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import collections
+import contextlib
 import json
 import math
 import struct
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import AsyncIterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
@@ -486,6 +488,50 @@ class ModbusSensorSettings(ModbusSettings):
 # Shared lines
 
 
+class LineLock:
+    """The lock of a shared line, with urgent waiters (stops) served before normal ones.
+
+    An ``asyncio.Lock`` serves its waiters in order, so a stop would wait behind every status
+    poll already queued for the line; here it waits only for the transaction on the wire."""
+
+    def __init__(self) -> None:
+        self._locked = False
+        self._urgent: collections.deque[asyncio.Future[None]] = collections.deque()
+        self._normal: collections.deque[asyncio.Future[None]] = collections.deque()
+
+    @contextlib.asynccontextmanager
+    async def hold(self, urgent: bool = False) -> AsyncIterator[None]:
+        """Hold the line; ``urgent`` goes ahead of every waiting normal transaction."""
+        if not self._locked and not self._urgent and not self._normal:
+            self._locked = True
+        else:
+            fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+            queue = self._urgent if urgent else self._normal
+            queue.append(fut)
+            try:
+                await fut
+            except asyncio.CancelledError:
+                if fut.done() and not fut.cancelled():
+                    self._release()  # the line was handed over just as we gave up
+                else:
+                    with contextlib.suppress(ValueError):
+                        queue.remove(fut)
+                raise
+        try:
+            yield
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        for queue in (self._urgent, self._normal):
+            while queue:
+                fut = queue.popleft()
+                if not fut.done():
+                    fut.set_result(None)  # ownership passes on; the line stays locked
+                    return
+        self._locked = False
+
+
 @dataclass
 class SharedLine:
     """One pymodbus client for one RS-485 line or TCP endpoint, shared by its devices."""
@@ -493,7 +539,7 @@ class SharedLine:
     key: tuple[Any, ...]
     client: AsyncModbusTcpClient | AsyncModbusSerialClient
     params: dict[str, Any]
-    lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+    lock: LineLock = field(default_factory=LineLock)
     users: int = 0
     #: Transactions done and their total time (s), for the benchmark.
     transactions: int = 0
@@ -590,7 +636,7 @@ class ModbusDevice(dev.Device):
                                 f"(retrying after {s.offline_backoff_s} s)")
         try:
             async with asyncio.timeout(s.timeout_s):
-                async with line.lock:
+                async with line.lock.hold(urgent=force):
                     client = line.client
                     if not client.connected:
                         # pymodbus bounds a connect by the response timeout: allow as many
