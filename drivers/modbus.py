@@ -61,6 +61,7 @@ import asyncio
 import collections
 import contextlib
 import json
+import logging
 import math
 import struct
 import sys
@@ -77,6 +78,8 @@ from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOEx
 
 from rigd import devices as dev
 from rigd.errors import ConfigError, DeviceError, DeviceFault, DeviceTimeout, Disconnected
+
+log = logging.getLogger("rigd.drivers.modbus")
 
 # ---------------------------------------------------------------------------------------------
 # Protocol constants (Modbus Application Protocol Specification V1.1b3, §7 "MODBUS Exception
@@ -726,6 +729,7 @@ class ModbusServoDrive(ModbusDevice, dev.ServoDrive):
         assert isinstance(m, DriveRegisterMap)
         self.map = m
         self._enabled = False
+        self._off_task: asyncio.Task[None] | None = None
 
     @property
     def s(self) -> ModbusServoSettings:
@@ -785,9 +789,34 @@ class ModbusServoDrive(ModbusDevice, dev.ServoDrive):
             self._enabled = False
             return
         await self.write_register(cw, self._cw(enable=True, stop=True), "stop", force=True)
-        if category == dev.StopCategory.CONTROLLED_OFF:
-            await self.write_register(cw, 0, "stop: servo off", force=True)
+        # category 1: power comes off once the drive has stopped, not while it brakes; the
+        # stop is acknowledged now, the servo-off follows on its own task
+        if category == dev.StopCategory.CONTROLLED_OFF and (
+                self._off_task is None or self._off_task.done()):
+            self._off_task = asyncio.create_task(self._servo_off_when_still(),
+                                                 name=f"{self.name}-servo-off")
+
+    async def close(self) -> None:
+        """Let a pending servo-off reach the drive (bounded), then release the line."""
+        if self._off_task is not None and not self._off_task.done():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(asyncio.shield(self._off_task),
+                                       self.ms.timeout_s * 10 + 1)
+        await super().close()
+
+    async def _servo_off_when_still(self) -> None:
+        """Servo off after the drive reports standstill (or after ``timeout_s`` × 10)."""
+        try:
+            async with asyncio.timeout(self.ms.timeout_s * 10):
+                while (await self.status()).moving:  # noqa: ASYNC110 - polling the drive
+                    await asyncio.sleep(0.01)
+        except (TimeoutError, DeviceError) as exc:
+            log.warning("%s: standstill not confirmed before servo off: %s", self.name, exc)
+        try:
+            await self.write_register(self.map.control_word, 0, "stop: servo off", force=True)
             self._enabled = False
+        except DeviceError as exc:
+            log.error("%s: servo off after the stop failed: %s", self.name, exc)
 
     async def clear_fault(self) -> None:
         """Alarm reset; never starts motion (the start bit is not set).

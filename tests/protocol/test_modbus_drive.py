@@ -123,6 +123,20 @@ async def test_stop_holds_where_it_is(rig: Rig) -> None:
     assert st.position_m == pytest.approx(p, abs=2e-6)
 
 
+async def test_category_1_stop_then_power_off(emu: tuple[World, ModbusEmulator]) -> None:
+    """Category 1: the stop is acknowledged at once; the servo goes off only at standstill."""
+    world, e = emu
+    async with ModbusServoDrive("feed_x", drive_settings(e, 1)) as d:
+        await d.move_to(0.15, 0.05)
+        await wait_for(lambda: _gt(d, 0.001), "drive moved")
+        await d.stop(dev.StopCategory.CONTROLLED_OFF)
+        await assert_stopped(world.drives["feed_x"])
+
+        async def off() -> bool:
+            return not (await d.status()).enabled
+        await wait_for(off, "servo off after the stop")
+
+
 async def _gt(d: dev.ServoDrive, p: float) -> bool:
     return (await d.status()).position_m > p
 
