@@ -103,10 +103,11 @@ class Pipeline:
     def __init__(self, plate: Plate, detector: Detector | None = None, *,
                  limits: PoseLimits | None = None, bias_iterations: int = 2,
                  max_size_mismatch: float = 0.3, edge_refine: bool = False,
-                 photometric: bool = True, fine_workers: int = 2) -> None:
+                 photometric: bool = True, fine_workers: int = 1) -> None:
         self.plate = plate
-        #: The fine stage refines the targets on this many threads (its numpy and OpenCV
-        #: work releases the GIL); 1 runs them one after the other.
+        #: The fine stage refines the targets on this many threads; 1 (the default) runs them
+        #: one after the other, which measured faster here: the photometric fit is partly
+        #: pure Python and holds the GIL (2 threads: 0.76–0.91× the speed of 1).
         self.fine_workers = max(1, fine_workers)
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
         self.detector = detector or ContourDetector()
@@ -235,8 +236,8 @@ class MonoLocaliserSettings(DeviceSettings):
     edge_refine: bool = False
     #: onnxruntime intra-op threads of the ONNX detector.
     onnx_threads: int = Field(default=2, ge=1, le=16)
-    #: Threads of the fine stage (one target each at a time).
-    fine_workers: int = Field(default=2, ge=1, le=16)
+    #: Threads of the fine stage (one target each at a time); see Pipeline.
+    fine_workers: int = Field(default=1, ge=1, le=16)
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:
