@@ -499,23 +499,30 @@ class Cycle:
         js = await self.rig.call(arm, arm.read_joints)
         return np.asarray(js.positions, dtype=np.float64)
 
-    async def move_arm(self, joints: tuple[float, ...] | np.ndarray) -> None:
+    async def move_arm(self, joints: tuple[float, ...] | np.ndarray,
+                       planner: Planner | None = None,
+                       tolerance_rad: float | None = None) -> None:
         """Move the arm to ``joints`` along a synchronised trapezoidal joint trajectory.
 
         Setpoints are streamed every poll period slightly ahead of time, each with the
         trajectory's speed as the joints' speed cap; no setpoint lies outside the joint limits
         (both ends are inside and the box of limits is convex). Returns when the arm is within
-        ``joint_tolerance_rad`` of the goal and still."""
+        ``tolerance_rad`` (default ``[plan] joint_tolerance_rad``) of the goal and still.
+        ``planner`` defaults to the ship profile's. Raises CycleError (move refused) and
+        DeviceError."""
         arm = self.rig.get("arm", dev.Arm)
-        plan = self.config.plan
-        assert plan is not None and self.planner is not None
+        planner = planner or self.planner
+        if tolerance_rad is None:
+            assert self.config.plan is not None
+            tolerance_rad = self.config.plan.joint_tolerance_rad
+        assert planner is not None
         goal = np.asarray(joints, dtype=np.float64)
         q0 = await self.read_q()
         try:
-            traj = self.planner.trajectory(q0, goal)
+            traj = planner.trajectory(q0, goal)
         except ValueError as exc:
             raise CycleError(self.state, f"arm move refused: {exc}") from None
-        vmax = self.planner.model.max_velocity
+        vmax = planner.model.max_velocity
         t0 = time.monotonic()
         lead = 2 * self.cfg.poll_period_s
         while True:
@@ -531,7 +538,7 @@ class Cycle:
         while True:
             js = await self.rig.call(arm, arm.read_joints)
             err = float(np.max(np.abs(np.asarray(js.positions) - goal)))
-            if err <= plan.joint_tolerance_rad and not js.moving:
+            if err <= tolerance_rad and not js.moving:
                 return
             await self.sleep()
 

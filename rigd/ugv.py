@@ -627,38 +627,9 @@ async def _plan_state(c: Cycle) -> None:
 
 
 async def move_arm(c: Cycle, q_goal: np.ndarray) -> None:
-    """Move the arm to ``q_goal`` (rad) along a synchronised trapezoidal joint trajectory
-    (setpoints streamed every poll period slightly ahead), then wait until it is within
-    ``joint_tolerance_rad`` and still. Raises CycleError (move refused by the planner) and
-    DeviceError."""
+    """:meth:`Cycle.move_arm` with the ugv profile's planner and joint tolerance."""
     ctx = context(c)
-    pl = planner(c, ctx)
-    arm = c.rig.get("arm", dev.Arm)
-    goal = np.asarray(q_goal, dtype=np.float64)
-    q0 = await c.read_q()
-    try:
-        traj = pl.trajectory(q0, goal)
-    except ValueError as exc:
-        raise CycleError(c.state, f"arm move refused: {exc}") from None
-    vmax = pl.model.max_velocity
-    t0 = time.monotonic()
-    lead = 2 * c.cfg.poll_period_s
-    while True:
-        t = time.monotonic() - t0
-        q, qd = traj.sample(min(t + lead, traj.duration_s))
-        caps = np.clip(np.abs(qd) * 1.3 + 0.05, 0.05, vmax)
-        await c.rig.call(arm, functools.partial(arm.move_joints, tuple(map(float, q)),
-                                                tuple(map(float, caps))), motion=True)
-        if t + lead >= traj.duration_s:
-            break
-        c.emit_progress(move_s=round(t, 2), of_s=round(traj.duration_s, 2))
-        await c.sleep()
-    while True:
-        js = await c.rig.call(arm, arm.read_joints)
-        if (float(np.max(np.abs(np.asarray(js.positions) - goal)))
-                <= ctx.settings.joint_tolerance_rad and not js.moving):
-            return
-        await c.sleep()
+    await c.move_arm(q_goal, planner(c, ctx), ctx.settings.joint_tolerance_rad)
 
 
 def approach_error(T_tool: np.ndarray, T_target: np.ndarray) -> tuple[float, float]:
