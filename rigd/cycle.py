@@ -43,7 +43,7 @@ from rigd.errors import (
     RigError,
 )
 from rigd.journal import Journal
-from rigd.planner import Planner, backed_off, pose, pose_error, resolve_file
+from rigd.planner import Planner, backed_off, load_arm_for, pose, pose_error, resolve_file
 from rigd.safety import Latch, Safety
 
 log = logging.getLogger("rigd.cycle")
@@ -828,20 +828,9 @@ def make_planner(config: Config) -> Planner | None:
     if plan is None:
         return None
     from rigd.calibration.hand_eye import load_hand_eye
-    from rigd.kinematics import ReachabilityMargins, load_arm_file
+    from rigd.kinematics import ReachabilityMargins
 
-    model = load_arm_file(resolve_file(plan.arm_file, config.path, "rigd.configs",
-                                       "[plan] arm_file"))
-    arm = config.devices.get("arm")
-    if arm is not None:
-        names = tuple(getattr(arm.settings, "joints", ()) or ())
-        want = tuple(j.name for j in model.joints)
-        if names and names != want:
-            raise ConfigError(f"{config.path}: [arm] joints: expected the arm model's joints "
-                              f"{list(want)} in that order, got {list(names)}")
-        model = Planner.limited(model, getattr(arm.settings, "lower_rad", None),
-                                getattr(arm.settings, "upper_rad", None),
-                                getattr(arm.settings, "max_velocity_rad_s", None))
+    model = load_arm_for(config, plan.arm_file, "[plan] arm_file")
     T_hand_eye = load_hand_eye(resolve_file(plan.hand_eye_file, config.path, "rigd.calibration",
                                             "[plan] hand_eye_file"))
     return Planner(model, T_hand_eye, pose(plan.place_xyz_m, plan.place_rpy_rad),

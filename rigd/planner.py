@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -70,6 +71,25 @@ def pose_error(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
     dr = float((Rotation.from_matrix(A[:3, :3]).inv() * Rotation.from_matrix(B[:3, :3]))
                .magnitude())
     return dt, dr
+
+
+def load_arm_for(config: Any, arm_file: str, key: str) -> kin.ArmModel:
+    """The arm chain named by ``arm_file`` (``key`` names it in errors), checked against the
+    ``[arm]`` device (same joints, same order) and with its limits cut to the device's.
+
+    Raises ConfigError for a missing file or joints that do not match the arm model."""
+    model = kin.load_arm_file(resolve_file(arm_file, config.path, "rigd.configs", key))
+    arm = config.devices.get("arm")
+    if arm is None:
+        return model
+    names = tuple(getattr(arm.settings, "joints", ()) or ())
+    want = tuple(j.name for j in model.joints)
+    if names and names != want:
+        raise ConfigError(f"{config.path}: [arm] joints: expected the arm model's joints "
+                          f"{list(want)} in that order, got {list(names)}")
+    return Planner.limited(model, getattr(arm.settings, "lower_rad", None),
+                           getattr(arm.settings, "upper_rad", None),
+                           getattr(arm.settings, "max_velocity_rad_s", None))
 
 
 @dataclasses.dataclass(frozen=True)

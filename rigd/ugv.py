@@ -51,7 +51,7 @@ from scipy.spatial.transform import Rotation
 from rigd import devices as dev
 from rigd.cycle import CHARGING, IDLE, PLAN, Profile
 from rigd.errors import ConfigError, CycleError, DeviceError, DeviceFault, LocaliseError
-from rigd.planner import Planner, backed_off, pose, resolve_file
+from rigd.planner import Planner, backed_off, load_arm_for, pose, resolve_file
 from rigd.settings import Settings
 from rigd.vision.rgbd import RgbdLocaliser, RgbdPose, RgbdSettings, make_port_detector
 
@@ -377,21 +377,10 @@ def planner(c: Cycle, ctx: UgvContext) -> Planner:
 
     Raises ConfigError for a missing arm file or joints that do not match the arm model."""
     if ctx.planner is None:
-        from rigd.kinematics import ReachabilityMargins, load_arm_file
+        from rigd.kinematics import ReachabilityMargins
 
         s = ctx.settings
-        model = load_arm_file(resolve_file(s.arm_file, c.config.path, "rigd.configs",
-                                           "[ugv] arm_file"))
-        arm = c.config.devices.get("arm")
-        if arm is not None:
-            names = tuple(getattr(arm.settings, "joints", ()) or ())
-            want = tuple(j.name for j in model.joints)
-            if names and names != want:
-                raise ConfigError(f"{c.config.path}: [arm] joints: expected the arm model's "
-                                  f"joints {list(want)} in that order, got {list(names)}")
-            model = Planner.limited(model, getattr(arm.settings, "lower_rad", None),
-                                    getattr(arm.settings, "upper_rad", None),
-                                    getattr(arm.settings, "max_velocity_rad_s", None))
+        model = load_arm_for(c.config, s.arm_file, "[ugv] arm_file")
         if len(s.home_joints_rad) != len(model.joints):
             raise ConfigError(f"{c.config.path}: [ugv] home_joints_rad: expected "
                               f"{len(model.joints)} values, one per arm joint")
