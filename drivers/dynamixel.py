@@ -301,6 +301,19 @@ class ServoFault:
         return _FAULT_ERRORS[self.kind](device, f"id {self.dxl_id}: {self.cause}")
 
 
+def _stop_lead(velocity: int, acceleration: int, latency_s: float) -> int:
+    """Ticks ahead of a Present Position read at ``velocity`` (register units) where a hold
+    goal stops the servo without reversing: the travel during the read-to-write latency
+    (``latency_s``, the read's round trip included) plus, with a Profile Acceleration set,
+    the distance the servo needs to decelerate (v²/2a)."""
+    v = T.velocity_to_rad_s(velocity)
+    lead = v * latency_s
+    if acceleration > 0:
+        a = acceleration * T.RAD_S2_PER_ACCEL_UNIT
+        lead += math.copysign(v * v / (2 * a), v)
+    return round(lead / T.RAD_PER_TICK)
+
+
 @dataclass(slots=True)
 class GoalBlock:
     """Raw values of the goal block (104..119)."""
@@ -866,9 +879,10 @@ class DynamixelBus:
                 raise DeviceTimeout(device, f"id {dxl_id}: no answer {boot_timeout_s} s after "
                                             "reboot")
 
-    def read_present_positions(self, ids: Sequence[int]) -> dict[int, int]:
-        """Fresh Present Position of ``ids`` by one sync read (ids that fail are left out)."""
-        gsr = sdk.GroupSyncRead(self.port, self.ph, 132, 4)
+    def read_present_motion(self, ids: Sequence[int]) -> dict[int, tuple[int, int]]:
+        """Fresh (Present Velocity, Present Position) of ``ids`` by one sync read of 128..135
+        (ids that fail are left out)."""
+        gsr = sdk.GroupSyncRead(self.port, self.ph, 128, 8)
         for i in ids:
             gsr.addParam(i)
         r = gsr.txRxPacket()
@@ -876,8 +890,9 @@ class DynamixelBus:
             raise serial.SerialException(f"sync read: {_COMM_TEXT.get(r, r)}")
         out = {}
         for i in ids:
-            if r == sdk.COMM_SUCCESS and gsr.isAvailable(i, 132, 4):
-                out[i] = T.to_signed(gsr.getData(i, 132, 4), 4)
+            if r == sdk.COMM_SUCCESS and gsr.isAvailable(i, 128, 8):
+                out[i] = (T.to_signed(gsr.getData(i, 128, 4), 4),
+                          T.to_signed(gsr.getData(i, 132, 4), 4))
         return out
 
     def clear_slot(self, dxl_id: int, goal: GoalBlock, reading: ServoReading | None) -> None:
@@ -1051,12 +1066,20 @@ class _DynamixelDevice:
                 return
             if category == dev.StopCategory.UNCONTROLLED:
                 bus.sync_write(64, 1, dict.fromkeys(ids, 0))
-            present = bus.read_present_positions(ids)
+            t_read = time.monotonic()
+            present = bus.read_present_motion(ids)
             goals = {}
             for sp in specs:
                 sl = bus.slot(sp.dxl_id)
-                pos = present.get(sp.dxl_id, sl.last.position if sl.last else None)
-                if pos is None or sl.excluded:
+                if sl.excluded:
+                    continue
+                if sp.dxl_id in present:
+                    vel, pos = present[sp.dxl_id]
+                    pos += _stop_lead(vel, sp.ram.get("profile_acceleration", 0),
+                                      time.monotonic() - t_read)
+                elif sl.last is not None:
+                    pos = sl.last.position
+                else:
                     continue
                 goals[sp.dxl_id] = self._hold_goal(sp, pos)
             if goals:

@@ -14,6 +14,7 @@ import pytest
 
 from rigd import devices as dev
 from rigd.drivers import dynamixel as dxl
+from rigd.drivers import dynamixel_tables as T
 from rigd.errors import DeviceFault, DeviceTimeout, Disconnected, ProtocolError, StaleReading
 from rigd.mocks.devices import MockArm, MockArmSettings
 from rigd.mocks.dynamixel_emu import DynamixelEmulator
@@ -118,6 +119,7 @@ async def test_arm_stop_holds(any_arm: dev.Arm) -> None:
     b = await any_arm.read_joints()
     assert 0.05 < a.positions[0] < 1.4
     assert b.positions == pytest.approx(a.positions, abs=3e-3)
+    assert b.positions[0] >= a.positions[0] - 1.6e-3  # no reversal: the hold goal leads the read
     if isinstance(any_arm, dxl.DynamixelArm):  # (the mock's Axis.hold() leaves moving() true)
         assert not b.moving
 
@@ -344,3 +346,13 @@ def test_probe_main_json(emu: DynamixelEmulator, capsys: pytest.CaptureFixture[s
     assert [x["id"] for x in lines] == [1, 2, 3, 4]
     assert lines[1]["hardware_error"] == 0x20
     assert math.isfinite(lines[0]["present_input_voltage_v"])
+
+
+def test_stop_lead_covers_latency_and_deceleration() -> None:
+    v = T.rad_s_to_velocity(0.5)  # 0.5 rad/s in register units
+    assert dxl._stop_lead(v, 0, 0.0) == 0
+    assert dxl._stop_lead(v, 0, 0.01) == round(T.velocity_to_rad_s(v) * 0.01 / T.RAD_PER_TICK)
+    assert dxl._stop_lead(-v, 0, 0.01) == -dxl._stop_lead(v, 0, 0.01)
+    a = T.accel_to_units(2.0)  # ~2 rad/s²: v²/2a ≈ 0.0625 rad ≈ 41 ticks
+    assert 38 <= dxl._stop_lead(v, a, 0.0) <= 44
+    assert dxl._stop_lead(-v, a, 0.0) == -dxl._stop_lead(v, a, 0.0)
