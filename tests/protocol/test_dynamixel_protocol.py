@@ -8,6 +8,7 @@ from collections.abc import Iterator
 import dynamixel_sdk as sdk
 import pytest
 
+from rigd.drivers import dynamixel as dxl
 from rigd.drivers import dynamixel_tables as T
 from rigd.mocks.dynamixel_emu import DynamixelEmulator, crc16, packet, unstuff
 from rigd.mocks.world import World
@@ -32,7 +33,9 @@ def emu(world: World) -> Iterator[DynamixelEmulator]:
 
 @pytest.fixture
 def port(emu: DynamixelEmulator) -> Iterator[sdk.PortHandler]:
-    p = sdk.PortHandler(emu.port_path)
+    # the driver's PortHandler with a 50 ms latency allowance (receive timeout 102 ms instead of
+    # the SDK's 34 ms): the emulator shares two loaded cores with the test run
+    p = dxl._PortHandler(emu.port_path, 50.0)
     assert p.openPort() and p.setBaudRate(1_000_000)
     yield p
     p.closePort()

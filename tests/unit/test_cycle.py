@@ -8,13 +8,13 @@ where the simulated rig ends up.
 from __future__ import annotations
 
 import asyncio
-import os
 import tomllib
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from inproc import ME, DaemonHandle, running
 
 from rigd import config as cfgmod
 from rigd import cycle as cy
@@ -22,12 +22,9 @@ from rigd.daemon import Daemon
 from rigd.errors import CommandError, LocaliseError
 from rigd.mocks.devices import MockDevice
 from rigd.mocks.sim import with_mock_devices
-from rigd.mocks.world import World
-from rigd.server import Peer
 
 FORWARD = [cy.ACQUIRE, cy.LOCALISE, cy.PLAN, cy.APPROACH, cy.PLACE, cy.RELEASE, cy.RETRACT,
            cy.INSERT, cy.CHARGING, cy.WITHDRAW, cy.RETRIEVE, cy.STOW]
-ME = Peer(os.getpid(), os.getuid(), os.getgid())
 
 
 def fast_config(tmp: Path, **sim: Any) -> cfgmod.Config:
@@ -53,51 +50,8 @@ def fast_config(tmp: Path, **sim: Any) -> cfgmod.Config:
     return cfgmod.parse(data, "fast-sim")
 
 
-class Rig:
-    """A running in-process daemon and handles on its world and devices."""
-
-    def __init__(self, daemon: Daemon) -> None:
-        self.d = daemon
-        self.paused = asyncio.Event()
-        self.resume = asyncio.Event()
-        self.pause_at: str | None = None
-
-    @property
-    def world(self) -> World:
-        assert self.d.world is not None
-        return self.d.world
-
-    @property
-    def cycle(self) -> cy.Cycle:
-        assert self.d.cycle is not None
-        return self.d.cycle
-
-    def mock(self, name: str) -> MockDevice:
-        m = self.d.devices[name]
-        assert isinstance(m, MockDevice)
-        return m
-
-    async def hook(self, state: str) -> None:
-        if state == self.pause_at:
-            self.pause_at = None
-            self.paused.set()
-            await self.resume.wait()
-
-    async def cmd(self, cmd: str, **args: Any) -> dict[str, Any]:
-        return await self.d.handle(cmd, args, ME)
-
-    async def until_idle(self, timeout: float = 20.0) -> None:
-        async with asyncio.timeout(timeout):
-            while self.cycle.running or self.cycle.state != cy.IDLE:
-                await asyncio.sleep(0.01)
-
-    async def last_outcome(self) -> dict[str, Any]:
-        for _ in range(100):
-            h = (await self.cmd("history", limit=1))["cycles"][0]
-            if h["outcome"] != "running":
-                return h
-            await asyncio.sleep(0.01)
-        raise AssertionError("cycle never ended")
+class Rig(DaemonHandle):
+    """The ship rig's daemon, with the check of where a finished cycle leaves it."""
 
     def assert_home(self) -> None:
         """The rig is where a finished cycle leaves it: plug stowed in the gripper, all home."""
@@ -113,23 +67,8 @@ class Rig:
 
 @pytest.fixture
 async def rig(tmp_path: Path) -> AsyncIterator[Rig]:
-    d = Daemon(fast_config(tmp_path))
-    ready = asyncio.Event()
-    task = asyncio.create_task(d.run(ready))
-    await asyncio.wait_for(ready.wait(), 10)
-    r = Rig(d)
-    r.cycle.enter_hook = r.hook
-    yield r
-    r.resume.set()
-    d.request_stop("test done")
-    await asyncio.wait_for(task, 10)
-
-
-async def start_and_pause(r: Rig, state: str) -> None:
-    r.pause_at = state
-    await r.cmd("start")
-    await asyncio.wait_for(r.paused.wait(), 10)
-    assert r.cycle.state == state
+    async with running(fast_config(tmp_path), Rig, ready_s=10.0, stop_s=10.0) as h:
+        yield h
 
 
 def test_table_covers_every_state() -> None:
@@ -166,7 +105,7 @@ async def test_full_cycle_completes(rig: Rig) -> None:
 
 @pytest.mark.parametrize("state", FORWARD)
 async def test_abort_in_every_state(rig: Rig, state: str) -> None:
-    await start_and_pause(rig, state)
+    await rig.start_and_pause(state)
     q = rig.d.events.subscribe()
     abort = asyncio.create_task(rig.cmd("abort"))
     await asyncio.sleep(0)
@@ -194,7 +133,7 @@ async def test_abort_in_every_state(rig: Rig, state: str) -> None:
 
 @pytest.mark.parametrize("state", FORWARD)
 async def test_estop_in_every_state(rig: Rig, state: str) -> None:
-    await start_and_pause(rig, state)
+    await rig.start_and_pause(state)
     mocks = [n for n in rig.d.devices if isinstance(rig.d.devices[n], MockDevice)]
     before = {n: len(rig.mock(n).stops) for n in mocks}
     res = await rig.d.estop(ME)
@@ -232,7 +171,7 @@ async def test_estop_in_every_state(rig: Rig, state: str) -> None:
 
 @pytest.mark.parametrize("state", FORWARD)
 async def test_device_fault_in_every_state(rig: Rig, state: str) -> None:
-    await start_and_pause(rig, state)
+    await rig.start_and_pause(state)
     sensor = rig.mock("displacement")
     sensor.inject("error", op="health", reason="sensor head unplugged")
     async with asyncio.timeout(5):  # the control loop's health poll finds it
@@ -273,7 +212,7 @@ async def test_command_error_of_a_device_latches_fault(rig: Rig) -> None:
 
 
 async def test_stale_camera_frames_latch_fault(rig: Rig) -> None:
-    await start_and_pause(rig, cy.LOCALISE)
+    await rig.start_and_pause(cy.LOCALISE)
     rig.mock("camera").inject("stale", op="read")
     rig.resume.set()
     async with asyncio.timeout(5):
@@ -284,7 +223,7 @@ async def test_stale_camera_frames_latch_fault(rig: Rig) -> None:
 
 
 async def test_lost_target_fails_localise_and_returns_idle(rig: Rig) -> None:
-    await start_and_pause(rig, cy.LOCALISE)
+    await rig.start_and_pause(cy.LOCALISE)
     loc = rig.d.devices["localiser"]
 
     async def lost(*_: Any) -> Any:

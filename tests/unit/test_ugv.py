@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import os
 import tomllib
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -13,19 +12,16 @@ from typing import Any
 
 import numpy as np
 import pytest
+from inproc import ME, DaemonHandle, running
 
 from rigd import config as cfgmod
 from rigd import cycle as cy
 from rigd import ugv
-from rigd.daemon import Daemon
 from rigd.errors import CycleError
 from rigd.kinematics import load_arm_file
 from rigd.mocks import ugv_sim
 from rigd.mocks.rgbd import UgvBody, UgvScene
-from rigd.mocks.world import World
-from rigd.server import Peer
 
-ME = Peer(os.getpid(), os.getuid(), os.getgid())
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "sim-ugv.toml"
 
 
@@ -129,50 +125,10 @@ def light_config(tmp: Path, start: tuple[float, float, float]) -> cfgmod.Config:
     return cfgmod.parse(data, str(CONFIG))
 
 
-class Station:
-    """A running in-process daemon on the light config."""
+class Station(DaemonHandle):
+    """The ugv station's daemon, with checks on the base and the arm."""
 
-    def __init__(self, d: Daemon) -> None:
-        self.d = d
-        self.paused = asyncio.Event()
-        self.resume = asyncio.Event()
-        self.pause_at: str | None = None
-
-    @property
-    def world(self) -> World:
-        assert self.d.world is not None
-        return self.d.world
-
-    @property
-    def cycle(self) -> cy.Cycle:
-        assert self.d.cycle is not None
-        return self.d.cycle
-
-    async def hook(self, state: str) -> None:
-        if state == self.pause_at:
-            self.pause_at = None
-            self.paused.set()
-            await self.resume.wait()
-
-    async def cmd(self, cmd: str, **args: Any) -> dict[str, Any]:
-        return await self.d.handle(cmd, args, ME)
-
-    async def until(self, pred: Any, timeout: float = 30.0) -> None:
-        async with asyncio.timeout(timeout):
-            while not pred():
-                await asyncio.sleep(0.02)
-
-    async def until_idle(self, timeout: float = 40.0) -> None:
-        await self.until(lambda: not self.cycle.running and self.cycle.state == cy.IDLE,
-                         timeout)
-
-    async def last(self) -> dict[str, Any]:
-        for _ in range(200):
-            h = (await self.cmd("history", limit=1))["cycles"][0]
-            if h["outcome"] != "running":
-                return h
-            await asyncio.sleep(0.02)
-        raise AssertionError("cycle never ended")
+    idle_s = 40.0
 
     def base_moving(self) -> bool:
         b = self.world.base_pose()
@@ -184,16 +140,8 @@ class Station:
 
 
 async def station(tmp: Path, start: tuple[float, float, float]) -> AsyncIterator[Station]:
-    d = Daemon(light_config(tmp, start))
-    ready = asyncio.Event()
-    task = asyncio.create_task(d.run(ready))
-    await asyncio.wait_for(ready.wait(), 20)
-    st = Station(d)
-    st.cycle.enter_hook = st.hook
-    yield st
-    st.resume.set()
-    d.request_stop("test done")
-    await asyncio.wait_for(task, 20)
+    async with running(light_config(tmp, start), Station) as st:
+        yield st
 
 
 @pytest.fixture
@@ -206,7 +154,7 @@ async def near(tmp_path: Path) -> AsyncIterator[Station]:
 async def test_full_ugv_cycle_completes(near: Station) -> None:
     await near.cmd("start")
     await near.until_idle(60.0)
-    h = await near.last()
+    h = await near.last_outcome()
     assert h["outcome"] == "completed", h
     assert list(h["durations_s"]) == [ugv.ALIGN_BASE, ugv.DETECT, ugv.POSE, cy.PLAN, ugv.DOCK,
                                       cy.CHARGING, ugv.UNDOCK]
@@ -225,7 +173,7 @@ async def test_lost_target_stops_the_base(near: Station) -> None:
     ugv_sim.place_base(near.world, b.x, b.y, b.theta + math.pi)
     near.world.base_command(-0.05, 0.0)
     await near.until_idle()
-    h = await near.last()
+    h = await near.last_outcome()
     assert h["outcome"] == "aborted" and "target lost" in h["reason"], h
     assert not near.base_moving()
 
@@ -239,7 +187,7 @@ async def test_abort_during_align_base_stops_the_base(near: Station) -> None:
     stops_before = len(base.stops)
     await near.cmd("abort")
     await near.until_idle()
-    assert (await near.last())["outcome"] == "aborted"
+    assert (await near.last_outcome())["outcome"] == "aborted"
     assert not near.base_moving()
     assert len(base.stops) == stops_before  # the zero command did it, not a safety stop
 
@@ -252,7 +200,7 @@ async def test_abort_during_dock_undocks(near: Station) -> None:
     await near.until(lambda: not near.arm_home(), 10)
     await near.cmd("abort")
     await near.until_idle()
-    h = await near.last()
+    h = await near.last_outcome()
     assert h["outcome"] == "aborted" and "abort in DOCK" in " ".join(h["faults"]), h
     assert near.arm_home()
     assert ugv.UNDOCK in h["durations_s"] and cy.CHARGING not in h["durations_s"]
@@ -266,4 +214,4 @@ async def test_estop_during_align_base_leaves_the_base_at_zero(near: Station) ->
     assert near.cycle.shown_state == cy.ESTOPPED
     await asyncio.sleep(0.3)  # nothing restarts it
     assert not near.base_moving()
-    assert (await near.last())["outcome"] == "estopped"
+    assert (await near.last_outcome())["outcome"] == "estopped"

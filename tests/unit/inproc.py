@@ -1,0 +1,112 @@
+"""An in-process daemon for the cycle tests of this folder (ship and ugv profiles).
+
+``async with running(config) as h`` runs ``Daemon.run`` as a task and yields a handle on its
+world, cycle and devices; ``h.pause_at = STATE`` makes the cycle wait at the entry of STATE
+(``Cycle.enter_hook``) until ``h.resume`` is set, so a test can act from outside at a known
+point. Commands go straight to ``Daemon.handle`` as this process's peer.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from typing import Any, TypeVar
+
+from rigd import config as cfgmod
+from rigd import cycle as cy
+from rigd.daemon import Daemon
+from rigd.mocks.devices import MockDevice
+from rigd.mocks.world import World
+from rigd.server import Peer
+
+ME = Peer(os.getpid(), os.getuid(), os.getgid())
+H = TypeVar("H", bound="DaemonHandle")
+
+
+class DaemonHandle:
+    """A running in-process daemon and handles on its world, cycle and devices."""
+
+    idle_s = 20.0  #: how long :meth:`until_idle` waits by default
+
+    def __init__(self, daemon: Daemon) -> None:
+        self.d = daemon
+        self.paused = asyncio.Event()
+        self.resume = asyncio.Event()
+        self.pause_at: str | None = None
+
+    @property
+    def world(self) -> World:
+        assert self.d.world is not None
+        return self.d.world
+
+    @property
+    def cycle(self) -> cy.Cycle:
+        assert self.d.cycle is not None
+        return self.d.cycle
+
+    def mock(self, name: str) -> MockDevice:
+        m = self.d.devices[name]
+        assert isinstance(m, MockDevice)
+        return m
+
+    async def hook(self, state: str) -> None:
+        if state == self.pause_at:
+            self.pause_at = None
+            self.paused.set()
+            await self.resume.wait()
+
+    async def cmd(self, cmd: str, **args: Any) -> dict[str, Any]:
+        return await self.d.handle(cmd, args, ME)
+
+    async def start_and_pause(self, state: str, timeout: float = 10.0) -> None:
+        """Start a cycle and wait until it is held at the entry of ``state``."""
+        self.pause_at = state
+        await self.cmd("start")
+        await asyncio.wait_for(self.paused.wait(), timeout)
+        assert self.cycle.state == state
+
+    async def until(self, pred: Callable[[], bool], timeout: float = 30.0) -> None:
+        async with asyncio.timeout(timeout):
+            while not pred():
+                await asyncio.sleep(0.01)
+
+    async def until_idle(self, timeout: float | None = None) -> None:
+        await self.until(lambda: not self.cycle.running and self.cycle.state == cy.IDLE,
+                         self.idle_s if timeout is None else timeout)
+
+    async def last_outcome(self, timeout: float = 4.0) -> dict[str, Any]:
+        """The newest cycle of the journal once it has an outcome."""
+        async with asyncio.timeout(timeout):
+            while True:
+                h: dict[str, Any] = (await self.cmd("history", limit=1))["cycles"][0]
+                if h["outcome"] != "running":
+                    return h
+                await asyncio.sleep(0.01)
+
+
+@asynccontextmanager
+async def running(config: cfgmod.Config, handle: type[H], ready_s: float = 20.0,
+                  stop_s: float = 20.0) -> AsyncIterator[H]:
+    """Run a Daemon on ``config`` until the block ends; yields ``handle(daemon)`` with its
+    pause hook installed."""
+    d = Daemon(config)
+    ready = asyncio.Event()
+    task = asyncio.create_task(d.run(ready))
+    waiter = asyncio.create_task(ready.wait())
+    await asyncio.wait({task, waiter}, timeout=ready_s, return_when=asyncio.FIRST_COMPLETED)
+    if not ready.is_set():
+        waiter.cancel()
+        if task.done():
+            task.result()  # raises the start-up error
+        task.cancel()
+        raise AssertionError(f"in-process daemon not ready within {ready_s} s")
+    h = handle(d)
+    h.cycle.enter_hook = h.hook
+    try:
+        yield h
+    finally:
+        h.resume.set()
+        d.request_stop("test done")
+        await asyncio.wait_for(task, stop_s)
