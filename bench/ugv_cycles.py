@@ -5,6 +5,9 @@ an in-process daemon (config/sim-ugv.toml, the camera at ``--scale`` of 640×480
 charge) and reads the journalled figures. Printed next to paper 001's 90 % success, 19.3 s
 alignment and 1.9 s manipulator docking (those are real-world figures on a TurtleBot and a
 6-DoF arm; here the UGV and arm are simulated, so compare the shape, not the seconds).
+The arm and wheels run through the Dynamixel driver on the emulators (as shipped), or with
+``--mock`` as in-process mocks; ``--no-compensation`` turns off ALIGN_BASE's odometry
+carry-forward of old camera poses (the paper's Algorithm 1 as it is).
 
     /work/venv/bin/python bench/ugv_cycles.py --count 50 --seed 0
 """
@@ -26,6 +29,7 @@ import numpy as np
 
 from rigd import config as cfgmod
 from rigd.daemon import Daemon
+from rigd.mocks.sim import with_mock_devices
 from rigd.server import Peer
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "sim-ugv.toml"
@@ -40,15 +44,19 @@ def start_pose(rng: np.random.Generator) -> tuple[float, float, float]:
 
 
 async def one_cycle(start: tuple[float, float, float], seed: int, scale: float,
-                    timeout_s: float) -> dict[str, Any]:
+                    timeout_s: float, mock: bool = False,
+                    compensate: bool = True) -> dict[str, Any]:
     """Run one cycle from ``start`` (m, m, rad); returns its history record."""
     with tempfile.TemporaryDirectory(prefix="rigd-ugv-bench-") as tmp:
         data = tomllib.loads(CONFIG.read_text())
+        if mock:
+            data = with_mock_devices(data)
         data["daemon"].update(socket_path=str(Path(tmp) / "rigd.sock"), state_dir=tmp)
         data["camera"] = {"driver": "mock_ugv_rgbd", "scale": scale, "fps": 10.0,
                           "timeout_s": 5.0, "max_age_s": 2.5, "estop_category": 2}
-        data["base"].update(start_xy_m=list(start[:2]), start_theta_rad=start[2])
-        data["sim"].update(seed=seed, charge_time_s=0.3)
+        data["ugv"]["latency_compensation"] = compensate
+        data["sim"].update(seed=seed, charge_time_s=0.3, base_start_xy_m=list(start[:2]),
+                           base_start_theta_rad=start[2])
         d = Daemon(cfgmod.parse(data, str(CONFIG)))
         ready = asyncio.Event()
         task = asyncio.create_task(d.run(ready))
@@ -83,12 +91,17 @@ def main() -> None:
     ap.add_argument("--scale", type=float, default=0.5,
                     help="camera image scale of 640×480 (default 0.5: 320×240)")
     ap.add_argument("--timeout", type=float, default=120.0, help="per cycle (s)")
+    ap.add_argument("--mock", action="store_true",
+                    help="in-process mock arm and base instead of the Dynamixel emulators")
+    ap.add_argument("--no-compensation", action="store_true",
+                    help="ALIGN_BASE acts on each frame's pose as it is (no odometry carry)")
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     rows: list[dict[str, Any]] = []
     for i in range(args.count):
         start = start_pose(rng)
-        h = asyncio.run(one_cycle(start, args.seed * 1000 + i, args.scale, args.timeout))
+        h = asyncio.run(one_cycle(start, args.seed * 1000 + i, args.scale, args.timeout,
+                                  args.mock, not args.no_compensation))
         rows.append(h)
         print(f"cycle {i + 1:3d}/{args.count} start ({start[0]:.2f}, {start[1]:+.2f} m, "
               f"{math.degrees(start[2]):+5.1f}°): {h['outcome']}"
@@ -120,6 +133,8 @@ def main() -> None:
           "6.22 (WPCA)")
     print(f"{'base pose error after align (mm)':<34} "
           f"{_stats(col('base_estimate_error_mm')):>18}   —")
+    print(f"{'camera frame lag in ALIGN_BASE (s)':<34} "
+          f"{_stats(col('alignment_frame_lag_s', src=rows)):>18}   —")
     fails: dict[str, int] = {}
     for h in rows:
         if h["outcome"] != "completed":

@@ -87,30 +87,45 @@ def resolve_endpoints(section: str, settings: BaseModel, endpoints: dict[str, An
 
 
 def with_mock_devices(data: dict[str, Any]) -> dict[str, Any]:
-    """A copy of a ship sim config whose devices are all in-process mocks (no emulators).
+    """A copy of a sim config (either profile) whose devices are all in-process mocks (no
+    emulators).
 
-    The arm keeps its joints, limits and speeds and starts at ``[plan] home_joints_rad``; the
-    platform keeps its travel. For tests and benches of the cycle itself, where the drivers
-    are not under test."""
+    The arm keeps its joints, limits and speeds and starts at the profile's home joints
+    (``[plan]`` or ``[ugv] home_joints_rad``); the base keeps its limits; the platform keeps
+    its travel. For tests and benches of the cycle itself, where the drivers are not under
+    test."""
     out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in data.items()}
     arm = data["arm"]
+    home = (data.get("plan") or data.get("ugv") or {})["home_joints_rad"]
     out["arm"] = {"driver": "mock", "timeout_s": arm.get("timeout_s", 0.5), "estop_category": 2,
-                  "joints": arm["joints"], "home_rad": data["plan"]["home_joints_rad"],
+                  "joints": arm["joints"], "home_rad": home,
                   "lower_rad": arm["lower_rad"], "upper_rad": arm["upper_rad"],
                   "max_velocity_rad_s": arm["max_velocity_rad_s"]}
-    out["gripper"] = {"driver": "mock", "estop_category": 2, "open_m": 0.06, "closed_m": 0.02,
-                      "speed_m_s": 0.5}
     out["sim"] = {**data["sim"], "emulators": {}}
-    feed = {"driver": "mock", "estop_category": 1}
-    out["servo_drives"] = {name: {**feed, "lower_m": t.get("lower_m", 0.0),
-                                  "upper_m": t.get("upper_m", 0.2),
-                                  "max_speed_m_s": t.get("max_speed_m_s", 0.3)}
-                           for name, t in data.get("servo_drives", {}).items()}
-    lin = data["linear_axis"]
-    out["linear_axis"] = {"driver": "mock", "estop_category": 1,
-                          "lower_m": lin.get("lower_m", 0.0), "upper_m": lin.get("upper_m", 0.05),
-                          "max_speed_m_s": lin.get("max_speed_m_s", 0.05)}
-    disp = data["displacement"]
-    out["displacement"] = {"driver": "mock", "range_min_m": disp.get("range_min_m", -0.005),
-                           "range_max_m": disp.get("range_max_m", 0.2)}
+    if "gripper" in data:
+        out["gripper"] = {"driver": "mock", "estop_category": 2, "open_m": 0.06,
+                          "closed_m": 0.02, "speed_m_s": 0.5}
+    if "base" in data:
+        base = data["base"]
+        out["base"] = {"driver": "mock", "estop_category": base.get("estop_category", 1),
+                       "timeout_s": base.get("timeout_s", 0.5),
+                       "max_v_m_s": base.get("max_v_m_s", 0.2),
+                       "max_omega_rad_s": base.get("max_omega_rad_s", 1.0)}
+    if "servo_drives" in data:
+        feed = {"driver": "mock", "estop_category": 1}
+        out["servo_drives"] = {name: {**feed, "lower_m": t.get("lower_m", 0.0),
+                                      "upper_m": t.get("upper_m", 0.2),
+                                      "max_speed_m_s": t.get("max_speed_m_s", 0.3)}
+                               for name, t in data["servo_drives"].items()}
+    if "linear_axis" in data:
+        lin = data["linear_axis"]
+        out["linear_axis"] = {"driver": "mock", "estop_category": 1,
+                              "lower_m": lin.get("lower_m", 0.0),
+                              "upper_m": lin.get("upper_m", 0.05),
+                              "max_speed_m_s": lin.get("max_speed_m_s", 0.05)}
+    if "displacement" in data:
+        disp = data["displacement"]
+        out["displacement"] = {"driver": "mock",
+                               "range_min_m": disp.get("range_min_m", -0.005),
+                               "range_max_m": disp.get("range_max_m", 0.2)}
     return out

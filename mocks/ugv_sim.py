@@ -1,9 +1,8 @@
-"""The simulated UGV station (paper 001): the UGV's start pose, a lighter RGB-D camera, and
-a charger that knows whether the arm's plug really sits in the UGV's port.
+"""The simulated UGV station (paper 001): a lighter RGB-D camera, and a charger that knows
+whether the arm's plug really sits in the UGV's port. (The UGV starts where ``[sim]
+base_start_xy_m``/``base_start_theta_rad`` puts the world's base; its wheels are Dynamixel
+servos on the emulator, or ``[base] driver = "mock"``.)
 
-* :class:`UgvBase` (``[base] driver = "mock_ugv"``): the world's mobile base, placed at
-  ``start_xy_m``/``start_theta_rad`` in the station frame when it first opens (the world's
-  base starts at the origin, where the station's camera is).
 * :class:`UgvRgbdCamera` (``[camera] driver = "mock_ugv_rgbd"``): :class:`MockRgbdCamera`
   with its intrinsics scaled by ``scale`` (0.5: 320×240), so light test and benchmark runs
   render faster.
@@ -27,7 +26,7 @@ from pydantic import Field
 
 from rigd import devices as dev
 from rigd.errors import DeviceFault
-from rigd.mocks.devices import MockBase, MockBaseSettings, MockDevice, MockSettings
+from rigd.mocks.devices import MockDevice, MockSettings
 from rigd.mocks.rgbd import (
     D435_COLOR_640x480,
     DepthNoise,
@@ -39,33 +38,6 @@ from rigd.mocks.rgbd import (
 from rigd.mocks.world import BasePose
 from rigd.planner import pose, resolve_file
 from rigd.ugv import DockTruth, PlanarPose
-
-
-#: The backends of this module, as :data:`rigd.devices.REGISTRY` lines.
-class UgvBaseSettings(MockBaseSettings):
-    """The simulated UGV: its limits and where it stands when the daemon starts."""
-
-    start_xy_m: tuple[float, float] = (1.0, 0.0)
-    start_theta_rad: float = 0.0
-
-
-class UgvBase(MockBase):
-    """The world's mobile base, placed at its start pose on first open."""
-
-    Settings = UgvBaseSettings
-
-    def __init__(self, name: str, settings: dev.DeviceSettings, context: Any = None) -> None:
-        super().__init__(name, settings, context)
-        self._placed = False
-
-    async def open(self) -> None:
-        """Attach to the world; the first time, put the base at its start pose (at rest)."""
-        await super().open()
-        if not self._placed:
-            s = self.settings
-            assert isinstance(s, UgvBaseSettings)
-            place_base(self.world, s.start_xy_m[0], s.start_xy_m[1], s.start_theta_rad)
-            self._placed = True
 
 
 def place_base(world: Any, x_m: float, y_m: float, theta_rad: float) -> None:

@@ -63,6 +63,10 @@ class SimSettings(Settings):
     #: Standard deviation of the mock localiser's noise (m, rad).
     localiser_noise_m: float = Field(default=0.0002, ge=0)
     localiser_noise_rad: float = Field(default=0.0005, ge=0)
+    #: Where the world's mobile base stands when the world is built (station frame, m, rad;
+    #: the ugv profile: the UGV's start pose, at rest).
+    base_start_xy_m: tuple[float, float] = (0.0, 0.0)
+    base_start_theta_rad: float = 0.0
     #: Protocol emulators to start in-process, by name (devices use ``"sim:NAME"``).
     emulators: dict[str, EmulatorSpec] = Field(default_factory=dict)
 
@@ -179,7 +183,8 @@ class World:
         self.drives: dict[str, Axis] = {}
         self.linear_axis = Axis(0.0, clock)
         self.plug = self.PLUG_HOME
-        self.base = BasePose(0.0, 0.0, 0.0, 0.0, 0.0, clock())
+        self.base = BasePose(*self.settings.base_start_xy_m, self.settings.base_start_theta_rad,
+                             0.0, 0.0, clock())
         self.wheels: dict[str, Axis] = {}
         self._charge_started: float | None = None
         self._charge_energy = 0.0

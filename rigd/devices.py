@@ -423,7 +423,6 @@ REGISTRY: dict[tuple[str, str], str] = {
     ("camera", "opencv"): "rigd.drivers.camera_uvc:UvcCamera",
     ("camera", "replay"): "rigd.drivers.camera_replay:ReplayCamera",
     ("camera", "mock_rgbd"): "rigd.mocks.rgbd:MockRgbdCamera",
-    ("base", "mock_ugv"): "rigd.mocks.ugv_sim:UgvBase",
     ("camera", "mock_ugv_rgbd"): "rigd.mocks.ugv_sim:UgvRgbdCamera",
     ("charger", "mock_ugv"): "rigd.mocks.ugv_sim:UgvCharger",
 }

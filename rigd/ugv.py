@@ -14,9 +14,12 @@ Forward path::
   and its stage 2 turns by π to present its rear. Here the station camera must keep the port
   (on the UGV's rear face) in view, so with ``reverse = true`` Algorithm 1 runs in the base
   frame turned by π (the UGV backs toward the station) and stage 2 is the fine turn to the
-  final heading. A target lost for more than ``max_lost_frames`` frames in a row, or a stale
-  frame, stops the base and fails the state; whatever ends the state (done, failure, abort,
-  e-stop) the base gets a zero-velocity command in a ``finally`` (bounded, never latch-gated).
+  final heading. Each pose seen by the camera is carried forward to the present by the
+  base's odometry since the frame was taken (:class:`OdometryTrack`; ``latency_compensation``),
+  so a lagging camera does not make the base overshoot. A target lost for more than
+  ``max_lost_frames`` frames in a row, or a stale frame, stops the base and fails the state;
+  whatever ends the state (done, failure, abort, e-stop) the base gets a zero-velocity
+  command in a ``finally`` (bounded, never latch-gated).
 * **DETECT** — the port's box in the colour image in ``detect_frames`` frames in a row.
 * **POSE** — WPCA pose (Algorithms 2–3) over ``pose_frames`` frames, steady within bounds.
 * **PLAN** — IK for pre-dock and dock (tool z into the port), STABLE only. A 4-joint arm
@@ -35,6 +38,8 @@ from __future__ import annotations
 
 import abc
 import asyncio
+import bisect
+import contextlib
 import functools
 import itertools
 import logging
@@ -110,6 +115,9 @@ class UgvSettings(Settings):
     max_lost_frames: int = Field(default=3, ge=0, le=100)
     #: Bound on one localisation (detector + Algorithms 2–3) off the event loop (s).
     locate_timeout_s: float = Field(default=5.0, gt=0, le=60)
+    #: Carry each camera pose forward to the present by the base's odometry since the frame
+    #: was taken (off: Algorithm 1 acts on the frame's pose as it is, as in the paper).
+    latency_compensation: bool = True
 
     # -- frames ------------------------------------------------------------------------------
     #: The arm base in the station frame: translation (m), roll/pitch/yaw (rad, xyz).
@@ -301,6 +309,59 @@ def base_pose_from_port(T_station_port: np.ndarray, T_base_port: np.ndarray) -> 
     return PlanarPose(x, y, theta)
 
 
+class OdometryTrack:
+    """Recent odometry samples of the base, to carry a pose seen in an old camera frame
+    forward to the present: the motion the wheels measured since the frame was taken is
+    composed onto it (``T_now = T_frame · O(t_frame)⁻¹ · O(now)`` in SE(2)). Without it a
+    frame's age (hundreds of ms when the camera or the localiser lags) lets Algorithm 1
+    overshoot ``d_front`` by speed × age."""
+
+    def __init__(self, maxlen: int = 4000) -> None:
+        self._t: list[float] = []
+        self._p: list[tuple[float, float, float]] = []
+        self._maxlen = maxlen
+
+    def add(self, od: dev.Odometry) -> None:
+        """Record one reading (ignored if not newer than the last one)."""
+        if self._t and od.t <= self._t[-1]:
+            return
+        self._t.append(od.t)
+        self._p.append((od.x_m, od.y_m, od.theta_rad))
+        if len(self._t) > self._maxlen:
+            del self._t[: len(self._t) - self._maxlen]
+            del self._p[: len(self._p) - self._maxlen]
+
+    @property
+    def latest_t(self) -> float | None:
+        """Time of the newest sample (monotonic s), None before the first."""
+        return self._t[-1] if self._t else None
+
+    def at(self, t: float) -> tuple[float, float, float]:
+        """The odometry pose at ``t``, interpolated between samples (held at the ends: the base
+        is at rest before the state's first command). Raises LookupError without samples."""
+        if not self._t:
+            raise LookupError("no odometry samples")
+        if t <= self._t[0]:
+            return self._p[0]
+        if t >= self._t[-1]:
+            return self._p[-1]
+        k = bisect.bisect_right(self._t, t)
+        (t0, a), (t1, b) = (self._t[k - 1], self._p[k - 1]), (self._t[k], self._p[k])
+        f = (t - t0) / (t1 - t0)
+        return (a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1]),
+                wrap(a[2] + f * wrap(b[2] - a[2])))
+
+    def carry(self, p: PlanarPose, t_from: float) -> PlanarPose:
+        """``p`` (seen at ``t_from``) moved on by the odometry's motion since then."""
+        x0, y0, th0 = self.at(t_from)
+        x1, y1, th1 = self._p[-1]
+        c0, s0 = math.cos(th0), math.sin(th0)
+        dx, dy = c0 * (x1 - x0) + s0 * (y1 - y0), -s0 * (x1 - x0) + c0 * (y1 - y0)  # base frame
+        c, s = math.cos(p.theta), math.sin(p.theta)
+        return PlanarPose(p.x + c * dx - s * dy, p.y + s * dx + c * dy,
+                          wrap(p.theta + wrap(th1 - th0)))
+
+
 # --------------------------------------------------------------------------------------------
 # simulation truth (implemented by the simulated station; a real one has none)
 
@@ -408,6 +469,28 @@ async def locate(c: Cycle, ctx: UgvContext) -> tuple[RgbdPose, dev.Frame]:
     return est, frame
 
 
+async def _locate_tracking(c: Cycle, ctx: UgvContext, base: dev.MobileBase,
+                           track: OdometryTrack) -> tuple[RgbdPose, dev.Frame]:
+    """:func:`locate`, sampling the base's odometry into ``track`` every poll period while
+    the frame is captured and processed (and once more when it is done).
+
+    Raises as :func:`locate`, and DeviceError from the base."""
+    task = asyncio.create_task(locate(c, ctx))
+    try:
+        while True:
+            track.add(await c.rig.call(base, base.odometry))
+            done, _ = await asyncio.wait({task}, timeout=c.cfg.poll_period_s)
+            if done:
+                result = task.result()
+                track.add(await c.rig.call(base, base.odometry))
+                return result
+    finally:
+        if not task.done():
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+
+
 def _truth(c: Cycle) -> DockTruth | None:
     for d in c.rig.devices.values():
         if isinstance(d, DockTruth):
@@ -453,10 +536,12 @@ async def _align_base(c: Cycle) -> None:
     lost = frames = 0
     last: AlignCommand | None = None
     p: PlanarPose | None = None
+    track = OdometryTrack()
+    lags: list[float] = []
     try:
         while True:
             try:
-                est, frame = await locate(c, ctx)
+                est, frame = await _locate_tracking(c, ctx, base, track)
             except LocaliseError as exc:
                 lost += 1
                 await c.rig.call(base, functools.partial(base.command, 0.0, 0.0))
@@ -467,8 +552,12 @@ async def _align_base(c: Cycle) -> None:
                 continue
             lost = 0
             frames += 1
-            p = base_pose_from_port(ctx.T_station_camera @ est.T_camera_port, T_base_port)
-            last = ctl.step(p, frame.t)
+            seen = base_pose_from_port(ctx.T_station_camera @ est.T_camera_port, T_base_port)
+            t_now = track.latest_t
+            assert t_now is not None  # _locate_tracking sampled at least once
+            lags.append(max(0.0, t_now - frame.t))
+            p = track.carry(seen, frame.t) if s.latency_compensation else seen
+            last = ctl.step(p, t_now)
             c.emit_progress(stage=last.stage, heading_error_deg=round(
                 math.degrees(last.heading_error), 2), distance_m=round(last.distance, 3),
                 v=round(last.v, 3), omega=round(last.omega, 3))
@@ -481,6 +570,7 @@ async def _align_base(c: Cycle) -> None:
     t1 = time.monotonic()
     starts = [*ctl.stage_times, t1]
     _plan(c, alignment_s=round(t1 - t0, 3), alignment_frames=frames,
+          alignment_frame_lag_s=round(float(np.median(lags)), 3) if lags else None,
           alignment_stage_s=[round(b - a, 3) for a, b in itertools.pairwise(starts)],
           base_pose_estimate=[round(p.x, 4), round(p.y, 4), round(p.theta, 4)] if p else None)
     truth = _truth(c)

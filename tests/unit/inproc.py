@@ -60,7 +60,7 @@ class DaemonHandle:
     async def cmd(self, cmd: str, **args: Any) -> dict[str, Any]:
         return await self.d.handle(cmd, args, ME)
 
-    async def start_and_pause(self, state: str, timeout: float = 10.0) -> None:
+    async def start_and_pause(self, state: str, timeout: float = 30.0) -> None:
         """Start a cycle and wait until it is held at the entry of ``state``."""
         self.pause_at = state
         await self.cmd("start")

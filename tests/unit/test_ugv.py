@@ -16,11 +16,14 @@ from inproc import ME, DaemonHandle, running
 
 from rigd import config as cfgmod
 from rigd import cycle as cy
+from rigd import devices as dev
 from rigd import ugv
 from rigd.errors import CycleError
 from rigd.kinematics import load_arm_file
 from rigd.mocks import ugv_sim
+from rigd.mocks.devices import MockBase
 from rigd.mocks.rgbd import UgvBody, UgvScene
+from rigd.mocks.sim import with_mock_devices
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "sim-ugv.toml"
 
@@ -114,14 +117,19 @@ def test_four_joint_approach_is_projected_into_the_arm_plane() -> None:
 
 
 # -- the cycle on the simulated station --------------------------------------------------------
-def light_config(tmp: Path, start: tuple[float, float, float]) -> cfgmod.Config:
-    """sim-ugv.toml with a 320×240 camera, a short charge and a private socket/journal."""
+def light_config(tmp: Path, start: tuple[float, float, float],
+                 emulated: bool = False) -> cfgmod.Config:
+    """sim-ugv.toml with a 320×240 camera, a short charge and a private socket/journal; the
+    arm and base are in-process mocks unless ``emulated`` (then the real Dynamixel driver on
+    the emulators, as shipped)."""
     data = tomllib.loads(CONFIG.read_text())
+    if not emulated:
+        data = with_mock_devices(data)
     data["daemon"].update(socket_path=str(tmp / "rigd.sock"), state_dir=str(tmp))
     data["camera"] = {"driver": "mock_ugv_rgbd", "scale": 0.5, "fps": 10.0, "timeout_s": 5.0,
                       "max_age_s": 2.5, "estop_category": 2}
-    data["base"].update(start_xy_m=list(start[:2]), start_theta_rad=start[2])
-    data["sim"]["charge_time_s"] = 0.3
+    data["sim"].update(charge_time_s=0.3, base_start_xy_m=list(start[:2]),
+                       base_start_theta_rad=start[2])
     return cfgmod.parse(data, str(CONFIG))
 
 
@@ -139,8 +147,9 @@ class Station(DaemonHandle):
         return bool(np.allclose(q, [0.0, -1.0, 0.3, 0.7], atol=0.006))
 
 
-async def station(tmp: Path, start: tuple[float, float, float]) -> AsyncIterator[Station]:
-    async with running(light_config(tmp, start), Station) as st:
+async def station(tmp: Path, start: tuple[float, float, float],
+                  emulated: bool = False) -> AsyncIterator[Station]:
+    async with running(light_config(tmp, start, emulated), Station) as st:
         yield st
 
 
@@ -151,7 +160,16 @@ async def near(tmp_path: Path) -> AsyncIterator[Station]:
         yield st
 
 
-async def test_full_ugv_cycle_completes(near: Station) -> None:
+@pytest.fixture(params=["mock", "emulated"])
+async def near_any(request: pytest.FixtureRequest, tmp_path: Path) -> AsyncIterator[Station]:
+    """As :func:`near`, with mock devices and with the arm and base through the Dynamixel
+    driver on the emulators (as shipped)."""
+    async for st in station(tmp_path, (0.85, 0.04, 0.08), emulated=request.param == "emulated"):
+        yield st
+
+
+async def test_full_ugv_cycle_completes(near_any: Station) -> None:
+    near = near_any
     await near.cmd("start")
     await near.until_idle(60.0)
     h = await near.last_outcome()
@@ -183,7 +201,7 @@ async def test_abort_during_align_base_stops_the_base(near: Station) -> None:
     await near.until(near.base_moving)
     assert near.cycle.state == ugv.ALIGN_BASE
     base = near.d.devices["base"]
-    assert isinstance(base, ugv_sim.UgvBase)
+    assert isinstance(base, MockBase)
     stops_before = len(base.stops)
     await near.cmd("abort")
     await near.until_idle()
@@ -215,3 +233,27 @@ async def test_estop_during_align_base_leaves_the_base_at_zero(near: Station) ->
     await asyncio.sleep(0.3)  # nothing restarts it
     assert not near.base_moving()
     assert (await near.last_outcome())["outcome"] == "estopped"
+
+
+def test_odometry_track_carries_an_old_pose_to_the_present() -> None:
+    """A base on an arc (v, ω constant): the pose seen at t_f, carried by the odometry from t_f
+    to t_now, is the true pose at t_now, whatever frame the odometry itself is in."""
+    v, w = -0.1, 0.3
+
+    def truth(t: float, x0: float, y0: float, th0: float) -> tuple[float, float, float]:
+        th = th0 + w * t
+        return (x0 + v / w * (math.sin(th) - math.sin(th0)),
+                y0 - v / w * (math.cos(th) - math.cos(th0)), th)
+
+    track = ugv.OdometryTrack()
+    for k in range(101):  # odometry frame: starts at (2, -1, 1.0), sampled every 20 ms
+        t = k * 0.02
+        track.add(dev.Odometry(t, *truth(t, 2.0, -1.0, 1.0)))
+    seen = ugv.PlanarPose(*truth(1.23, 0.7, 0.05, 0.1))  # station frame, at t = 1.23 s
+    now = track.carry(seen, 1.23)
+    assert (now.x, now.y, now.theta) == pytest.approx(truth(2.0, 0.7, 0.05, 0.1), abs=2e-4)
+    # before the first sample the base was at rest: no motion is added for that time
+    first = track.at(-5.0)
+    assert first == pytest.approx(truth(0.0, 2.0, -1.0, 1.0))
+    with pytest.raises(LookupError):
+        ugv.OdometryTrack().at(0.0)
