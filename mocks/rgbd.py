@@ -485,20 +485,9 @@ class MockRgbdCamera(MockDevice, dev.Camera):
         self._seq = 0
         self._next_t = 0.0
 
-    async def open(self) -> None:
-        """Start the stream."""
-        await self._open()
-
-    async def close(self) -> None:
-        """Stop the stream."""
-        await self._close()
-
-    async def stop(self, category: dev.StopCategory) -> None:
-        """Nothing moves in a camera; the stop is recorded."""
-        await self._stop(category)
-
+    # open/close/stop: MockDevice's defaults (nothing moves in a camera; the stop is recorded)
     async def health(self) -> dev.Health:
-        """Healthy unless a fault is injected."""
+        """Healthy unless a fault is injected; the detail carries the frame count."""
         return await self._health(seq=self._seq)
 
     def intrinsics(self) -> dev.CameraIntrinsics:
