@@ -22,6 +22,7 @@ import yaml
 
 from rigd.devices import CameraIntrinsics
 from rigd.errors import ConfigError
+from rigd.settings import read_text
 
 #: The simulated camera shipped with rigd (1280×720, fx = fy = 910 px).
 SIM_CAMERA_FILE = Path(__file__).with_name("sim_camera.yaml")
@@ -98,12 +99,7 @@ def load_camera_info(path: str | Path) -> CameraIntrinsics:
     Raises ConfigError naming the file (missing, unreadable, not YAML) and the key at fault.
     """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: camera file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{p}: cannot read camera file ({exc})") from exc
+    text = read_text(p, "camera file")
     try:
         doc = yaml.safe_load(text)
     except yaml.YAMLError as exc:

@@ -174,20 +174,42 @@ def _background(rng: np.random.Generator, w: int, h: int, clutter: bool,
     return img
 
 
+def rect_outline(x0: float, y0: float, x1: float, y1: float, n: int) -> np.ndarray:
+    """``4n`` points (z = 0) around the rectangle [x0, x1] × [y0, y1] of a plane (m): edges
+    sampled densely, since distortion bends them in the image."""
+    s = np.linspace(0.0, 1.0, n)
+    xy = np.concatenate([
+        np.stack([x0 + (x1 - x0) * s, np.full(n, y0)], 1),
+        np.stack([np.full(n, x1), y0 + (y1 - y0) * s], 1),
+        np.stack([x1 - (x1 - x0) * s, np.full(n, y1)], 1),
+        np.stack([np.full(n, x0), y1 - (y1 - y0) * s], 1)])
+    return np.hstack([xy, np.zeros((len(xy), 1))])
+
+
+def edge_subsamples(nmap: np.ndarray, xn: np.ndarray, yn: np.ndarray, ev: np.ndarray,
+                    eu: np.ndarray, v0: int, u0: int, ss: int) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised image coordinates of ``ss``×``ss`` sub-samples of each edge pixel
+    ``(ev, eu)`` of a crop at ``(v0, u0)`` (``xn``/``yn``: the crop's normalised coordinates;
+    ``nmap``: the full map, whose central differences give the local Jacobian). Returns
+    (x, y), each of shape (pixels, ss²)."""
+    gv, gu = ev + v0, eu + u0
+    ju = (nmap[gv, gu + 1] - nmap[gv, gu - 1]) / 2
+    jv = (nmap[gv + 1, gu] - nmap[gv - 1, gu]) / 2
+    offs = (np.arange(ss) + 0.5) / ss - 0.5
+    mu, mv = np.meshgrid(offs, offs)
+    du, dv = mu.ravel(), mv.ravel()
+    sx = xn[ev, eu][:, None] + ju[:, 0:1] * du + jv[:, 0:1] * dv
+    sy = yn[ev, eu][:, None] + ju[:, 1:2] * du + jv[:, 1:2] * dv
+    return sx, sy
+
+
 def _render_plate(img: np.ndarray, depth: np.ndarray, intr: CameraIntrinsics, plate: Plate,
                   T: np.ndarray, rng: np.random.Generator, ss: int, flat_light: bool) -> None:
     """Composite the plate into ``img`` (in place), supersampling pixels an edge crosses."""
     h, w = img.shape
     nmap = _normalised_map(_intrinsics_key(intr))
     x0, y0, x1, y1 = plate_outline_m(plate)
-    n = 40
-    s = np.linspace(0, 1, n)
-    border = np.concatenate([
-        np.stack([x0 + (x1 - x0) * s, np.full(n, y0)], 1),
-        np.stack([np.full(n, x1), y0 + (y1 - y0) * s], 1),
-        np.stack([x1 - (x1 - x0) * s, np.full(n, y1)], 1),
-        np.stack([np.full(n, x0), y1 - (y1 - y0) * s], 1)])
-    border3 = np.hstack([border, np.zeros((len(border), 1))])
+    border3 = rect_outline(x0, y0, x1, y1, 40)
     pc = border3 @ T[:3, :3].T + T[:3, 3]
     if np.any(pc[:, 2] <= 1e-3):
         raise ConfigError("render: the plate must lie entirely in front of the camera")
@@ -247,14 +269,7 @@ def _render_plate(img: np.ndarray, depth: np.ndarray, intr: CameraIntrinsics, pl
     ev, eu = np.nonzero(edge)
     if len(ev):
         # local Jacobian of the normalised map (central differences on the full map)
-        gv, gu = ev + v0, eu + u0
-        ju = (nmap[gv, gu + 1] - nmap[gv, gu - 1]) / 2
-        jv = (nmap[gv + 1, gu] - nmap[gv - 1, gu]) / 2
-        offs = (np.arange(ss) + 0.5) / ss - 0.5
-        mu, mv = np.meshgrid(offs, offs)
-        du, dv = mu.ravel(), mv.ravel()
-        sx = xn[ev, eu][:, None] + ju[:, 0:1] * du + jv[:, 0:1] * dv
-        sy = yn[ev, eu][:, None] + ju[:, 1:2] * du + jv[:, 1:2] * dv
+        sx, sy = edge_subsamples(nmap, xn, yn, ev, eu, v0, u0, ss)
         SX, SY = to_plate(sx, sy)
         kk = np.broadcast_to(kmin[ev, eu][:, None], SX.shape)
         vals = shade(SX, SY, np.broadcast_to(bg[ev, eu][:, None], SX.shape), kk)

@@ -1,4 +1,4 @@
-"""Command line: ``rigd run | demo | localise | probe`` and ``rigctl``.
+"""Command line: ``rigd run | demo | localise | probe | calibrate`` and ``rigctl``.
 
 Exit codes: 0 done; 1 the daemon refused the command, or the cycle did not complete;
 2 bad usage or an invalid config; 3 the daemon cannot be reached.
@@ -152,6 +152,16 @@ def cmd_localise(args: argparse.Namespace, rest: list[str]) -> int:
     return localise_main(rest)
 
 
+def cmd_calibrate(rest: list[str]) -> int:
+    """``rigd calibrate camera|hand-eye``: delegated to the calibration CLI."""
+    try:
+        from rigd.calibration.cli import calibrate_main
+    except ImportError as exc:
+        print(f"rigd calibrate: not available: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    return calibrate_main(rest)
+
+
 def cmd_probe(args: argparse.Namespace, rest: list[str]) -> int:
     """``rigd probe BUS ...``: delegated to the bus's driver."""
     targets = {
@@ -197,8 +207,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub.add_parser("localise", help="localise the plate in images", add_help=False)
     pr = sub.add_parser("probe", help="scan a bus and list what answers", add_help=False)
     pr.add_argument("bus", nargs="?", default="")
+    sub.add_parser("calibrate", help="write the camera or hand-eye calibration file",
+                   add_help=False)
     if argv[:1] == ["localise"]:
         return cmd_localise(argparse.Namespace(), argv[1:])
+    if argv[:1] == ["calibrate"]:
+        return cmd_calibrate(argv[1:])
     if argv[:1] == ["probe"]:
         if len(argv) < 2 or argv[1].startswith("-"):
             print("usage: rigd probe dynamixel|modbus|canopen ...", file=sys.stderr)

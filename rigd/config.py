@@ -29,7 +29,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator
 from rigd import devices as dev
 from rigd.errors import BackendUnavailable, ConfigError
 from rigd.mocks.world import SimSettings
-from rigd.settings import Settings
+from rigd.settings import Settings, read_text
 
 #: States whose duration the cycle bounds; the keys of ``[cycle.timeouts_s]`` (ship profile,
 #: then the ugv profile's own).
@@ -349,12 +349,7 @@ def _cross_check(cfg: Config) -> None:
 def load(path: str | Path) -> Config:
     """Read and validate a config file. Raises ConfigError naming the file and key."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read config: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{p}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    text = read_text(p, "config")
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -90,6 +90,13 @@ class LocaliseError(RigError, ValueError):
     code = "localise"
 
 
+class CalibrationError(RigError, ValueError):
+    """A calibration could not be computed from its input (too few usable images, degenerate
+    arm motion, images of mixed sizes): the message says why and names the files."""
+
+    code = "calibration"
+
+
 class JournalError(RigError, OSError):
     """The journal cannot be opened, is corrupt or cannot be written."""
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import enum
 import types
 import typing
+from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
@@ -63,3 +64,22 @@ class Settings(BaseModel):
         if errors:
             raise ValidationError.from_exception_data(cls.__name__, errors)
         return data
+
+
+def read_text(path: str | Path, what: str) -> str:
+    """The UTF-8 text of the file ``path``, which is a ``what`` ("config", "camera file").
+
+    Raises ConfigError naming the file and what it is: "camera file not found", "cannot read
+    config (Permission denied)", "not UTF-8 text (... at byte N)"."""
+    from rigd.errors import ConfigError
+
+    p = Path(path)
+    try:
+        return p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: {what} not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read {what} ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: {what} is not UTF-8 text ({exc.reason} at byte "
+                          f"{exc.start})") from None

@@ -1,0 +1,911 @@
+"""Calibrating the station's camera: intrinsics from chessboard views, and hand–eye.
+
+Camera intrinsics come from views of a printed chessboard (:func:`calibrate_camera`): the
+inner corners are found in each image (OpenCV's ``findChessboardCornersSB``, or the classic
+``findChessboardCorners`` + ``cornerSubPix``), and ``calibrateCamera`` fits the pinhole matrix
+and the five plumb_bob coefficients (k1, k2, p1, p2, k3).
+
+The station's camera is fixed (eye-to-hand): for the hand–eye calibration the arm holds the
+board on its tool and moves it through a set of poses. Each sample pairs the arm's tool pose
+``T_base_tool`` (from FK) with the board's pose in the image ``T_camera_board``; the two
+unknowns are ``X = T_arm_base_camera`` and ``Y = T_tool_board``, tied by
+``X · T_camera_board_i = T_base_tool_i · Y`` for every sample. :func:`calibrate_hand_eye` starts
+from OpenCV's ``calibrateHandEye`` (given the inverted arm poses, which turns its eye-in-hand
+AX = XB into this eye-to-hand one) and refines both unknowns by weighted least squares on the
+pose residuals: each board pose weighted by its covariance from the corners, plus an arm noise
+estimated from the data. On rendered views (bench/calibrate.py) a plain fit of the corners'
+reprojection, which takes the arm as exact, is 8–10× better than OpenCV alone with a perfect
+arm but 1.5–2× worse than it with 0.1 mrad of joint noise; the weighted fit is as good as the
+corner fit with a perfect arm and as good as or better than OpenCV's closed forms with a
+noisy one (the arm's noise is then the limit).
+
+Board frame (as OpenCV's calibration boards and DESIGN.md's plate): origin at the first inner
+corner, x along a row of inner corners, y along a column, z into the board (away from a camera
+that sees its printed face). Detected corners are put into one canonical order, so the frame
+is the same physical one in every view: x and y run so that z points away from the camera,
+and the square between the first four corners is black. That needs a board that is not
+symmetric under a half turn — one even and one odd count of inner corners (9×6, 8×5); a
+symmetric board (8×6, 7×7) is fine for intrinsics, but hand–eye refuses it.
+
+Units: metres, radians; pixels where named ``_px``; ``_mm`` and ``_deg`` only in figures for
+people. Pixel (u, v) integers are pixel centres, as in OpenCV.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from rigd.devices import CameraIntrinsics
+from rigd.errors import CalibrationError
+from rigd.geometry import invert, rotation_angle
+
+__all__ = [
+    "DETECTORS",
+    "HAND_EYE_METHODS",
+    "REFINEMENTS",
+    "BoardPose",
+    "CameraCalibration",
+    "ChessBoard",
+    "HandEyeResult",
+    "HandEyeSample",
+    "ImageReport",
+    "board_pose",
+    "calibrate_camera",
+    "calibrate_camera_from_reports",
+    "calibrate_hand_eye",
+    "check_hand_eye_motion",
+    "detect_boards",
+    "find_chessboard",
+    "pose_from_corners",
+    "read_grey",
+]
+
+#: Corner detectors: ``"classic"`` (findChessboardCorners, then cornerSubPix unless
+#: ``subpix=False``), ``"sb"`` (findChessboardCornersSB, which refines its corners itself), or
+#: ``"auto"``: classic first, SB where classic finds no board. On rendered views classic with
+#: cornerSubPix is the more accurate (0.02 vs 0.03–0.06 px mean corner error) and 50× faster;
+#: SB copes better with blur and uneven light.
+DETECTORS: tuple[str, ...] = ("auto", "classic", "sb")
+
+#: OpenCV's hand–eye solvers by name; ``"auto"`` tries each and keeps the best fit.
+HAND_EYE_METHODS: dict[str, int] = {
+    "tsai": cv2.CALIB_HAND_EYE_TSAI,
+    "park": cv2.CALIB_HAND_EYE_PARK,
+    "horaud": cv2.CALIB_HAND_EYE_HORAUD,
+    "andreff": cv2.CALIB_HAND_EYE_ANDREFF,
+    "daniilidis": cv2.CALIB_HAND_EYE_DANIILIDIS,
+}
+
+#: Relative motions rotating less than this are ignored when judging the motion (rad).
+MIN_MOTION_ROTATION_RAD = math.radians(2.0)
+#: If every motion's rotation axis is within this angle of one axis, the motion is degenerate.
+MIN_AXIS_SPREAD_RAD = math.radians(5.0)
+#: Length that weighs 1 rad of orientation residual against 1 m of position residual when
+#: OpenCV's solvers are compared (``method="auto"``): 1 mrad counts as much as 0.1 mm.
+POSE_ROTATION_WEIGHT_M = 0.1
+#: Refinements of the hand–eye (see :func:`calibrate_hand_eye`).
+REFINEMENTS: tuple[str, ...] = ("poses", "corners", "none")
+
+
+# --------------------------------------------------------------------------------------------
+# The board
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ChessBoard:
+    """A printed chessboard: ``cols`` × ``rows`` inner corners, squares of ``square_m`` metres.
+
+    A 9×6 board has 10 × 7 squares. Raises CalibrationError for fewer than 3 inner corners
+    either way or a square size that is not a positive finite length.
+    """
+
+    cols: int
+    rows: int
+    square_m: float
+
+    def __post_init__(self) -> None:
+        if isinstance(self.cols, bool) or isinstance(self.rows, bool) \
+                or not isinstance(self.cols, int) or not isinstance(self.rows, int) \
+                or self.cols < 3 or self.rows < 3:
+            raise CalibrationError(f"board: need at least 3×3 inner corners, got "
+                                   f"{self.cols}x{self.rows}")
+        if not (math.isfinite(self.square_m) and self.square_m > 0):
+            raise CalibrationError(f"board: square size must be > 0 m, got {self.square_m}")
+
+    @classmethod
+    def parse(cls, text: str, square_m: float) -> ChessBoard:
+        """A board from ``"COLSxROWS"`` (inner corners, e.g. ``"9x6"``) and the square size (m).
+
+        Raises CalibrationError for text of another form or bad values."""
+        m = re.fullmatch(r"\s*(\d+)\s*[x×X]\s*(\d+)\s*", text)
+        if not m:
+            raise CalibrationError(f"board: expected COLSxROWS inner corners such as 9x6, "
+                                   f"got {text!r}")
+        return cls(int(m.group(1)), int(m.group(2)), float(square_m))
+
+    @property
+    def pattern_size(self) -> tuple[int, int]:
+        """OpenCV's ``patternSize``: (inner corners per row, per column)."""
+        return (self.cols, self.rows)
+
+    @property
+    def count(self) -> int:
+        """Number of inner corners."""
+        return self.cols * self.rows
+
+    @property
+    def symmetric(self) -> bool:
+        """True if a half turn maps the board onto itself (so its frame is ambiguous)."""
+        return (self.cols + self.rows) % 2 == 0
+
+    def object_points(self) -> np.ndarray:
+        """Inner corners in the board frame, N×3 (m), row by row: corner ``j·cols + i`` is at
+        ``(i·s, j·s, 0)``."""
+        j, i = np.mgrid[0:self.rows, 0:self.cols]
+        pts = np.stack([i.ravel(), j.ravel(), np.zeros(self.count)], axis=1)
+        return np.asarray(pts * self.square_m, np.float64)
+
+    def __str__(self) -> str:
+        return f"{self.cols}x{self.rows}"
+
+
+# --------------------------------------------------------------------------------------------
+# Corner detection
+# --------------------------------------------------------------------------------------------
+
+
+def read_grey(image: str | Path | np.ndarray) -> np.ndarray | None:
+    """An 8-bit grey image from a file name or an array (BGR, BGRA or grey; 16-bit is scaled);
+    None if the file cannot be read. Raises nothing."""
+    if isinstance(image, str | Path):
+        p = Path(image)
+        if not p.is_file():
+            return None
+        arr = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        if arr is None:
+            return None
+    else:
+        arr = np.asarray(image)
+    if arr.ndim == 3 and arr.shape[2] == 4:
+        arr = cv2.cvtColor(arr, cv2.COLOR_BGRA2GRAY)
+    elif arr.ndim == 3 and arr.shape[2] == 3:
+        arr = cv2.cvtColor(arr, cv2.COLOR_BGR2GRAY)
+    elif arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim != 2 or arr.size == 0:
+        return None
+    if arr.dtype != np.uint8:
+        out = np.zeros(arr.shape, np.uint8)
+        arr = cv2.normalize(arr.astype(np.float32), out, 0, 255, cv2.NORM_MINMAX, cv2.CV_8U)
+    return np.ascontiguousarray(arr)
+
+
+def _canonical_order(corners: np.ndarray, board: ChessBoard, grey: np.ndarray) -> np.ndarray:
+    """Reorder detected corners (N×2) so that the board frame is the same physical frame in
+    every view: z away from the camera, and the square between corners 0, 1, cols, cols+1
+    black (the colour decides the half turn, where the board is not symmetric)."""
+    C = corners.reshape(board.rows, board.cols, 2)
+    dx = (C[:, 1:] - C[:, :-1]).reshape(-1, 2).mean(axis=0)
+    dy = (C[1:, :] - C[:-1, :]).reshape(-1, 2).mean(axis=0)
+    # x × y > 0 in image coordinates (v down) means z points into the picture
+    if dx[0] * dy[1] - dx[1] * dy[0] < 0:
+        C = C[::-1]
+    if not board.symmetric:
+        centres = (C[:-1, :-1] + C[:-1, 1:] + C[1:, :-1] + C[1:, 1:]) / 4.0
+        side = min(float(np.linalg.norm(dx)), float(np.linalg.norm(dy)))
+        k = max(1, int(0.35 * side))
+        vals = np.array([float(cv2.getRectSubPix(grey, (k, k), (float(u), float(v))).mean())
+                         for u, v in centres.reshape(-1, 2)]).reshape(centres.shape[:2])
+        jj, ii = np.mgrid[0:board.rows - 1, 0:board.cols - 1]
+        black = (ii + jj) % 2 == 0
+        if vals[black].mean() > vals[~black].mean():
+            C = C[::-1, ::-1]
+    return np.ascontiguousarray(C.reshape(-1, 2), dtype=np.float64)
+
+
+def find_chessboard(image: str | Path | np.ndarray, board: ChessBoard, *,
+                    detector: str = "auto", subpix: bool = True) -> np.ndarray | None:
+    """The board's inner corners in ``image`` (a file name, or a grey or BGR array), N×2
+    distorted pixels in the canonical order (see the module doc), or None if the image cannot
+    be read or the whole board is not found.
+
+    ``detector`` is one of :data:`DETECTORS`; ``subpix`` applies to ``"classic"`` (and the
+    classic stage of ``"auto"``) only. Raises CalibrationError for an unknown detector.
+    """
+    if detector not in DETECTORS:
+        raise CalibrationError(f"unknown corner detector {detector!r} (choices: "
+                               f"{', '.join(DETECTORS)})")
+    grey = read_grey(image)
+    if grey is None:
+        return None
+    found, corners = False, None
+    if detector in ("classic", "auto"):
+        flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+        found, corners = cv2.findChessboardCorners(grey, board.pattern_size, None, flags)
+        if found and subpix:
+            pts = corners.reshape(board.rows, board.cols, 2)
+            spacing = min(float(np.linalg.norm(pts[:, 1:] - pts[:, :-1], axis=-1).min()),
+                          float(np.linalg.norm(pts[1:, :] - pts[:-1, :], axis=-1).min()))
+            # the search window stays inside the squares next to each corner
+            half = int(np.clip(0.4 * spacing, 2, 11))
+            crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
+            corners = cv2.cornerSubPix(grey, corners.astype(np.float32), (half, half),
+                                       (-1, -1), crit)
+    if not found and detector in ("sb", "auto"):
+        flags = (cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE
+                 | cv2.CALIB_CB_ACCURACY)
+        found, corners = cv2.findChessboardCornersSB(grey, board.pattern_size, None, flags)
+    if not found or corners is None or corners.size != 2 * board.count:
+        return None
+    return _canonical_order(np.asarray(corners, np.float64).reshape(-1, 2), board, grey)
+
+
+# --------------------------------------------------------------------------------------------
+# Camera intrinsics
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ImageReport:
+    """What became of one calibration image.
+
+    Attributes:
+        name: the image's name (its path, as given).
+        size: (width, height) in px, or None if it could not be read.
+        corners_px: the board's inner corners (N×2, px, canonical order), or None.
+        reason: why the image was rejected, or None if it was used.
+        rms_px: RMS reprojection error of its corners after calibration (px), if used.
+        T_camera_board: the board's pose in that view after calibration (4×4, m), if used.
+    """
+
+    name: str
+    size: tuple[int, int] | None
+    corners_px: np.ndarray | None = field(default=None, repr=False)
+    reason: str | None = None
+    rms_px: float | None = None
+    T_camera_board: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def used(self) -> bool:
+        """True if the image's corners went into the calibration."""
+        return self.reason is None
+
+
+@dataclass(frozen=True)
+class CameraCalibration:
+    """Result of :func:`calibrate_camera`.
+
+    Attributes:
+        intrinsics: the fitted camera (plumb_bob, 5 coefficients).
+        rms_px: RMS reprojection error over every corner of every used image (px).
+        images: one report per input image, in input order (used and rejected).
+        board: the board used.
+        std_intrinsics: 1σ of fx, fy, cx, cy (px) and of k1, k2, p1, p2, k3 as OpenCV
+            estimates them (keys ``fx`` … ``k3``).
+    """
+
+    intrinsics: CameraIntrinsics
+    rms_px: float
+    images: tuple[ImageReport, ...]
+    board: ChessBoard
+    std_intrinsics: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def used(self) -> tuple[ImageReport, ...]:
+        """The images that went into the calibration."""
+        return tuple(r for r in self.images if r.used)
+
+    @property
+    def rejected(self) -> tuple[ImageReport, ...]:
+        """The images left out, each with its reason."""
+        return tuple(r for r in self.images if not r.used)
+
+    @property
+    def worst(self) -> ImageReport:
+        """The used image with the largest RMS reprojection error."""
+        return max(self.used, key=lambda r: r.rms_px or 0.0)
+
+
+ImageInput = str | Path | tuple[str, np.ndarray]
+
+
+def detect_boards(images: Iterable[ImageInput], board: ChessBoard, *,
+                  image_size: tuple[int, int] | None = None, detector: str = "auto",
+                  subpix: bool = True) -> list[ImageReport]:
+    """Find the board in every image; one report per image, in input order.
+
+    ``images`` are file names or ``(name, array)`` pairs. An image that cannot be read, has no
+    whole board in view, or (when ``image_size`` = (width, height) px is given) has another
+    size is rejected with its reason. Without ``image_size`` the first readable image fixes
+    the size.
+
+    Raises:
+        CalibrationError: without ``image_size``, for an image whose size differs from the
+            first one's (naming both files), or for an unknown detector.
+    """
+    reports: list[ImageReport] = []
+    first: tuple[str, tuple[int, int]] | None = None
+    for item in images:
+        if isinstance(item, tuple):
+            name, grey = item[0], read_grey(item[1])
+        else:
+            name, grey = str(item), read_grey(item)
+        if grey is None:
+            reports.append(ImageReport(name, None, reason="cannot read image (missing file "
+                                       "or unknown format)"))
+            continue
+        size = (int(grey.shape[1]), int(grey.shape[0]))
+        if image_size is not None and size != tuple(image_size):
+            reports.append(ImageReport(name, size, reason=f"image is {size[0]}x{size[1]}, "
+                                       f"expected {image_size[0]}x{image_size[1]}"))
+            continue
+        if image_size is None:
+            if first is None:
+                first = (name, size)
+            elif size != first[1]:
+                raise CalibrationError(
+                    f"{name}: image is {size[0]}x{size[1]} but {first[0]} is "
+                    f"{first[1][0]}x{first[1][1]}: calibrate one camera at one resolution")
+        corners = find_chessboard(grey, board, detector=detector, subpix=subpix)
+        if corners is None:
+            reports.append(ImageReport(name, size, reason=f"no board found ({board} inner "
+                                       "corners)"))
+        else:
+            reports.append(ImageReport(name, size, corners_px=corners))
+    return reports
+
+
+def _rejected_text(reports: Sequence[ImageReport]) -> str:
+    bad = [r for r in reports if not r.used]
+    if not bad:
+        return "none rejected"
+    return "rejected: " + "; ".join(f"{r.name} ({r.reason})" for r in bad)
+
+
+def calibrate_camera_from_reports(reports: Sequence[ImageReport], board: ChessBoard, *,
+                                  min_images: int = 8, fix_k3: bool = False
+                                  ) -> CameraCalibration:
+    """Fit the intrinsics to the corners of :func:`detect_boards`' reports.
+
+    ``fix_k3`` holds k3 at 0 (for narrow lenses, where it only fits noise).
+
+    Raises:
+        CalibrationError: if fewer than ``min_images`` (≥ 3) images have a board — the message
+            says how many were found and which were rejected and why — or OpenCV fails.
+    """
+    if min_images < 3:
+        raise CalibrationError(f"min_images must be at least 3, got {min_images}")
+    used = [r for r in reports if r.used and r.corners_px is not None]
+    if len(used) < min_images:
+        raise CalibrationError(
+            f"only {len(used)} of {len(reports)} images have a usable {board} board, need at "
+            f"least {min_images}; {_rejected_text(reports)}")
+    sizes = {r.size for r in used}
+    if len(sizes) != 1:
+        raise CalibrationError(f"images of different sizes: {sorted(s for s in sizes if s)}")
+    size = next(iter(sizes))
+    assert size is not None
+    objp = board.object_points().astype(np.float32).reshape(-1, 1, 3)
+    obj = [objp] * len(used)
+    img = [np.asarray(r.corners_px, np.float32).reshape(-1, 1, 2) for r in used]
+    flags = cv2.CALIB_FIX_K3 if fix_k3 else 0
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
+    try:
+        rms, K, D, rvecs, tvecs, std_in, _std_ex, _per_view = cv2.calibrateCameraExtended(
+            obj, img, size, np.eye(3), np.zeros(5), flags=flags, criteria=crit)
+    except cv2.error as exc:
+        raise CalibrationError(f"OpenCV calibrateCamera failed: {exc}") from exc
+    K = np.asarray(K, np.float64)
+    D = np.asarray(D, np.float64).ravel()[:5]
+    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(D)) and K[0, 0] > 0 and K[1, 1] > 0):
+        raise CalibrationError("calibration diverged (non-finite or negative focal length)")
+    objp64 = board.object_points()
+    out: list[ImageReport] = []
+    it = iter(zip(rvecs, tvecs, strict=True))
+    for r in reports:
+        if not (r.used and r.corners_px is not None):
+            out.append(r)
+            continue
+        rvec, tvec = next(it)
+        proj, _ = cv2.projectPoints(objp64, rvec, tvec, K, D)
+        err = proj.reshape(-1, 2) - r.corners_px
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T[:3, 3] = np.asarray(tvec, np.float64).ravel()
+        out.append(replace(r, rms_px=float(np.sqrt(np.mean(np.sum(err * err, axis=1)))),
+                           T_camera_board=T))
+    std = np.asarray(std_in, np.float64).ravel()
+    names = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3")
+    intr = CameraIntrinsics(width=size[0], height=size[1], K=K, D=D,
+                            distortion_model="plumb_bob")
+    return CameraCalibration(intrinsics=intr, rms_px=float(rms), images=tuple(out), board=board,
+                             std_intrinsics={n: float(std[i]) for i, n in enumerate(names)
+                                             if i < std.size})
+
+
+def calibrate_camera(images: Iterable[ImageInput], board: ChessBoard, *, min_images: int = 8,
+                     image_size: tuple[int, int] | None = None, detector: str = "auto",
+                     subpix: bool = True, fix_k3: bool = False) -> CameraCalibration:
+    """Calibrate a camera's intrinsics (plumb_bob) from views of ``board``.
+
+    ``images`` are file names or ``(name, BGR or grey array)`` pairs; see
+    :func:`detect_boards` for ``image_size``, ``detector`` and ``subpix`` and
+    :func:`calibrate_camera_from_reports` for ``min_images`` and ``fix_k3``. Views should
+    tilt the board in different directions (±30–45°) and put it near the image's corners too.
+
+    Raises:
+        CalibrationError: too few usable images (naming how many and which were rejected),
+            images of different sizes (naming the file), or a failed fit.
+    """
+    reports = detect_boards(images, board, image_size=image_size, detector=detector,
+                            subpix=subpix)
+    return calibrate_camera_from_reports(reports, board, min_images=min_images, fix_k3=fix_k3)
+
+
+# --------------------------------------------------------------------------------------------
+# Board pose
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BoardPose:
+    """The board's pose in one image.
+
+    Attributes:
+        T_camera_board: 4×4, takes board points to the camera frame (m).
+        rms_px: RMS reprojection error of the corners at that pose (px).
+        corners_px: the detected corners (N×2, px, canonical order).
+    """
+
+    T_camera_board: np.ndarray
+    rms_px: float
+    corners_px: np.ndarray = field(repr=False)
+
+
+def _K_D(intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    return np.asarray(intr.K, np.float64), np.asarray(intr.D, np.float64).ravel()
+
+
+def pose_from_corners(corners_px: np.ndarray, board: ChessBoard,
+                      intrinsics: CameraIntrinsics) -> BoardPose:
+    """The board's pose from its detected corners (N×2 px, canonical order): IPPE, then
+    Levenberg–Marquardt on the reprojection error.
+
+    Raises:
+        CalibrationError: for a wrong number of corners or a pose OpenCV cannot find.
+    """
+    uv = np.asarray(corners_px, np.float64).reshape(-1, 2)
+    if uv.shape[0] != board.count:
+        raise CalibrationError(f"expected {board.count} corners for a {board} board, got "
+                               f"{uv.shape[0]}")
+    K, D = _K_D(intrinsics)
+    objp = board.object_points()
+    try:
+        ok, rvec, tvec = cv2.solvePnP(objp, uv, K, D, flags=cv2.SOLVEPNP_IPPE)
+        if not ok:
+            raise CalibrationError("solvePnP found no board pose")
+        rvec, tvec = cv2.solvePnPRefineLM(objp, uv, K, D, rvec, tvec)
+    except cv2.error as exc:
+        raise CalibrationError(f"solvePnP failed: {exc}") from exc
+    proj, _ = cv2.projectPoints(objp, rvec, tvec, K, D)
+    err = proj.reshape(-1, 2) - uv
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T[:3, 3] = np.asarray(tvec, np.float64).ravel()
+    if T[2, 3] <= 0:
+        raise CalibrationError("the board pose found lies behind the camera")
+    return BoardPose(T_camera_board=T, rms_px=float(np.sqrt(np.mean(np.sum(err * err, 1)))),
+                     corners_px=uv)
+
+
+def board_pose(image: str | Path | np.ndarray, board: ChessBoard, intrinsics: CameraIntrinsics,
+               *, detector: str = "auto", subpix: bool = True) -> BoardPose:
+    """Find the board in ``image`` (a file name or a BGR/grey array) and its pose, given the
+    camera's intrinsics.
+
+    Raises:
+        CalibrationError: if the image cannot be read, its size is not the camera's, or no
+            whole board is found (the message says which).
+    """
+    grey = read_grey(image)
+    if grey is None:
+        raise CalibrationError("cannot read image (missing file or unknown format)")
+    h, w = grey.shape
+    if (w, h) != (intrinsics.width, intrinsics.height):
+        raise CalibrationError(f"image is {w}x{h}, the camera is {intrinsics.width}x"
+                               f"{intrinsics.height}")
+    corners = find_chessboard(grey, board, detector=detector, subpix=subpix)
+    if corners is None:
+        raise CalibrationError(f"no board found ({board} inner corners)")
+    return pose_from_corners(corners, board, intrinsics)
+
+
+# --------------------------------------------------------------------------------------------
+# Hand–eye (eye-to-hand: fixed camera, board on the tool)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class HandEyeSample:
+    """One pose of the hand–eye calibration.
+
+    Attributes:
+        T_base_tool: the arm's tool pose (4×4, m), from FK of the joint readings.
+        T_camera_board: the board's pose in the image (4×4, m).
+        name: what to call the sample in messages (e.g. its image file).
+        corners_px: the board's corners in that image (N×2 px, canonical order); with the
+            intrinsics and board passed to :func:`calibrate_hand_eye`, the refinement weighs
+            the sample by the covariance of its board pose (or, with ``refine="corners"``,
+            fits the corners themselves).
+    """
+
+    T_base_tool: np.ndarray
+    T_camera_board: np.ndarray
+    name: str = ""
+    corners_px: np.ndarray | None = field(default=None, repr=False)
+
+
+@dataclass(frozen=True)
+class HandEyeResult:
+    """Result of :func:`calibrate_hand_eye`.
+
+    Attributes:
+        T_arm_base_camera: takes camera points to the arm base frame (4×4, m).
+        T_tool_board: the board on the tool (4×4, m).
+        method: how it was computed, for the file (e.g. ``"opencv park + least squares on
+            corner reprojection"``).
+        names: the samples' names, in order.
+        residual_mm: per sample, the distance between the board origin as the camera sees it
+            (``T_arm_base_camera · T_camera_board``) and as the arm carries it
+            (``T_base_tool · T_tool_board``), mm.
+        residual_deg: per sample, the angle between those two board orientations, degrees.
+        reprojection_rms_px: RMS of the corners reprojected through the solution (px), or
+            None when the samples carry no corners.
+        initial_T_arm_base_camera: OpenCV's solution before the least-squares refinement.
+        arm_noise_mm_deg: the arm's pose noise (position mm, orientation degrees, 1σ) as the
+            ``"poses"`` refinement estimated it from the residuals, or None.
+    """
+
+    T_arm_base_camera: np.ndarray
+    T_tool_board: np.ndarray
+    method: str
+    names: tuple[str, ...]
+    residual_mm: np.ndarray
+    residual_deg: np.ndarray
+    reprojection_rms_px: float | None
+    initial_T_arm_base_camera: np.ndarray
+    arm_noise_mm_deg: tuple[float, float] | None = None
+
+    @property
+    def rms_mm(self) -> float:
+        """RMS position residual over the samples (mm)."""
+        return float(np.sqrt(np.mean(self.residual_mm ** 2)))
+
+    @property
+    def max_mm(self) -> float:
+        """Largest position residual (mm)."""
+        return float(np.max(self.residual_mm))
+
+    @property
+    def rms_deg(self) -> float:
+        """RMS angle residual over the samples (degrees)."""
+        return float(np.sqrt(np.mean(self.residual_deg ** 2)))
+
+    @property
+    def max_deg(self) -> float:
+        """Largest angle residual (degrees)."""
+        return float(np.max(self.residual_deg))
+
+
+def _rigid(T: np.ndarray, what: str) -> np.ndarray:
+    M = np.asarray(T, np.float64)
+    if M.shape != (4, 4) or not np.all(np.isfinite(M)):
+        raise CalibrationError(f"{what}: expected a 4×4 array of finite numbers, got shape "
+                               f"{M.shape}")
+    R = M[:3, :3]
+    if not np.allclose(M[3], [0, 0, 0, 1]) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) \
+            or np.linalg.det(R) < 0:
+        raise CalibrationError(f"{what}: not a rigid transform (rotation must be orthonormal "
+                               "with determinant +1, last row [0, 0, 0, 1])")
+    return M
+
+
+def check_hand_eye_motion(T_base_tool: Sequence[np.ndarray]) -> None:
+    """Check that the arm poses can determine a hand–eye: at least 3 poses, and rotations
+    between them about at least two different axes.
+
+    Raises:
+        CalibrationError: saying what is missing (too few poses, barely any rotation, or all
+            rotations about one axis).
+    """
+    n = len(T_base_tool)
+    if n < 3:
+        raise CalibrationError(f"hand-eye needs at least 3 poses, got {n}")
+    R = np.stack([np.asarray(T, np.float64)[:3, :3] for T in T_base_tool])
+    axes: list[np.ndarray] = []
+    largest = 0.0
+    for i in range(n):
+        for j in range(i + 1, n):
+            # the motion between two poses rotates about this axis (arm base frame)
+            w = Rotation.from_matrix(R[j] @ R[i].T).as_rotvec()
+            ang = float(np.linalg.norm(w))
+            largest = max(largest, ang)
+            if ang >= MIN_MOTION_ROTATION_RAD:
+                axes.append(w / ang)
+    if len(axes) < 2:
+        raise CalibrationError(
+            f"degenerate motion: the tool barely rotates between the poses (largest "
+            f"{math.degrees(largest):.1f}°); tilt the board about two different axes")
+    A = np.stack(axes)
+    _, _, vt = np.linalg.svd(A, full_matrices=False)
+    principal = vt[0]
+    spread = float(np.max(np.arccos(np.clip(np.abs(A @ principal), 0.0, 1.0))))
+    if spread < MIN_AXIS_SPREAD_RAD:
+        raise CalibrationError(
+            f"degenerate motion: every rotation between the poses is about one axis (within "
+            f"{math.degrees(spread):.1f}°); tilt the board about two different axes")
+
+
+def _exp_se3(p: np.ndarray) -> np.ndarray:
+    """4×4 transform of a 6-vector (rotation vector rad, translation m)."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(p[:3]).as_matrix()
+    T[:3, 3] = p[3:]
+    return T
+
+
+def _average(Ts: np.ndarray) -> np.ndarray:
+    """Mean of rigid transforms (N×4×4): chordal mean rotation, mean translation."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_matrix(Ts[:, :3, :3]).mean().as_matrix()
+    T[:3, 3] = Ts[:, :3, 3].mean(axis=0)
+    return T
+
+
+def _tool_board(X: np.ndarray, B: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """T_tool_board that best fits X for arm poses B and board poses C (N×4×4)."""
+    return _average(invert(B) @ X @ C)
+
+
+def _pose_residuals(X: np.ndarray, Y: np.ndarray, B: np.ndarray, C: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-sample position (m) and angle (rad) between X·C_i and B_i·Y."""
+    via_camera = X @ C
+    via_arm = B @ Y
+    dt = np.linalg.norm(via_camera[:, :3, 3] - via_arm[:, :3, 3], axis=1)
+    ang = np.asarray(rotation_angle(via_camera[:, :3, :3], via_arm[:, :3, :3]), np.float64)
+    return dt, ang
+
+
+def _opencv_hand_eye(B: np.ndarray, C: np.ndarray, method: int) -> np.ndarray:
+    """OpenCV's eye-in-hand AX = XB solver, turned eye-to-hand: given the inverted arm poses
+    (base in the tool frame), its "camera to gripper" is the camera in the base frame."""
+    inv_B = invert(B)
+    R_c2g, t_c2g = cv2.calibrateHandEye(
+        [m[:3, :3] for m in inv_B], [m[:3, 3].reshape(3, 1) for m in inv_B],
+        [m[:3, :3] for m in C], [m[:3, 3].reshape(3, 1) for m in C], method=method)
+    X = np.eye(4)
+    X[:3, :3] = np.asarray(R_c2g, np.float64)
+    X[:3, 3] = np.asarray(t_c2g, np.float64).ravel()
+    # re-orthonormalise (some solvers return a rotation a few 1e-9 off)
+    X[:3, :3] = Rotation.from_matrix(X[:3, :3]).as_matrix()
+    return X
+
+
+def calibrate_hand_eye(samples: Sequence[HandEyeSample], *,
+                       intrinsics: CameraIntrinsics | None = None,
+                       board: ChessBoard | None = None, method: str = "auto",
+                       refine: str = "poses") -> HandEyeResult:
+    """Eye-to-hand calibration: the fixed camera in the arm base frame, and the board on the
+    tool, from samples of (arm tool pose, board pose in the image).
+
+    ``method`` names OpenCV's solver (:data:`HAND_EYE_METHODS`) or ``"auto"`` (each is tried;
+    the one with the smallest pose residuals is kept). ``refine`` (:data:`REFINEMENTS`) then
+    refines both unknowns by least squares:
+
+    * ``"poses"`` (default): on each sample's 6-DOF pose residual, weighted by the inverse of
+      its covariance — the board pose's, from its corners (when ``intrinsics`` and ``board``
+      are given and every sample carries its corners), plus the arm's, an isotropic position
+      and orientation noise estimated from the residuals themselves. With an exact arm this is
+      the corner-reprojection fit; with a noisy one it does not blame the arm's errors on the
+      image.
+    * ``"corners"``: on the corners' reprojection, the arm poses taken as exact (needs the
+      intrinsics, board and corners);
+    * ``"none"``: OpenCV's solution as it is.
+
+    Poses should rotate the board by 20–40° about different axes and spread it over the
+    camera's view; 10–20 poses are plenty.
+
+    Raises:
+        CalibrationError: fewer than 3 samples, degenerate motion (no rotation, or all of it
+            about one axis), a pose that is not a rigid 4×4 transform, an unknown method or
+            refinement (or ``"corners"`` without corners), or a failed solver.
+    """
+    if method != "auto" and method not in HAND_EYE_METHODS:
+        raise CalibrationError(f"unknown hand-eye method {method!r} (choices: auto, "
+                               f"{', '.join(HAND_EYE_METHODS)})")
+    if refine not in REFINEMENTS:
+        raise CalibrationError(f"unknown hand-eye refinement {refine!r} (choices: "
+                               f"{', '.join(REFINEMENTS)})")
+    B = np.stack([_rigid(s.T_base_tool, f"{s.name or i}: T_base_tool")
+                  for i, s in enumerate(samples)]) if samples else np.zeros((0, 4, 4))
+    C = np.stack([_rigid(s.T_camera_board, f"{s.name or i}: T_camera_board")
+                  for i, s in enumerate(samples)]) if samples else np.zeros((0, 4, 4))
+    check_hand_eye_motion(list(B))
+    with_corners = (intrinsics is not None and board is not None
+                    and all(s.corners_px is not None for s in samples))
+    if refine == "corners" and not with_corners:
+        raise CalibrationError("refine='corners' needs the intrinsics, the board and every "
+                               "sample's corners")
+
+    def score(X: np.ndarray) -> float:
+        dt, ang = _pose_residuals(X, _tool_board(X, B, C), B, C)
+        return float(np.sqrt(np.mean(dt ** 2)) + POSE_ROTATION_WEIGHT_M
+                     * np.sqrt(np.mean(ang ** 2)))
+
+    candidates = list(HAND_EYE_METHODS) if method == "auto" else [method]
+    best: tuple[float, str, np.ndarray] | None = None
+    errors: list[str] = []
+    for name in candidates:
+        try:
+            X = _opencv_hand_eye(B, C, HAND_EYE_METHODS[name])
+        except cv2.error as exc:
+            errors.append(f"{name}: {exc}")
+            continue
+        if not np.all(np.isfinite(X)):
+            errors.append(f"{name}: non-finite result")
+            continue
+        s = score(X)
+        if best is None or s < best[0]:
+            best = (s, name, X)
+    if best is None:
+        raise CalibrationError("OpenCV calibrateHandEye failed: " + "; ".join(errors))
+    _, chosen, X0 = best
+    Y0 = _tool_board(X0, B, C)
+    X, Y = X0, Y0
+    label = f"opencv {chosen}"
+    arm_noise: tuple[float, float] | None = None
+    if refine == "corners":
+        assert intrinsics is not None and board is not None
+        X, Y = _refine_on_corners(X0, Y0, B, samples, intrinsics, board)
+        label += " + least squares on corner reprojection"
+    elif refine == "poses":
+        info = ([_pnp_information(c, s.corners_px, intrinsics, board)
+                 for c, s in zip(C, samples, strict=True) if s.corners_px is not None]
+                if with_corners and intrinsics is not None and board is not None else None)
+        X, Y, sigma_rad, sigma_m = _refine_on_poses(X0, Y0, B, C, info)
+        arm_noise = (sigma_m * 1e3, math.degrees(sigma_rad))
+        label += (" + least squares on poses weighted by the corners' covariance"
+                  if info is not None else " + least squares on poses")
+    dt, ang = _pose_residuals(X, Y, B, C)
+    rms_px: float | None = None
+    if with_corners:
+        assert intrinsics is not None and board is not None
+        r = _reprojection(X, Y, B, samples, intrinsics, board)
+        rms_px = float(np.sqrt(np.mean(r.reshape(-1, 2) ** 2) * 2))
+    return HandEyeResult(T_arm_base_camera=X, T_tool_board=Y, method=label,
+                         names=tuple(s.name for s in samples), residual_mm=dt * 1e3,
+                         residual_deg=np.degrees(ang), reprojection_rms_px=rms_px,
+                         initial_T_arm_base_camera=X0, arm_noise_mm_deg=arm_noise)
+
+
+def _reprojection(X: np.ndarray, Y: np.ndarray, B: np.ndarray,
+                  samples: Sequence[HandEyeSample], intrinsics: CameraIntrinsics,
+                  board: ChessBoard) -> np.ndarray:
+    """Corner residuals (px, flattened) of every sample with the board where X and Y put it."""
+    K, D = _K_D(intrinsics)
+    objp = board.object_points()
+    T_cb = invert(X) @ B @ Y
+    out = []
+    for T, s in zip(T_cb, samples, strict=True):
+        rvec = cv2.Rodrigues(T[:3, :3])[0]
+        proj, _ = cv2.projectPoints(objp, rvec, T[:3, 3].copy(), K, D)
+        out.append((proj.reshape(-1, 2) - np.asarray(s.corners_px, np.float64)).ravel())
+    return np.concatenate(out)
+
+
+def _refine_on_corners(X0: np.ndarray, Y0: np.ndarray, B: np.ndarray,
+                       samples: Sequence[HandEyeSample], intrinsics: CameraIntrinsics,
+                       board: ChessBoard) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares on the reprojection of every corner, X and Y perturbed on the right."""
+    def fun(p: np.ndarray) -> np.ndarray:
+        return _reprojection(X0 @ _exp_se3(p[:6]), Y0 @ _exp_se3(p[6:]), B, samples,
+                             intrinsics, board)
+
+    sol = least_squares(fun, np.zeros(12), method="lm", x_scale="jac")
+    if not np.all(np.isfinite(sol.x)):
+        raise CalibrationError("the hand-eye refinement diverged")
+    return X0 @ _exp_se3(sol.x[:6]), Y0 @ _exp_se3(sol.x[6:])
+
+
+def _perturb(T: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``T`` moved on the left (in its parent frame) by rotation ``d[:3]`` (rad) and
+    translation ``d[3:]`` (m)."""
+    return _exp_se3(d) @ T
+
+
+def _pose_delta(P: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """The left perturbations (N×6: rotation vector rad, translation m) that take the poses
+    C (N×4×4) to P: ``P_i = _perturb(C_i, d_i)``."""
+    M = P @ invert(C)
+    return np.hstack([Rotation.from_matrix(M[:, :3, :3]).as_rotvec(), M[:, :3, 3]])
+
+
+def _pnp_information(T_camera_board: np.ndarray, corners_px: np.ndarray,
+                     intrinsics: CameraIntrinsics, board: ChessBoard
+                     ) -> tuple[np.ndarray, float, int]:
+    """``JᵀJ`` (6×6) of the corners' pixel positions with respect to a left perturbation of
+    the board pose, the sum of squared corner residuals at that pose (px²), and the number of
+    observations (2 per corner)."""
+    K, D = _K_D(intrinsics)
+    objp = board.object_points()
+
+    def project(T: np.ndarray) -> np.ndarray:
+        p, _ = cv2.projectPoints(objp, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3].copy(), K, D)
+        return np.asarray(p, np.float64).ravel()
+
+    p0 = project(T_camera_board)
+    J = np.zeros((p0.size, 6))
+    h = 1e-7
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        J[:, k] = (project(_perturb(T_camera_board, d)) - p0) / h
+    r = p0 - np.asarray(corners_px, np.float64).ravel()
+    return J.T @ J, float(r @ r), int(p0.size)
+
+
+def _refine_on_poses(X0: np.ndarray, Y0: np.ndarray, B: np.ndarray, C: np.ndarray,
+                     info: list[tuple[np.ndarray, float, int]] | None, iterations: int = 5
+                     ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Weighted least squares on the 6-DOF residuals between the board pose the unknowns
+    predict (``X⁻¹ B_i Y``) and the one measured (``C_i``), in the camera frame.
+
+    Each residual is weighted by the inverse of ``Σ_pnp,i + diag(σ_r² I, σ_t² I)``: the board
+    pose's covariance from its corners (``info``; pooled corner noise), and the arm's isotropic
+    orientation (σ_r, rad) and position (σ_t, m) noise, which is re-estimated from the
+    residuals after each solve (variance components). Without ``info`` only the arm terms
+    remain. Returns X, Y, σ_r and σ_t.
+    """
+    n = len(B)
+    floor = 1e-12  # (1 µrad)², (1 µm)²: keeps the weights finite for exact data
+    if info is not None:
+        ssr = sum(i[1] for i in info)
+        nobs = sum(i[2] for i in info)
+        s2_px = max(ssr / max(nobs - 6 * n, 1), 1e-8)
+        cov_pnp = np.stack([s2_px * np.linalg.inv(i[0]) for i in info])
+        var_r, var_t = floor, floor
+    else:
+        cov_pnp = np.zeros((n, 6, 6))
+        var_r, var_t = 1e-6, 1e-6  # start: 1 mrad ≙ 1 mm
+    X, Y = X0, Y0
+    dof = 6.0 * n / max(6 * n - 12, 1)
+    for _ in range(iterations):
+        arm = np.diag([var_r] * 3 + [var_t] * 3)
+        L = np.linalg.cholesky(np.linalg.inv(cov_pnp + arm))  # W = L Lᵀ
+
+        def fun(p: np.ndarray, X: np.ndarray = X, Y: np.ndarray = Y,
+                L: np.ndarray = L) -> np.ndarray:
+            d = _pose_delta(invert(X @ _exp_se3(p[:6])) @ B @ (Y @ _exp_se3(p[6:])), C)
+            return np.einsum("nji,nj->ni", L, d).ravel()  # Lᵀ d: |Lᵀ d|² = dᵀ W d
+
+        sol = least_squares(fun, np.zeros(12), method="lm", x_scale="jac")
+        if not np.all(np.isfinite(sol.x)):
+            raise CalibrationError("the hand-eye refinement diverged")
+        X, Y = X @ _exp_se3(sol.x[:6]), Y @ _exp_se3(sol.x[6:])
+        d = _pose_delta(invert(X) @ B @ Y, C)
+        tr_r = np.trace(cov_pnp[:, :3, :3], axis1=1, axis2=2)
+        tr_t = np.trace(cov_pnp[:, 3:, 3:], axis1=1, axis2=2)
+        var_r = max(float(np.mean(np.sum(d[:, :3] ** 2, 1) - tr_r)) / 3 * dof, floor)
+        var_t = max(float(np.mean(np.sum(d[:, 3:] ** 2, 1) - tr_t)) / 3 * dof, floor)
+    return X, Y, math.sqrt(var_r), math.sqrt(var_t)
