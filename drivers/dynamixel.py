@@ -842,14 +842,22 @@ class DynamixelBus:
         """Write one item with status (retried). Bus thread only.
 
         Raises DeviceTimeout, ProtocolError, DeviceFault (refused), serial errors."""
-        data = list(T.to_unsigned(value, item.size).to_bytes(item.size, "little"))
+        self.write_bytes(device, dxl_id, item.address,
+                         T.to_unsigned(value, item.size).to_bytes(item.size, "little"),
+                         f"write {item.name}={value}")
+
+    def write_bytes(self, device: str, dxl_id: int, address: int, data: bytes,
+                    what: str) -> None:
+        """Write ``data`` from ``address`` with status (retried: the write is idempotent).
+        Bus thread only. Raises as :meth:`write`, naming ``what``."""
+        payload = list(data)
 
         def once() -> tuple[Any, int, int]:
-            r, e = self.ph.writeTxRx(self.port, dxl_id, item.address, item.size, data)
+            r, e = self.ph.writeTxRx(self.port, dxl_id, address, len(payload), payload)
             return None, r, e
 
         _, r, e = self._retry(once)
-        self._check(device, dxl_id, f"write {item.name}={value}", r, e)
+        self._check(device, dxl_id, what, r, e)
 
     def read(self, device: str, dxl_id: int, item: T.Item) -> int:
         """Read one item (retried). Bus thread only. Raises as :meth:`write`."""
@@ -1001,8 +1009,7 @@ class _DynamixelDevice:
         # Indirect Address k → the bytes of the read block.
         addrs = [a + b for _, a, size, _ in READ_BLOCK for b in range(size)]
         data = b"".join(a.to_bytes(2, "little") for a in addrs)
-        r, e = bus.ph.writeTxRx(bus.port, i, tab.indirect_address_start, len(data), list(data))
-        bus._check(name, i, "write indirect addresses", r, e)
+        bus.write_bytes(name, i, tab.indirect_address_start, data, "write indirect addresses")
         for k, v in spec.ram.items():
             bus.write(name, i, tab[k], v)
         present = bus.read(name, i, tab["present_position"])
