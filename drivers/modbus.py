@@ -15,7 +15,12 @@ bounded as a whole by ``timeout_s`` (lock wait plus transaction). Errors (rigd/e
 - no reply within the attempts → :class:`~rigd.errors.DeviceTimeout`;
 - the line cannot be opened / the TCP connection is gone → :class:`~rigd.errors.Disconnected`;
 - a Modbus exception reply → :class:`ModbusExceptionReply` (a DeviceFault) naming the code;
-- a drive alarm → :class:`~rigd.errors.DeviceFault` naming the alarm code.
+- a drive alarm → :class:`~rigd.errors.DeviceFault` naming the alarm code;
+- a reply that does not answer the request (other unit, function, length, address or echoed
+  value: a late reply to an earlier request that timed out, since RTU frames carry no
+  transaction id) → the line is left silent for one response timeout and the request is sent
+  once more; a second mismatch → :class:`~rigd.errors.ProtocolError`. A value is never taken
+  from another request's reply.
 
 Register map
 ------------
@@ -67,7 +72,7 @@ import struct
 import sys
 import threading
 import time
-from collections.abc import AsyncIterator, Mapping, Sequence
+from collections.abc import AsyncIterator, Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
@@ -77,7 +82,14 @@ from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 
 from rigd import devices as dev
-from rigd.errors import ConfigError, DeviceError, DeviceFault, DeviceTimeout, Disconnected
+from rigd.errors import (
+    ConfigError,
+    DeviceError,
+    DeviceFault,
+    DeviceTimeout,
+    Disconnected,
+    ProtocolError,
+)
 
 log = logging.getLogger("rigd.drivers.modbus")
 
@@ -546,7 +558,14 @@ class SharedLine:
     users: int = 0
     #: Transactions done and their total time (s), for the benchmark.
     transactions: int = 0
+    #: Late replies detected and recovered from (see ModbusDevice._transact).
+    resyncs: int = 0
 
+
+#: Modbus function codes of the client calls rigd makes (Modbus Application Protocol v1.1b3
+#: §6.3, 6.4, 6.6, 6.12).
+_FUNCTION_CODES = {"read_holding_registers": 3, "read_input_registers": 4,
+                   "write_register": 6, "write_registers": 16}
 
 _LINES: dict[tuple[Any, ...], SharedLine] = {}
 # A thread lock, not an asyncio one: the registry is touched without awaiting, and it may be
@@ -628,8 +647,17 @@ class ModbusDevice(dev.Device):
             await release_line(line)
 
     async def _transact(self, what: str, fn: str, *args: Any, force: bool = False,
+                        check: Callable[[Any], str | None] | None = None,
                         **kwargs: Any) -> Any:
-        """Run one client call; raises DeviceTimeout, Disconnected or ModbusExceptionReply."""
+        """Run one client call; raises DeviceTimeout, Disconnected, ModbusExceptionReply or
+        ProtocolError.
+
+        A reply that does not answer this request (other unit, other function, other length
+        or address: ``check`` says what is wrong) is a late reply to an earlier request that
+        timed out — RTU frames carry no transaction id. The line is then left silent for one
+        response timeout, with the lock held so no request is pending and pymodbus drops any
+        further late frame, and the request is sent once more; a second mismatch raises
+        ProtocolError. Reads and these writes are idempotent, so the repeat is safe."""
         line = self._line
         if line is None:
             raise Disconnected(self.name, f"{what}: device is not open")
@@ -649,8 +677,20 @@ class ModbusDevice(dev.Device):
                                 break
                         else:
                             raise Disconnected(self.name, f"{what}: cannot open {s.endpoint()}")
-                    reply = await getattr(client, fn)(*args, device_id=s.unit_id, **kwargs)
+                    call = getattr(client, fn)
+                    reply = await call(*args, device_id=s.unit_id, **kwargs)
                     line.transactions += 1
+                    wrong = self._mismatch(fn, reply, check)
+                    if wrong is not None:
+                        line.resyncs += 1
+                        log.warning("%s: %s: %s; resynchronising the line", self.name, what,
+                                    wrong)
+                        await asyncio.sleep(s.response_timeout_s)
+                        reply = await call(*args, device_id=s.unit_id, **kwargs)
+                        line.transactions += 1
+                        wrong = self._mismatch(fn, reply, check)
+                        if wrong is not None:
+                            raise ProtocolError(self.name, f"{what}: {wrong} (twice)")
         except TimeoutError:
             self._silent_until = time.monotonic() + s.offline_backoff_s
             raise DeviceTimeout(self.name, f"{what}: no reply from unit {s.unit_id} within "
@@ -669,6 +709,19 @@ class ModbusDevice(dev.Device):
                                        int(getattr(reply, "exception_code", 0)), what)
         return reply
 
+    def _mismatch(self, fn: str, reply: Any, check: Callable[[Any], str | None] | None
+                  ) -> str | None:
+        """Why ``reply`` is not the answer to this request of ``fn``, or None."""
+        if reply.isError():
+            return None  # an exception reply: mapped by the caller
+        unit = getattr(reply, "dev_id", self.ms.unit_id)
+        if unit not in (self.ms.unit_id, 0):
+            return f"reply from unit {unit}, not {self.ms.unit_id}"
+        fc = _FUNCTION_CODES.get(fn)
+        if fc is not None and reply.function_code != fc:
+            return f"reply of function {reply.function_code} to a request of function {fc}"
+        return check(reply) if check is not None else None
+
     async def read_registers(self, specs: Mapping[str, RegisterSpec], what: str,
                              force: bool = False) -> dict[str, float]:
         """Read several registers (grouped into one request per table where they fit).
@@ -686,10 +739,13 @@ class ModbusDevice(dev.Device):
                       else [(v.address, v.width, {k: v}) for k, v in group.items()])
             fn = "read_holding_registers" if table == "holding" else "read_input_registers"
             for start, count, part in chunks:
-                reply = await self._transact(what, fn, start, count=count, force=force)
+                def same_count(r: Any, n: int = count) -> str | None:
+                    got = len(r.registers)
+                    return None if got == n else f"reply of {got} registers to a read of {n}"
+
+                reply = await self._transact(what, fn, start, count=count, force=force,
+                                             check=same_count)
                 regs = list(reply.registers)
-                if len(regs) < count:
-                    raise DeviceFault(self.name, f"{what}: short reply ({len(regs)} of {count})")
                 for k, v in part.items():
                     o = v.address - start
                     out[k] = v.decode(regs[o:o + v.width])
@@ -704,10 +760,21 @@ class ModbusDevice(dev.Device):
             words = spec.encode(value_si)
         except OverflowError as exc:
             raise DeviceFault(self.name, f"{what}: {exc}") from None
+        def echoes(r: Any) -> str | None:
+            if r.address != spec.address:
+                return f"write reply for address {r.address}, not {spec.address}"
+            if len(words) == 1 and list(r.registers) != words:
+                return f"write reply echoes {list(r.registers)}, not {words}"
+            if len(words) > 1 and r.count != len(words):
+                return f"write reply for {r.count} registers, not {len(words)}"
+            return None
+
         if len(words) == 1:
-            await self._transact(what, "write_register", spec.address, words[0], force=force)
+            await self._transact(what, "write_register", spec.address, words[0], force=force,
+                                 check=echoes)
         else:
-            await self._transact(what, "write_registers", spec.address, words, force=force)
+            await self._transact(what, "write_registers", spec.address, words, force=force,
+                                 check=echoes)
 
 
 def _bit(word: float, bit: int) -> bool:

@@ -20,7 +20,9 @@ Fault injection per unit (:meth:`EmuUnit.inject`):
   clears on an alarm reset unless ``persist`` is set;
 - ``frozen`` (sensor): keeps measuring (sequence counts) but reports the same value;
 - ``stale`` (sensor): stops measuring: value and sequence stay as they were;
-- ``error`` (sensor): sets the status register's error bit.
+- ``error`` (sensor): sets the status register's error bit;
+- ``late``: the next ``count`` requests are answered ``delay_s`` late (after the client's
+  response timeout, so its late reply meets the client's next request).
 
 Start/stop API (the daemon's ``[sim]`` table, tests, the benchmark)::
 
@@ -120,10 +122,21 @@ class EmuUnit:
         self.fault_op = "any"
         self.persist = False
         self.requests = 0
+        self.late_s = 0.0
+        self.late_left = 0
 
-    def inject(self, kind: str, code: int = 0, op: str = "any", persist: bool = False) -> None:
+    def inject(self, kind: str, code: int = 0, op: str = "any", persist: bool = False,
+               delay_s: float = 0.0, count: int = 1) -> None:
         """Start a fault (see the module docstring); ``clear()`` ends it."""
         self.fault, self.fault_code, self.fault_op, self.persist = kind, code, op, persist
+        if kind == "late":
+            self.late_s, self.late_left = delay_s, count
+
+    async def answer_late(self) -> None:
+        """Hold the reply back if a ``late`` fault is on (counting it down)."""
+        if self.fault == "late" and self.late_left > 0:
+            self.late_left -= 1
+            await asyncio.sleep(self.late_s)
 
     def clear(self) -> None:
         """End the injected fault (latched alarms stay until reset)."""
@@ -206,9 +219,10 @@ class EmuDrive(EmuUnit):
         #: time.monotonic() of the writes that stopped the axis, for the benchmark.
         self.stopped_at: list[float] = []
 
-    def inject(self, kind: str, code: int = 0, op: str = "any", persist: bool = False) -> None:
+    def inject(self, kind: str, code: int = 0, op: str = "any", persist: bool = False,
+               delay_s: float = 0.0, count: int = 1) -> None:
         """Start a fault; ``no_answer``, ``alarm`` and ``exception`` on any op stop the axis."""
-        super().inject(kind, code, op, persist)
+        super().inject(kind, code, op, persist, delay_s, count)
         if kind == "no_answer":
             self._trip(ALARM_COMM_LOSS)
         elif kind == "alarm":
@@ -298,9 +312,10 @@ class EmuSensor(EmuUnit):
         self.t0 = time.monotonic()
         self._held: tuple[int, float] | None = None
 
-    def inject(self, kind: str, code: int = 0, op: str = "any", persist: bool = False) -> None:
+    def inject(self, kind: str, code: int = 0, op: str = "any", persist: bool = False,
+               delay_s: float = 0.0, count: int = 1) -> None:
         """Start a fault; ``frozen`` and ``stale`` hold the present value."""
-        super().inject(kind, code, op, persist)
+        super().inject(kind, code, op, persist, delay_s, count)
         self._held = self._sample() if kind in ("frozen", "stale") else None
 
     def clear(self) -> None:
@@ -363,6 +378,8 @@ class EmuContext(ModbusServerContext):
         table = _FC_TABLE.get(func_code)
         if table is None:
             return ExcCodes.ILLEGAL_FUNCTION
+        if func_code in (3, 4):
+            await unit.answer_late()
         if func_code in (3, 4) and (rc := unit.exception_for("read")) is not None:
             return rc
         if func_code == 16:
@@ -375,6 +392,7 @@ class EmuContext(ModbusServerContext):
         unit = self._unit(device_id)
         if func_code not in (6, 16):
             return ExcCodes.ILLEGAL_FUNCTION
+        await unit.answer_late()
         if (rc := unit.exception_for("write")) is not None:
             return rc
         return unit.write(address, [int(v) for v in values])

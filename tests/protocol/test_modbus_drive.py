@@ -4,6 +4,7 @@ with the mock backend as reference, and the faults of a Modbus drive."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from typing import Any
@@ -344,3 +345,34 @@ async def test_line_lock_survives_a_waiter_that_gives_up() -> None:
     await h
     async with asyncio.timeout(1), lock.hold(urgent=True):
         pass  # the lock is free again
+
+
+async def test_late_replies_never_answer_another_request(
+        emu: tuple[World, ModbusEmulator]) -> None:
+    """A reply that comes after the response timeout meets the client's next request (RTU
+    frames carry no transaction id). Whatever the timing, every value read is the value of
+    the register asked for: a reply of another shape is detected and the request repeated."""
+    world, e = emu
+    async with ModbusServoDrive("feed_x", drive_settings(e, 1)) as d:
+        assert isinstance(d, ModbusServoDrive)
+        alarm = {"alarm_code": d.map.alarm_code}
+        status_regs = {"status_word": d.map.status_word, "actual_position": d.map.actual_position}
+        line = d._line
+        assert line is not None
+        rtu = e.endpoint["transport"] == "rtu"
+        for k in range(200):  # back to back: a late reply nearly always meets a request
+            if k >= 40 and (line.resyncs or not rtu):
+                break
+            if k % 4 == 0:
+                e.drive(1).inject("late", delay_s=0.08, count=1)
+            with contextlib.suppress(DeviceTimeout):
+                st = await d.read_registers(status_regs, "status", force=True)
+                assert st["actual_position"] == pytest.approx(world.drives["feed_x"].position(),
+                                                              abs=1e-6)
+            with contextlib.suppress(DeviceTimeout):
+                got = await d.read_registers(alarm, "alarm", force=True)
+                assert got == {"alarm_code": 0}  # never the status word of a late status reply
+        e.drive(1).clear()
+        await d.clear_fault()  # the line is in step again
+        if rtu:  # (TCP's transaction ids let pymodbus match most late replies itself)
+            assert line.resyncs >= 1  # the late replies did meet later requests
