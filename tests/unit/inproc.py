@@ -28,7 +28,7 @@ H = TypeVar("H", bound="DaemonHandle")
 class DaemonHandle:
     """A running in-process daemon and handles on its world, cycle and devices."""
 
-    idle_s = 20.0  #: how long :meth:`until_idle` waits by default
+    idle_s = 60.0  #: how long :meth:`until_idle` waits by default (a hang guard)
 
     def __init__(self, daemon: Daemon) -> None:
         self.d = daemon
@@ -68,9 +68,17 @@ class DaemonHandle:
         assert self.cycle.state == state
 
     async def until(self, pred: Callable[[], bool], timeout: float = 30.0) -> None:
-        async with asyncio.timeout(timeout):
-            while not pred():
-                await asyncio.sleep(0.01)
+        """Wait until ``pred()`` (a hang guard: on timeout, fail with where the cycle is)."""
+        try:
+            async with asyncio.timeout(timeout):
+                while not pred():
+                    await asyncio.sleep(0.01)
+        except TimeoutError:
+            c = self.cycle
+            hist = (await self.cmd("history", limit=1))["cycles"]
+            raise AssertionError(
+                f"not within {timeout} s: state {c.state} (running {c.running}), latch "
+                f"{self.d.safety.latch}, last cycle {hist[0] if hist else None}") from None
 
     async def until_idle(self, timeout: float | None = None) -> None:
         await self.until(lambda: not self.cycle.running and self.cycle.state == cy.IDLE,

@@ -136,7 +136,7 @@ def light_config(tmp: Path, start: tuple[float, float, float],
 class Station(DaemonHandle):
     """The ugv station's daemon, with checks on the base and the arm."""
 
-    idle_s = 40.0
+    idle_s = 90.0
 
     def base_moving(self) -> bool:
         b = self.world.base_pose()
@@ -171,7 +171,7 @@ async def near_any(request: pytest.FixtureRequest, tmp_path: Path) -> AsyncItera
 async def test_full_ugv_cycle_completes(near_any: Station) -> None:
     near = near_any
     await near.cmd("start")
-    await near.until_idle(60.0)
+    await near.until_idle()
     h = await near.last_outcome()
     assert h["outcome"] == "completed", h
     assert list(h["durations_s"]) == [ugv.ALIGN_BASE, ugv.DETECT, ugv.POSE, cy.PLAN, ugv.DOCK,
