@@ -38,7 +38,7 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NoReturn, TextIO
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -58,20 +58,12 @@ from rigd.calibration.calibrate import (
 )
 from rigd.calibration.camera import load_camera_info, save_camera_info
 from rigd.calibration.hand_eye import save_hand_eye
+from rigd.cli import SubParser, parse_sub_args
 from rigd.devices import CameraIntrinsics
 from rigd.errors import CalibrationError, ConfigError
 from rigd.settings import read_text
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
-
-
-class _UsageError(Exception):
-    """argparse found bad usage (message already formatted)."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        raise _UsageError(f"{self.format_usage()}{self.prog}: error: {message}\n")
 
 
 def _square(text: str) -> float:
@@ -108,14 +100,14 @@ def _size(text: str) -> tuple[int, int]:
     return (w, h)
 
 
-def _parser() -> _Parser:
-    p = _Parser(prog="rigd calibrate",
+def _parser() -> SubParser:
+    p = SubParser(prog="rigd calibrate",
                 description="Calibrate the camera (intrinsics) or the hand-eye "
                 "(T_arm_base_camera) from chessboard images, and write the file the daemon "
                 "loads.")
-    sub = p.add_subparsers(dest="what", required=True, parser_class=_Parser,
+    sub = p.add_subparsers(dest="what", required=True, parser_class=SubParser,
                            metavar="camera|hand-eye")
-    common = _Parser(add_help=False)
+    common = SubParser(add_help=False)
     common.add_argument("--board", required=True, metavar="COLSxROWS",
                         help="inner corners of the chessboard, e.g. 9x6 (10 × 7 squares)")
     common.add_argument("--square-m", required=True, type=_square, metavar="M",
@@ -508,13 +500,9 @@ def calibrate_main(argv: list[str], stdout: TextIO | None = None,
     out = stdout if stdout is not None else sys.stdout
     err = stderr if stderr is not None else sys.stderr
     parser = _parser()
-    try:
-        args = parser.parse_args(argv)
-    except _UsageError as exc:
-        err.write(str(exc))
-        return EXIT_USAGE
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0) if isinstance(exc.code, int | None) else EXIT_USAGE
+    args = parse_sub_args(parser, argv, err)
+    if isinstance(args, int):
+        return args
     prog = f"rigd calibrate {args.what}"
     try:
         board = ChessBoard.parse(args.board, args.square_m)

@@ -15,7 +15,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NoReturn, TextIO
 
 from rigd import __version__
 from rigd.client import DEFAULT_SOCKET, ClientError, RigClient
@@ -42,6 +42,33 @@ def setup_logging(level: str) -> None:
     root = logging.getLogger()
     root.handlers[:] = [h]
     root.setLevel(level.upper())
+
+
+# -- sub-command parsing -----------------------------------------------------------------
+class UsageError(Exception):
+    """argparse found bad usage (the message is formatted: usage line, then the error)."""
+
+
+class SubParser(argparse.ArgumentParser):
+    """An argparse parser that raises :class:`UsageError` instead of exiting, for sub-commands
+    that report on streams of their own (``rigd localise``, ``rigd calibrate``)."""
+
+    def error(self, message: str) -> NoReturn:
+        """Raise UsageError with argparse's text."""
+        raise UsageError(f"{self.format_usage()}{self.prog}: error: {message}\n")
+
+
+def parse_sub_args(parser: argparse.ArgumentParser, argv: Sequence[str],
+                   err: TextIO) -> argparse.Namespace | int:
+    """``parser.parse_args(argv)``, or the exit status the command returns instead: 2 for bad
+    usage (the message written to ``err``), 0 after ``--help``. Raises nothing."""
+    try:
+        return parser.parse_args(argv)
+    except UsageError as exc:
+        err.write(str(exc))
+        return EXIT_USAGE
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0) if isinstance(exc.code, int | None) else EXIT_USAGE
 
 
 # -- rigd run ----------------------------------------------------------------------------

@@ -13,36 +13,27 @@ camera or plate file (or annotation folder).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
 import time
 from pathlib import Path
-from typing import Any, NoReturn, TextIO
+from typing import Any, TextIO
 
 import cv2
 import numpy as np
 
 from rigd.calibration.camera import load_camera_info
 from rigd.calibration.plate import load_plate
+from rigd.cli import SubParser, parse_sub_args
 from rigd.devices import CameraIntrinsics
 from rigd.errors import ConfigError, LocaliseError
 from rigd.vision.localiser import LocaliseResult, Pipeline
 from rigd.vision.subpixel import distort_px
 
 
-class _UsageError(Exception):
-    """argparse found bad usage (message already formatted)."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        raise _UsageError(f"{self.format_usage()}{self.prog}: error: {message}\n")
-
-
-def _parser() -> _Parser:
-    p = _Parser(prog="rigd localise",
+def _parser() -> SubParser:
+    p = SubParser(prog="rigd localise",
                 description="Localise the target plate in images (coarse-to-fine, monocular).")
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files (PNG, JPEG, ...)")
     p.add_argument("--camera", required=True, metavar="CAMERA.yaml",
@@ -106,13 +97,9 @@ def localise_main(argv: list[str], stdout: TextIO | None = None,
     out = stdout if stdout is not None else sys.stdout
     err = stderr if stderr is not None else sys.stderr
     parser = _parser()
-    try:
-        args = parser.parse_args(argv)
-    except _UsageError as exc:
-        err.write(str(exc))
-        return 2
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0) if isinstance(exc.code, int | None) else 2
+    args = parse_sub_args(parser, argv, err)
+    if isinstance(args, int):
+        return args
     try:
         intr = load_camera_info(args.camera)
         plate = load_plate(args.plate)
