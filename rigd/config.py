@@ -221,6 +221,9 @@ class Config:
     raw: dict[str, Any]
     #: ``[ugv]`` (rigd.ugv.UgvSettings) for the ugv profile, else None.
     ugv: Any = None
+    #: The optional services' tables (``[ocpp]``, ``[mqtt]``, ``[web]``: rigd.services),
+    #: each validated by its service's own settings model.
+    services: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def with_overrides(self, socket_path: str | None = None,
                        state_dir: str | None = None) -> Config:
@@ -263,6 +266,12 @@ def _validate(model: type[BaseModel], data: Any, path: str, section: str) -> Any
         raise ConfigError("\n".join(lines)) from None
 
 
+def validate_table(model: type[BaseModel], data: Any, path: str, section: str) -> Any:
+    """Validate one config table with its settings model; ConfigError names the key (the
+    optional services validate their tables with it: rigd.services)."""
+    return _validate(model, data, path, section)
+
+
 def _device(path: str, section: str, family: str, table: Any) -> DeviceSpec:
     if not isinstance(table, dict):
         raise ConfigError(f"{path}: [{section}] must be a table")
@@ -280,8 +289,10 @@ def _device(path: str, section: str, family: str, table: Any) -> DeviceSpec:
 
 def parse(data: dict[str, Any], path: str = "<config>") -> Config:
     """Validate a decoded TOML document. Raises ConfigError naming the key."""
+    from rigd.services import SERVICES, validate_sections
+
     known = {"daemon", "server", "cycle", "plan", "platform", "sim", "ugv", *SINGLE_DEVICES,
-             *MULTI_DEVICES}
+             *MULTI_DEVICES, *SERVICES}
     for key in data:
         if key not in known:
             raise ConfigError(f"{path}: [{key}]: unknown table (expected one of "
@@ -307,6 +318,7 @@ def parse(data: dict[str, Any], path: str = "<config>") -> Config:
         devices=devices,
         raw=data,
         ugv=_ugv(data, path),
+        services=validate_sections(data, path),
     )
     _cross_check(cfg)
     return cfg

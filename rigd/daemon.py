@@ -29,11 +29,15 @@ from rigd.errors import CommandError, DeviceError, JournalError, RigError
 from rigd.journal import Journal
 from rigd.safety import Latch, Safety, assess
 from rigd.server import Peer, Server, _jsonable
+from rigd.services import Service, service_class, supervise
 
 if TYPE_CHECKING:
     from rigd.mocks.world import World
 
 log = logging.getLogger("rigd.daemon")
+
+#: The peer a service's commands run as (rigd.services: each service checks its own login).
+SERVICE_PEER = Peer(os.getpid(), os.getuid(), os.getgid())
 
 #: The largest cycle number (SQLite's INTEGER PRIMARY KEY is a signed 64-bit integer).
 MAX_CYCLE = 2**63 - 1
@@ -109,6 +113,9 @@ class Daemon:
         self.loop_lag_s = 0.0
         self._emulators: Any = None
         self._status_cache: tuple[int, float, bytes] | None = None
+        #: The optional services (rigd.services) and their supervising tasks.
+        self.services: list[Service] = []
+        self._service_tasks: list[asyncio.Task[None]] = []
         #: Whether the last journalled rig state was read back into the cycle: only then may
         #: shutdown write the state (a start-up refused before it must leave the record of
         #: an interrupted cycle exactly as it found it).
@@ -259,7 +266,8 @@ class Daemon:
             return {"cycle": cycle, "state": c.state}
         if cmd == "abort":
             _no_args(cmd, args, set())
-            if c.held is not None and not self.server.allowed(peer):
+            if (c.held is not None and peer is not SERVICE_PEER
+                    and not self.server.allowed(peer)):
                 raise CommandError("forbidden", f"abort from the held state {c.held} moves the "
                                    f"rig; not allowed for uid {peer.uid} gid {peer.gid}")
             return await c.abort()
@@ -278,9 +286,27 @@ class Daemon:
             return {"cycles": await self.journal.history(limit, before)}
         raise CommandError("unknown_command", f"unknown command {cmd!r}")
 
+    async def command(self, cmd: str, args: dict[str, Any], source: str) -> dict[str, Any]:
+        """A socket command on behalf of a service (rigd.services.Host): the same checks
+        as the socket's, the service counting as an allowed peer (its own login is checked
+        by the service). ``estop`` goes to :meth:`estop_from`."""
+        if cmd == "estop":
+            return await self.estop_from(source)
+        log.info("%s from %s", cmd, source)
+        return await self.handle(cmd, args, SERVICE_PEER)
+
+    async def estop_from(self, source: str) -> dict[str, Any]:
+        """The e-stop on behalf of a service: the socket's path, named by the service."""
+        report = await self.safety.estop(f"estop from {source}", self._cycle_state())
+        return self._estop_reply(report)
+
     async def estop(self, peer: Peer | None = None) -> dict[str, Any]:
         """Latch ESTOPPED and stop every device; replies once every stop returned."""
         report = await self.safety.estop(f"estop from {peer or 'daemon'}", self._cycle_state())
+        return self._estop_reply(report)
+
+    @staticmethod
+    def _estop_reply(report: Any) -> dict[str, Any]:
         return {"state": "ESTOPPED",
                 "stop_ms": round((time.monotonic() - report.t_start) * 1e3, 3),
                 "devices": report.results,
@@ -388,6 +414,7 @@ class Daemon:
                                  self.events.unsubscribe, self.status_json)
             await self.server.start()
             control = asyncio.create_task(self._control_loop(), name="control-loop")
+            self._start_services()
             log.info("rigd %s serving %s (state %s)", __version__, d.socket_path,
                      self.cycle.shown_state)
             sd_notify(f"READY=1\nSTATUS=serving {d.socket_path}, state {self.cycle.shown_state}")
@@ -400,6 +427,23 @@ class Daemon:
                 await control
         finally:
             await self._shutdown()
+
+    def _start_services(self) -> None:
+        """Build every configured service and run each under :func:`supervise`."""
+        for section, settings in self.config.services.items():
+            svc = service_class(section)(section, settings, self)
+            self.services.append(svc)
+            self._service_tasks.append(asyncio.create_task(supervise(svc),
+                                                           name=f"service-{section}"))
+            log.info("%s: service started", section)
+
+    async def _stop_services(self) -> None:
+        for t in self._service_tasks:
+            t.cancel()
+        for t in self._service_tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await t
+        self._service_tasks.clear()
 
     async def _journal_final_state(self, cycle: Cycle) -> None:
         """Write where the rig is as the daemon stops (what the next start reads). A journal
@@ -426,6 +470,7 @@ class Daemon:
         cycle = self.cycle
         try:
             async with asyncio.timeout(self.config.daemon.shutdown_timeout_s):
+                await self._stop_services()
                 if cycle is not None and cycle.task is not None and not cycle.task.done():
                     cycle.task.cancel()
                     with contextlib.suppress(asyncio.CancelledError, RigError):

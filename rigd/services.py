@@ -1,0 +1,121 @@
+"""Optional services beside the command socket: the charging network and the operator's view.
+
+A service (OCPP to a central system, MQTT telemetry, the web page and metrics) is named by a
+top-level config table (``[ocpp]``, ``[mqtt]``, ``[web]``); the table is validated by the
+service's own settings model, imported lazily, so a missing optional library breaks only a
+config that asks for that service. The daemon builds each configured service after the
+command socket is up and runs it as a task of its own.
+
+A service reaches the rig only through :class:`Host` — the daemon's public surface: the same
+commands the socket takes, with the same checks (:meth:`Host.command`), the e-stop, the
+``status`` result, the event bus and the journal. It never sits on the e-stop path: a
+service's slowness or failure changes nothing in how fast ``estop`` stops the rig (the e-stop
+of a service is :meth:`Host.estop`, the same call the socket makes).
+
+Supervision (:func:`supervise`): a service whose ``run`` raises is logged with its name and
+restarted after a back-off that doubles up to ``max_backoff_s``; a ``run`` that returns ends
+the service. At shutdown the daemon cancels every service before it stops the devices.
+
+Adding a service = one module with a :class:`Service` subclass and one line in
+:data:`SERVICES`.
+"""
+
+from __future__ import annotations
+
+import abc
+import asyncio
+import importlib
+import logging
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+from rigd.errors import ConfigError
+from rigd.settings import Settings
+
+if TYPE_CHECKING:
+    from rigd.cycle import EventBus
+    from rigd.journal import Journal
+
+log = logging.getLogger("rigd.services")
+
+#: Config table → ``"module:Class"`` of its :class:`Service`.
+SERVICES: dict[str, str] = {}
+
+
+class Host(Protocol):
+    """What a service may use of the daemon."""
+
+    events: EventBus
+    journal: Journal
+
+    async def command(self, cmd: str, args: dict[str, Any], source: str) -> dict[str, Any]:
+        """Run a socket command (not ``estop``) on behalf of ``source`` (e.g. ``"ocpp"``);
+        raises :class:`rigd.errors.CommandError` exactly as the socket would reply."""
+        ...
+
+    async def estop_from(self, source: str) -> dict[str, Any]:
+        """The e-stop, as the socket's ``estop`` (latches ESTOPPED, stops every device)."""
+        ...
+
+    def status(self) -> dict[str, Any]:
+        """The ``status`` result."""
+        ...
+
+
+class Service(abc.ABC):
+    """One optional service; built from its validated settings and the daemon."""
+
+    #: The settings model of its config table.
+    settings_model: ClassVar[type[Settings]]
+
+    def __init__(self, name: str, settings: Settings, host: Host) -> None:
+        self.name = name
+        self.settings = settings
+        self.host = host
+
+    @abc.abstractmethod
+    async def run(self) -> None:
+        """Serve until cancelled. Raise to be restarted (after a back-off)."""
+
+
+def service_class(section: str) -> type[Service]:
+    """The :class:`Service` subclass of a config table (imported on first use)."""
+    module, _, cls = SERVICES[section].partition(":")
+    obj = getattr(importlib.import_module(module), cls)
+    if not (isinstance(obj, type) and issubclass(obj, Service)):
+        raise TypeError(f"{SERVICES[section]} is not a rigd.services.Service")
+    return obj
+
+
+def validate_sections(data: dict[str, Any], path: str) -> dict[str, Settings]:
+    """Validate every service table present in a decoded config document."""
+    from rigd.config import validate_table
+
+    out: dict[str, Settings] = {}
+    for section in SERVICES:
+        if section not in data:
+            continue
+        try:
+            model = service_class(section).settings_model
+        except ImportError as exc:
+            raise ConfigError(f"{path}: [{section}]: the {section} service is not available "
+                              f"({exc})") from None
+        out[section] = validate_table(model, data[section], path, section)
+    return out
+
+
+async def supervise(service: Service, max_backoff_s: float = 30.0,
+                    first_backoff_s: float = 1.0) -> None:
+    """Run a service; restart it with a doubling back-off whenever ``run`` raises."""
+    backoff = first_backoff_s
+    while True:
+        try:
+            await service.run()
+            log.info("%s: service ended", service.name)
+            return
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # a service's failure never reaches the daemon
+            log.error("%s: service failed (%s: %s); restarting in %.1f s", service.name,
+                      type(exc).__name__, exc, backoff)
+        await asyncio.sleep(backoff)
+        backoff = min(backoff * 2, max_backoff_s)
