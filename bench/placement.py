@@ -39,7 +39,8 @@ def bench_config(tmp: Path, drivers: bool, heave_m: float, seed: int) -> cfgmod.
     data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
     data["daemon"].update(socket_path=str(tmp / "rigd.sock"), state_dir=str(tmp),
                           log_level="error")
-    data["sim"].update(charge_time_s=0.2, heave_amplitude_m=heave_m, seed=seed)
+    data["sim"].update(charge_time_s=0.2, seed=seed)
+    data["sim"]["motion"]["heave"] = {"amplitude_m": heave_m, "period_s": 8.0}
     data["plan"].update(velocity_scale=1.0, acceleration_scale=1.0)
     if not drivers:
         data = with_mock_devices(data)
@@ -98,7 +99,7 @@ def main() -> int:
     done = [h for h in hist if h["outcome"] == "completed"]
     kind = "real drivers on emulators" if args.drivers else "mock arm"
     print(f"placement over {len(hist)} simulated cycles ({kind}, heave ±{args.heave_mm:g} mm, "
-          f"roll ±0.11°), {wall:.0f} s")
+          f"roll ±0.03°), {wall:.0f} s")
     print(f"completed {len(done)}/{len(hist)}; outcomes: "
           + ", ".join(f"{o} {sum(1 for h in hist if h['outcome'] == o)}"
                       for o in sorted({h['outcome'] for h in hist})))

@@ -1,10 +1,19 @@
 """The simulated world that every emulated device shares.
 
 One :class:`World` holds the physical truth of the simulated station: where the plate on the
-ship is (a slow heave along the insertion axis and a roll), where the arm's joints, the
-gripper, the platform's servo drives and linear axis are, where the charging plug is, what the
-displacement sensor reads and whether the charger has finished. Mock devices and protocol
-emulators read and move this state; nothing here knows about rigd's drivers or the cycle.
+ship is (the ship moves in six degrees of freedom, :mod:`rigd.mocks.sea`), where the arm's
+joints, the gripper, the platform's servo drives and linear axis are, where the charging plug
+is, what the displacement sensor reads and whether the charger has finished. Mock devices and
+protocol emulators read and move this state; nothing here knows about rigd's drivers or the
+cycle.
+
+The camera and the arm stand ashore; the alignment platform, its drives, the displacement
+sensor, the socket and a released plug are on the ship. So the gap the sensor reads is
+ship-internal (no heave in it), and a released plug rides with the hull. A plug lands in its
+seat only if, when the gripper opens, the tool is within the seat's tolerance of where the seat
+is *then* and moves relative to it slower than ``release_speed_tolerance_m_s``; the grip takes
+it back only under the same condition. Each release is recorded (:class:`ReleaseTruth`) so a
+bench reads the true placement error at the release instant.
 
 Motion is analytic (position as a function of time at a limited speed), so the world needs no
 stepping task and answers the same whichever device asks first. All times are
@@ -13,6 +22,7 @@ stepping task and answers the same whichever device asks first. All times are
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -21,13 +31,17 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from pydantic import Field
-from scipy.spatial.transform import Rotation
+from pydantic import Field, model_validator
 
+from rigd.geometry import T_from_xyz_rpy, xyz_rpy_from_T
 from rigd.mocks.emulators import EmulatorSpec
+from rigd.mocks.sea import MotionSettings, ShipMotion
 from rigd.settings import Settings
 
 Clock = Callable[[], float]
+
+#: ``[sim]`` keys of the heave-and-roll world, read as ``[sim.motion]`` components.
+OLD_MOTION_KEYS = ("heave_amplitude_m", "heave_period_s", "roll_amplitude_rad", "roll_period_s")
 
 
 class SimSettings(Settings):
@@ -37,11 +51,11 @@ class SimSettings(Settings):
     #: Nominal plate pose in the camera frame: translation (m) and roll/pitch/yaw (rad, xyz).
     plate_xyz_m: tuple[float, float, float] = (0.0, 0.0, 1.0)
     plate_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    #: The ship's heave along the insertion axis (camera z) and its roll about the camera z.
-    heave_amplitude_m: float = Field(default=0.002, ge=0, le=0.5)
-    heave_period_s: float = Field(default=8.0, gt=0)
-    roll_amplitude_rad: float = Field(default=0.002, ge=0, le=0.5)
-    roll_period_s: float = Field(default=11.0, gt=0)
+    #: How the ship moves (``[sim.motion]``, :class:`~rigd.mocks.sea.MotionSettings`); the
+    #: default is still water. The old keys ``heave_amplitude_m``/``heave_period_s`` and
+    #: ``roll_amplitude_rad``/``roll_period_s`` are still read, as one ``heave``/``roll``
+    #: component of it (:meth:`_old_motion_keys`).
+    motion: MotionSettings = Field(default_factory=MotionSettings)
     #: Distance along the insertion axis from the platform carriage at home to the socket face.
     socket_distance_m: float = Field(default=0.120, gt=0, le=2.0)
     #: How far the plug goes in past the socket face before it is blocked.
@@ -57,6 +71,9 @@ class SimSettings(Settings):
     place_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
     place_tolerance_m: float = Field(default=0.005, gt=0)
     place_tolerance_rad: float = Field(default=0.0873, gt=0)
+    #: The fastest the tool may move relative to the seat when the gripper opens (or closes on
+    #: the plug) for the plug to land in (or be taken from) the seat (m/s).
+    release_speed_tolerance_m_s: float = Field(default=0.03, gt=0, le=10)
     #: Charging: time until the charge is complete, and power (W) for the energy count.
     charge_time_s: float = Field(default=2.0, gt=0, le=86400)
     charge_power_w: float = Field(default=7400.0, ge=0)
@@ -72,6 +89,37 @@ class SimSettings(Settings):
     #: Protocol emulators to start (in-process, or in ``rigd sim``), by name (devices use
     #: ``"sim:NAME"``).
     emulators: dict[str, EmulatorSpec] = Field(default_factory=dict)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _old_motion_keys(cls, data: Any) -> Any:
+        """Map the keys of the heave-and-roll world onto ``[sim.motion]``: one ``heave``
+        (``amplitude_m``, ``period_s``) and one ``roll`` (``amplitude_rad``, ``period_s``)
+        component, a half not given taking its old default (2 mm / 8 s, 0.002 rad / 11 s).
+        Giving both an old key and ``[sim.motion]`` of the same degree of freedom is an
+        error naming both."""
+        if not isinstance(data, dict) or not any(k in data for k in OLD_MOTION_KEYS):
+            return data
+        data = dict(data)
+        motion = dict(data.get("motion") or {})
+        for dof, (amp_key, amp_name, amp_default), (period_key, period_default) in (
+                ("heave", ("heave_amplitude_m", "amplitude_m", 0.002),
+                 ("heave_period_s", 8.0)),
+                ("roll", ("roll_amplitude_rad", "amplitude_rad", 0.002),
+                 ("roll_period_s", 11.0))):
+            if amp_key not in data and period_key not in data:
+                continue
+            amp, period = data.pop(amp_key, amp_default), data.pop(period_key, period_default)
+            for key, value in ((amp_key, amp), (period_key, period)):
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    raise ValueError(f"{key}: expected a number, got {value!r}")
+            if dof in motion:
+                raise ValueError(f"{amp_key}/{period_key} and [sim.motion] {dof} both give the "
+                                 f"ship's {dof}: keep [sim.motion] {dof} = {{{amp_name} = …, "
+                                 f"period_s = …}} only")
+            motion[dof] = [{amp_name: amp, "period_s": period}]
+        data["motion"] = motion
+        return data
 
 
 class Axis:
@@ -149,6 +197,24 @@ class BasePose:
     t: float
 
 
+@dataclass(frozen=True)
+class ReleaseTruth:
+    """The truth at the instant the gripper let the plug go: when (CLOCK_MONOTONIC s), whether
+    it landed in the seat and if not why, the tool's error against the seat then (m, rad) and
+    its speed relative to the seat (m/s); errors None without an arm model."""
+
+    t: float
+    seated: bool
+    reason: str
+    error_m: float | None
+    error_rad: float | None
+    speed_m_s: float | None
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-able fields."""
+        return dataclasses.asdict(self)
+
+
 class World:
     """The physical truth of the simulated station, shared by every emulated device.
 
@@ -192,29 +258,43 @@ class World:
         self._charge_started: float | None = None
         self._charge_energy = 0.0
         self.charging = False
+        #: The hull's motion (its random phases drawn once, from the seed).
+        self.motion = ShipMotion(self.settings.motion,
+                                 T_from_xyz_rpy(self.settings.plate_xyz_m,
+                                                self.settings.plate_rpy_rad),
+                                 self.t_start, self.settings.seed)
+        #: Every release of a held plug, oldest first.
+        self.releases: list[ReleaseTruth] = []
 
     # -- plate and ship motion ------------------------------------------------------------
-    def heave(self, t: float | None = None) -> float:
-        """The ship's displacement along the insertion axis at ``t`` (m)."""
-        t = self.clock() if t is None else t
-        s = self.settings
-        return s.heave_amplitude_m * math.sin(2 * math.pi * (t - self.t_start) / s.heave_period_s)
-
-    def roll(self, t: float | None = None) -> float:
-        """The ship's roll about the camera's optical axis at ``t`` (rad)."""
-        t = self.clock() if t is None else t
-        s = self.settings
-        return s.roll_amplitude_rad * math.sin(2 * math.pi * (t - self.t_start) / s.roll_period_s)
-
     def plate_pose(self, t: float | None = None) -> np.ndarray:
-        """True ``T_camera_plate`` (4×4) at ``t``: the nominal pose moved by heave and roll."""
+        """True ``T_camera_plate`` (4×4) at ``t`` (default now): the nominal pose carried by
+        the hull's six degrees of freedom (:mod:`rigd.mocks.sea`)."""
+        return self.motion.plate_pose(self.clock() if t is None else t)
+
+    def plate_velocity(self, t: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The plate origin's linear velocity (m/s) and the hull's angular velocity (rad/s)
+        at ``t``, both in the camera frame."""
+        return self.motion.plate_velocity(self.clock() if t is None else t)
+
+    def motion_truth(self, t: float | None = None) -> dict[str, Any]:
+        """What the ship is doing at ``t`` (JSON-able, for printing estimates against it):
+        ``t``; ``ship``: each degree of freedom (surge, sway, heave m; roll, pitch, yaw rad)
+        as ``[displacement, velocity]`` in the ship frame; ``plate``: ``xyz_m`` and
+        ``rpy_rad`` of ``T_camera_plate``, ``v_m_s`` and ``w_rad_s`` (camera frame)."""
         t = self.clock() if t is None else t
+        T = self.motion.plate_pose(t)
+        xyz, rpy = xyz_rpy_from_T(T)
+        v, w = self.motion.plate_velocity(t)
+        return {"t": t,
+                "ship": {d: [x, dx] for d, (x, dx) in self.motion.state(t).items()},
+                "plate": {"xyz_m": xyz.tolist(), "rpy_rad": rpy.tolist(),
+                          "v_m_s": v.tolist(), "w_rad_s": w.tolist()}}
+
+    def seat_pose(self, t: float | None = None) -> np.ndarray:
+        """The true plug seat in the camera frame at ``t`` (4×4): it moves with the plate."""
         s = self.settings
-        T = np.eye(4)
-        R_nom = Rotation.from_euler("xyz", s.plate_rpy_rad)
-        T[:3, :3] = (Rotation.from_euler("z", self.roll(t)) * R_nom).as_matrix()
-        T[:3, 3] = np.asarray(s.plate_xyz_m) + np.array([0.0, 0.0, self.heave(t)])
-        return T
+        return self.plate_pose(t) @ T_from_xyz_rpy(s.place_xyz_m, s.place_rpy_rad)
 
     # -- arm and plug ---------------------------------------------------------------------
     def add_joints(self, names: Sequence[str], positions: Sequence[float],
@@ -228,45 +308,102 @@ class World:
                 out.append(self.joints[n])
             return out
 
-    def placement_error(self, t: float | None = None) -> tuple[float, float] | None:
-        """How far the tool (plug tip) is from the true plug seat now: (m, rad).
-
-        None when the world has no arm model."""
+    def tool_pose(self, t: float | None = None) -> np.ndarray | None:
+        """Where the plug tip of the arm is at ``t``, camera frame (None: no arm model)."""
         if self.arm_model is None:
             return None
-        from rigd.planner import pose, pose_error
-
         t = self.clock() if t is None else t
         q = [self.joints[j.name].position(t) for j in self.arm_model.joints]
-        T_tool = np.asarray(self.arm_model.fk(q))
+        T_base_tool = np.asarray(self.arm_model.fk(q))
+        return np.asarray(np.linalg.solve(self.T_arm_base_camera, T_base_tool))
+
+    def placement_error(self, t: float | None = None) -> tuple[float, float] | None:
+        """How far the tool (plug tip) is from the true plug seat at ``t`` (default now):
+        (m, rad). None when the world has no arm model."""
+        from rigd.planner import pose_error
+
+        t = self.clock() if t is None else t
+        tool = self.tool_pose(t)
+        return None if tool is None else pose_error(tool, self.seat_pose(t))
+
+    def relative_speed(self, t: float | None = None, h: float = 1e-3) -> float | None:
+        """How fast the plug tip moves relative to the seat at ``t`` (m/s; a central
+        difference over ±``h`` s). None without an arm model."""
+        t = self.clock() if t is None else t
+        if self.arm_model is None:
+            return None
+
+        def offset(u: float) -> np.ndarray:
+            tool = self.tool_pose(u)
+            assert tool is not None
+            return np.asarray(tool[:3, 3] - self.seat_pose(u)[:3, 3])
+
+        return float(np.linalg.norm(offset(t + h) - offset(t - h)) / (2 * h))
+
+    def at_seat(self, t: float) -> tuple[bool, str, tuple[float, float] | None, float | None]:
+        """Whether the plug tip is in the seat's tolerance at ``t`` and slow enough relative
+        to it: (ok, why not, (m, rad) error, relative speed m/s). Always ok without an arm
+        model."""
         s = self.settings
-        seat = self.T_arm_base_camera @ self.plate_pose(t) @ pose(s.place_xyz_m, s.place_rpy_rad)
-        return pose_error(T_tool, seat)
+        err = self.placement_error(t)
+        speed = self.relative_speed(t)
+        if err is None or speed is None:
+            return True, "", None, None
+        if err[0] > s.place_tolerance_m or err[1] > s.place_tolerance_rad:
+            return False, (f"{err[0] * 1e3:.1f} mm / {math.degrees(err[1]):.2f}° from the seat "
+                           f"(tolerance {s.place_tolerance_m * 1e3:.1f} mm / "
+                           f"{math.degrees(s.place_tolerance_rad):.2f}°)"), err, speed
+        if speed > s.release_speed_tolerance_m_s:
+            return False, (f"moving {speed * 1e3:.0f} mm/s relative to the seat (tolerance "
+                           f"{s.release_speed_tolerance_m_s * 1e3:.0f} mm/s)"), err, speed
+        return True, "", err, speed
 
     def arm_at_place(self) -> bool:
-        """Whether the plug tip is within the seat's tolerance (always, without an arm model)."""
-        err = self.placement_error()
-        if err is None:
-            return True
-        return err[0] <= self.settings.place_tolerance_m and \
-            err[1] <= self.settings.place_tolerance_rad
+        """Whether the plug tip is at the seat now (:meth:`at_seat`)."""
+        return self.at_seat(self.clock())[0]
 
     def gripper_release(self) -> None:
-        """The gripper opens: a held plug lands on the platform if the arm is at place."""
+        """The gripper opens: a held plug lands in the seat if the tool is at the seat now
+        (:meth:`at_seat`), else it drops. Every release of a held plug is recorded in
+        :attr:`releases`."""
         with self.lock:
-            if self.plug in (self.PLUG_HOME, self.PLUG_GRIPPER):
-                self.plug = self.PLUG_PLATFORM if self.arm_at_place() else self.PLUG_DROPPED
+            if self.plug not in (self.PLUG_HOME, self.PLUG_GRIPPER):
+                return
+            t = self.clock()
+            ok, why, err, speed = self.at_seat(t)
+            self.plug = self.PLUG_PLATFORM if ok else self.PLUG_DROPPED
+            self.releases.append(ReleaseTruth(
+                t=t, seated=ok, reason=why, speed_m_s=speed,
+                error_m=None if err is None else err[0],
+                error_rad=None if err is None else err[1]))
 
     def gripper_grip(self) -> bool:
-        """The gripper closes: it takes the plug if the plug is under it. Returns grasped."""
+        """The gripper closes: it takes the plug from the platform if the carriage is home and
+        the tool is at the (moving) seat now (:meth:`at_seat`). Returns grasped."""
         with self.lock:
-            if self.plug == self.PLUG_PLATFORM and self.arm_at_place() and self.carriage() < 1e-3:
+            if (self.plug == self.PLUG_PLATFORM and self.carriage() < 1e-3
+                    and self.arm_at_place()):
                 self.plug = self.PLUG_GRIPPER
             return self.plug in (self.PLUG_HOME, self.PLUG_GRIPPER)
 
     def plug_in_gripper(self) -> bool:
         """Whether the gripper holds the plug."""
         return self.plug in (self.PLUG_HOME, self.PLUG_GRIPPER)
+
+    def plug_pose(self, t: float | None = None) -> np.ndarray | None:
+        """Where the plug is at ``t``, camera frame: with the tool while gripped, in the seat
+        (riding with the ship) once released there; None when dropped, or gripped without an
+        arm model."""
+        if self.plug == self.PLUG_PLATFORM:
+            return self.seat_pose(t)
+        if self.plug_in_gripper():
+            return self.tool_pose(t)
+        return None
+
+    @property
+    def last_release(self) -> ReleaseTruth | None:
+        """The latest release of a held plug, or None."""
+        return self.releases[-1] if self.releases else None
 
     # -- platform -------------------------------------------------------------------------
     def add_drive(self, name: str, position: float, lower: float, upper: float) -> Axis:
@@ -285,9 +422,10 @@ class World:
     def gap(self, t: float | None = None) -> float:
         """Distance from the plug face to the socket face along the insertion axis (m).
 
-        Negative means the plug is in the socket past its face."""
+        Ship-internal: the carriage, the sensor and the socket are all on the ship, so the
+        ship's motion is not in it. Negative means the plug is in the socket past its face."""
         t = self.clock() if t is None else t
-        return self.settings.socket_distance_m + self.heave(t) - self.carriage(t)
+        return self.settings.socket_distance_m - self.carriage(t)
 
     def blocked(self, t: float | None = None) -> bool:
         """Whether the carriage is pushed beyond the socket's depth (a jam)."""

@@ -15,7 +15,10 @@ error. They reach the world through :class:`WorldLink`, whichever process the wo
       ← {"id": 4, "ok": false, "error": "unknown op 'x'"}
 
   Ops: ``hello`` (pid, the server's CLOCK_MONOTONIC now), ``plate_pose`` (``t``: CLOCK_MONOTONIC
-  s; T_camera_plate 4×4), ``placement_error`` ([m, rad] or null), ``charger_start`` (bool:
+  s; T_camera_plate 4×4), ``plate_velocity`` (``t``; ``{"v_m_s": [3], "w_rad_s": [3]}``,
+  camera frame), ``motion_truth`` (``t``; :meth:`World.motion_truth`), ``placement_error``
+  (optional ``t``; [m, rad] or null), ``releases`` (``since``: an index; the releases of a held
+  plug from there, :class:`~rigd.mocks.world.ReleaseTruth` fields), ``charger_start`` (bool:
   a plug is seated and charging started), ``charger_stop``, ``charger_status`` (charging,
   complete, energy_j). Times are CLOCK_MONOTONIC seconds, which every process on the machine
   shares, so "the plate at t" means the same instant on both sides.
@@ -40,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from rigd.errors import DeviceError, DeviceTimeout, Disconnected, ProtocolError
-from rigd.mocks.world import SimSettings, World
+from rigd.mocks.world import ReleaseTruth, SimSettings, World
 
 log = logging.getLogger("rigd.mocks.world_link")
 
@@ -74,8 +77,26 @@ class WorldLink(abc.ABC):
         """True ``T_camera_plate`` (4×4) at CLOCK_MONOTONIC ``t`` (s)."""
 
     @abc.abstractmethod
-    async def placement_error(self) -> tuple[float, float] | None:
-        """How far the plug tip is from the true seat now (m, rad); None without an arm model."""
+    async def plate_velocity(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The plate's linear (m/s) and angular (rad/s) velocity at ``t``, camera frame."""
+
+    @abc.abstractmethod
+    async def motion_truth(self, t: float) -> dict[str, Any]:
+        """What the ship does at ``t``: :meth:`World.motion_truth`."""
+
+    @abc.abstractmethod
+    async def placement_error(self, t: float | None = None) -> tuple[float, float] | None:
+        """How far the plug tip is from the true seat at ``t`` (default now; m, rad); None
+        without an arm model."""
+
+    @abc.abstractmethod
+    async def releases(self, since: int = 0) -> list[ReleaseTruth]:
+        """The releases of a held plug from index ``since`` on, oldest first."""
+
+    async def release_truth(self) -> ReleaseTruth | None:
+        """The latest release of a held plug (the truth at that instant), or None."""
+        rel = await self.releases(-1)
+        return rel[-1] if rel else None
 
     @abc.abstractmethod
     async def charger_start(self) -> bool:
@@ -106,9 +127,21 @@ class LocalWorld(WorldLink):
         """The world's plate at ``t``."""
         return self.world.plate_pose(t)
 
-    async def placement_error(self) -> tuple[float, float] | None:
-        """The world's placement error now."""
-        return self.world.placement_error()
+    async def plate_velocity(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The world's plate velocity at ``t``."""
+        return self.world.plate_velocity(t)
+
+    async def motion_truth(self, t: float) -> dict[str, Any]:
+        """The world's motion at ``t``."""
+        return self.world.motion_truth(t)
+
+    async def placement_error(self, t: float | None = None) -> tuple[float, float] | None:
+        """The world's placement error at ``t``."""
+        return self.world.placement_error(t)
+
+    async def releases(self, since: int = 0) -> list[ReleaseTruth]:
+        """The world's releases from ``since``."""
+        return _releases(self.world, since)
 
     async def charger_start(self) -> bool:
         """Start the world's charger."""
@@ -143,6 +176,12 @@ def as_link(context: Any) -> WorldLink | None:
 
 def _charger(w: World) -> ChargerTruth:
     return ChargerTruth(w.charging, w.charge_complete(), w.charge_energy())
+
+
+def _releases(w: World, since: int) -> list[ReleaseTruth]:
+    """Releases from index ``since`` (negative: that many from the end, as a slice)."""
+    with w.lock:
+        return list(w.releases[since:])
 
 
 # -- the remote side -----------------------------------------------------------------------
@@ -226,10 +265,26 @@ class RemoteWorld(WorldLink):
         """The served world's plate at ``t``."""
         return np.asarray(await self.call("plate_pose", t=t), dtype=float).reshape(4, 4)
 
-    async def placement_error(self) -> tuple[float, float] | None:
-        """The served world's placement error now."""
-        r = await self.call("placement_error")
+    async def plate_velocity(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The served world's plate velocity at ``t``."""
+        r = await self.call("plate_velocity", t=t)
+        return np.asarray(r["v_m_s"], dtype=float), np.asarray(r["w_rad_s"], dtype=float)
+
+    async def motion_truth(self, t: float) -> dict[str, Any]:
+        """The served world's motion at ``t``."""
+        r = await self.call("motion_truth", t=t)
+        assert isinstance(r, dict)
+        return r
+
+    async def placement_error(self, t: float | None = None) -> tuple[float, float] | None:
+        """The served world's placement error at ``t`` (default: now, on the server)."""
+        r = await (self.call("placement_error") if t is None
+                   else self.call("placement_error", t=t))
         return None if r is None else (float(r[0]), float(r[1]))
+
+    async def releases(self, since: int = 0) -> list[ReleaseTruth]:
+        """The served world's releases from ``since``."""
+        return [ReleaseTruth(**r) for r in await self.call("releases", since=since)]
 
     async def charger_start(self) -> bool:
         """Start the served world's charger."""
@@ -285,9 +340,16 @@ class WorldServer:
             return {"pid": os.getpid(), "monotonic": time.monotonic(), "t_start": w.t_start}
         if op == "plate_pose":
             return w.plate_pose(float(args["t"])).tolist()
+        if op == "plate_velocity":
+            v, omega = w.plate_velocity(float(args["t"]))
+            return {"v_m_s": v.tolist(), "w_rad_s": omega.tolist()}
+        if op == "motion_truth":
+            return w.motion_truth(float(args["t"]))
         if op == "placement_error":
-            err = w.placement_error()
+            err = w.placement_error(float(args["t"]) if "t" in args else None)
             return None if err is None else [float(err[0]), float(err[1])]
+        if op == "releases":
+            return [r.as_dict() for r in _releases(w, int(args.get("since", 0)))]
         if op == "charger_start":
             return w.charger_start()
         if op == "charger_stop":

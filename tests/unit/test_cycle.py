@@ -288,22 +288,30 @@ async def test_state_timeout_latches_fault(tmp_path: Path) -> None:
 
 
 async def test_drift_during_charging_is_a_fault(tmp_path: Path) -> None:
-    d = Daemon(fast_config(tmp_path, heave_amplitude_m=0.01, heave_period_s=12.0,
-                           charge_time_s=10.0))
+    """The plug slipping out of the socket while charging (the carriage pushed back 5 mm: the
+    gap is ship-internal, so the ship's heave alone never moves it) is a fault."""
+    d = Daemon(fast_config(tmp_path, charge_time_s=10.0,
+                           motion={"heave": {"amplitude_m": 0.006, "period_s": 6.0}}))
     ready = asyncio.Event()
     task = asyncio.create_task(d.run(ready))
     await asyncio.wait_for(ready.wait(), 10)
     try:
         await d.handle("start", {}, ME)
         async with asyncio.timeout(15):
+            while d.cycle is not None and d.cycle.state != "CHARGING":
+                await asyncio.sleep(0.01)
+        await asyncio.sleep(0.3)  # charging under a heave of ±6 mm (> drift_limit_m): no drift
+        assert d.safety.latch is None and d.cycle is not None and d.cycle.state == "CHARGING"
+        assert d.world is not None
+        axis = d.world.linear_axis
+        axis.set_position(axis.position() - 0.005)
+        async with asyncio.timeout(15):
             while d.safety.latch is None and d.cycle is not None and d.cycle.running:
                 await asyncio.sleep(0.01)
-        assert d.safety.latch is not None, await d.handle("history", {"limit": 1}, ME)
-        # the ship moving away shows as drift; moving closer jams the axis first
         latch = d.safety.latch
-        assert (latch.device, latch.state) in {("displacement", "CHARGING"),
-                                               ("linear_axis", "CHARGING")}, latch
-        assert "drifted" in latch.reason or "blocked" in latch.reason
+        assert latch is not None, await d.handle("history", {"limit": 1}, ME)
+        assert (latch.device, latch.state) == ("displacement", "CHARGING"), latch
+        assert "drifted" in latch.reason
     finally:
         d.request_stop()
         await task

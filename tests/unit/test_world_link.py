@@ -30,7 +30,6 @@ async def test_remote_world_answers_as_the_world_does(short_tmp: Path) -> None:
         assert not (await link.charger_status()).charging
         world.plug = World.PLUG_PLATFORM
         world.linear_axis.set_position(world.settings.socket_distance_m)  # carriage at socket
-        world.settings = world.settings.model_copy(update={"heave_amplitude_m": 0.0})
         assert await link.charger_start()
         assert world.charging
         await asyncio.sleep(0.1)
@@ -42,6 +41,30 @@ async def test_remote_world_answers_as_the_world_does(short_tmp: Path) -> None:
     finally:
         await server.stop()
     assert not os.path.exists(server.path)
+
+
+async def test_the_ship_motion_and_release_truth_cross_the_link(short_tmp: Path) -> None:
+    """What tracking benches and the demo read of the moving ship, the same on both sides."""
+    world = World(SimSettings(motion={"sea": "moderate", "drift_m_s": [0.0, 0.0, 0.001]}))
+    server = await WorldServer(world, str(short_tmp / "w.sock")).start()
+    try:
+        link = await RemoteWorld(server.path, world.settings, timeout_s=2.0).connect()
+        t = world.t_start + 3.7
+        v, w = await link.plate_velocity(t)
+        v0, w0 = world.plate_velocity(t)
+        assert np.allclose(v, v0) and np.allclose(w, w0) and np.linalg.norm(v) > 0.01
+        truth = await link.motion_truth(t)
+        assert truth == json.loads(json.dumps(world.motion_truth(t)))
+        assert truth["ship"]["heave"][1] == pytest.approx(world.motion.dof("heave", t)[1])
+        assert await link.release_truth() is None and await link.releases() == []
+        world.gripper_release()  # no arm model: the plug always lands
+        world.gripper_release()  # nothing held any more: no second record
+        (rel,) = await link.releases()
+        assert rel == world.last_release and rel.seated and rel.error_m is None
+        assert await link.release_truth() == rel and await link.releases(1) == []
+        await link.close()
+    finally:
+        await server.stop()
 
 
 async def test_a_late_reply_is_never_taken_for_the_next_call(short_tmp: Path) -> None:
