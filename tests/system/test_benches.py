@@ -1,0 +1,101 @@
+"""The cycle benches (bench/harness.py, used by bench/ship_motion.py and bench/placement.py)
+end by themselves when cycles fault, and at once on SIGTERM/SIGINT (issue 15 item 6: the
+placement bench hung on a FAULT and ignored SIGTERM). Run as the user runs them: a subprocess
+each, on all-mock devices with truth-only frames (``--light``)."""
+
+from __future__ import annotations
+
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tests.conftest import REPO
+
+
+def bench(*args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, str(REPO / "bench" / args[0]), *args[1:]],
+                            cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def wait_for_line(proc: subprocess.Popen[str], needle: str, within_s: float) -> list[str]:
+    """Read the bench's stderr until a line holds ``needle``; returns the lines read."""
+    assert proc.stderr is not None
+    lines: list[str] = []
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stderr], [], [], 0.5)
+        if ready:
+            line = proc.stderr.readline()
+            if not line:
+                break
+            lines.append(line)
+            if needle in line:
+                return lines
+    proc.kill()
+    proc.wait()
+    raise AssertionError(f"no line with {needle!r} within {within_s} s: {lines[-10:]}")
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("script, sig", [("ship_motion.py", signal.SIGTERM),
+                                         ("placement.py", signal.SIGINT)])
+def test_a_signal_ends_the_bench_at_once(script: str, sig: signal.Signals) -> None:
+    args = ["--rows", "still"] if script == "ship_motion.py" else []
+    proc = bench(script, "--light", "--cycles", "20", *args)
+    try:
+        wait_for_line(proc, "cycle   1/20", 180)  # the second cycle is under way now
+        time.sleep(0.5)
+        proc.send_signal(sig)
+        t0 = time.monotonic()
+        out, err = proc.communicate(timeout=30)
+        took = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 128 + sig, (proc.returncode, err[-2000:])
+    assert f"stopped by {sig.name}" in err
+    assert took < 15, f"{took:.1f} s from {sig.name} to exit"  # not ~20 more cycles
+    assert "cycles" in out  # the figures of the cycles run so far are printed
+
+
+def run_to_end(*args: str, within_s: float = 200) -> tuple[str, str]:
+    proc = bench(*args)
+    try:
+        out, err = proc.communicate(timeout=within_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-2000:]
+    return out, err
+
+
+@pytest.mark.timeout(240)
+def test_a_dropped_plug_faults_are_counted_and_the_bench_ends() -> None:
+    """The issue's hang: every released plug drops (a seat tolerance of 1 µm), so CHARGING
+    latches FAULT "no plug detected in the socket". The bench counts it, resets (never
+    moving: ``abort`` would go to RETRIEVE and close the gripper on nothing), ends that daemon,
+    runs the next cycle on a fresh one, and ends."""
+    out, _ = run_to_end("placement.py", "--light", "--cycles", "2",
+                        "--set", "sim.place_tolerance_m=1e-6")
+    assert "completed 0/2; outcomes: fault 2" in out, out
+    assert "releases that landed in the seat: 0/2" in out
+    assert "fault: charger: no plug detected in the socket (×2)" in out
+    assert "held in CHARGING after fault" in out
+
+
+@pytest.mark.timeout(240)
+def test_the_ship_motion_bench_counts_faults_per_row() -> None:
+    out, _ = run_to_end("ship_motion.py", "--light", "--cycles", "1", "--rows", "still",
+                        "--set", 'charger.fault_kind="error"',
+                        "--set", 'charger.fault_op="start_charge"')
+    row = next(line for line in out.splitlines() if line.startswith("still "))
+    assert row.split()[1:7] == ["1", "0", "0", "0", "1", "0"], row  # N ok ref safe FAULT hung
+    assert "still: fault: charger: start_charge: injected fault (×1)" in out
