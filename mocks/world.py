@@ -101,7 +101,9 @@ class SimSettings(Settings):
         if not isinstance(data, dict) or not any(k in data for k in OLD_MOTION_KEYS):
             return data
         data = dict(data)
-        motion = dict(data.get("motion") or {})
+        motion = data.get("motion") or {}
+        motion = dict(motion.model_dump(exclude_unset=True)
+                      if isinstance(motion, MotionSettings) else motion)
         for dof, (amp_key, amp_name, amp_default), (period_key, period_default) in (
                 ("heave", ("heave_amplitude_m", "amplitude_m", 0.002),
                  ("heave_period_s", 8.0)),

@@ -145,6 +145,9 @@ def test_the_old_heave_and_roll_keys_are_read_as_motion_components() -> None:
                        r"\[sim.motion\] heave both give"):
         SimSettings(heave_amplitude_m=0.01, motion={"heave": {"amplitude_m": 0.01,
                                                               "period_s": 8.0}})
+    given = SimSettings(motion=MotionSettings(pitch={"amplitude_rad": 0.01, "period_s": 7.0}),
+                        heave_amplitude_m=0.01)
+    assert given.motion.pitch[0].amplitude_rad == 0.01 and given.motion.heave[0].period_s == 8.0
     with pytest.raises(ValidationError, match="roll_period_s: expected a number"):
         SimSettings(roll_period_s="11")
 
@@ -272,3 +275,29 @@ def test_the_grip_takes_the_plug_only_at_the_moving_seat() -> None:
     put_tool_at_seat(w, clk.t)  # the arm followed the seat down
     assert w.gripper_grip()
     assert w.plug == World.PLUG_GRIPPER
+
+
+# -- the mocks that read the moving world ---------------------------------------------------
+async def test_a_frame_shows_the_plate_where_it_was_at_the_frames_time() -> None:
+    """The mock camera's truth (and so the truth localiser's pose) is the plate at the frame's
+    own time stamp: on a ship moving ~0.1 m/s, a pose taken at any other instant is off."""
+    from rigd.mocks.devices import (
+        MockCamera,
+        MockCameraSettings,
+        TruthLocaliser,
+        TruthLocaliserSettings,
+    )
+
+    w = World(SimSettings(motion={"sea": "rough"}, localiser_noise_m=0.0,
+                          localiser_noise_rad=0.0))
+    cam = MockCamera("camera", MockCameraSettings(driver="mock", render=False, fps=60), w)
+    loc = TruthLocaliser("localiser", TruthLocaliserSettings(driver="mock"), w)
+    async with cam, loc:
+        for _ in range(3):
+            frame = await cam.capture()
+            est = await loc.localise(frame, cam.intrinsics())
+            assert est.t == frame.t
+            assert np.allclose(frame.meta["T_camera_plate"], w.plate_pose(frame.t), atol=1e-12)
+            assert np.allclose(est.T_camera_plate, w.plate_pose(frame.t), atol=1e-12)
+            assert not np.allclose(w.plate_pose(frame.t + 0.01), w.plate_pose(frame.t),
+                                   atol=1e-4)
