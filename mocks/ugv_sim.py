@@ -10,7 +10,8 @@ servos on the emulator, or ``[base] driver = "mock"``.)
   (the world's arm joints through the true arm chain at its true placement) is within
   ``tolerance_m``/``tolerance_rad`` of the true seat in the UGV's port (the world's base pose
   through the rendered body); reports a fault if the plug leaves the port while charging.
-  It also answers :class:`rigd.ugv.DockTruth`, the truth the cycle journals in simulation.
+  It also answers :class:`rigd.mocks.truth.DockTruth`, the truth the cycle journals in
+  simulation.
 
 Units: metres, radians, seconds. Frames as in mocks/rgbd.py (``station`` z up).
 """
@@ -35,9 +36,10 @@ from rigd.mocks.rgbd import (
     UgvBody,
     UgvScene,
 )
+from rigd.mocks.truth import DockTruth
 from rigd.mocks.world import BasePose
 from rigd.planner import pose, resolve_file
-from rigd.ugv import DockTruth, PlanarPose
+from rigd.profiles.ugv import PlanarPose
 
 
 def place_base(world: Any, x_m: float, y_m: float, theta_rad: float) -> None:

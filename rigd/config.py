@@ -8,8 +8,11 @@ what was expected — before any device is touched. Units sit in the key names (
 
 Device tables: ``[arm]``, ``[gripper]``, ``[base]``, ``[camera]``, ``[localiser]``,
 ``[linear_axis]``, ``[displacement]``, ``[charger]`` and any number of
-``[servo_drives.NAME]``. Other tables: ``[daemon]``, ``[server]``, ``[cycle]``, ``[plan]``,
-``[platform]`` and ``[sim]`` (the simulated world; present only in simulation configs).
+``[servo_drives.NAME]``. Other tables: ``[daemon]``, ``[server]``, ``[cycle]`` (the engine's,
+:class:`rigd.cycle.CycleSettings`), the tables of the chosen cycle profile (``[plan]`` and
+``[platform]`` for ``ship``, ``[ugv]`` for ``ugv``: each profile's own models, see
+:mod:`rigd.profiles`) and ``[sim]`` (the simulated world; present only in simulation configs,
+validated by the simulator's own model, imported only then).
 """
 
 from __future__ import annotations
@@ -27,17 +30,9 @@ from typing import Any, Literal
 from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from rigd import devices as dev
+from rigd.cycle import CycleSettings, Profile
 from rigd.errors import BackendUnavailable, ConfigError
-from rigd.mocks.world import SimSettings
 from rigd.settings import Settings, read_text
-
-#: States whose duration the cycle bounds; the keys of ``[cycle.timeouts_s]`` (ship profile,
-#: then the ugv profile's own).
-CYCLE_STATES = (
-    "ACQUIRE", "LOCALISE", "PLAN", "APPROACH", "PLACE", "RELEASE", "RETRACT", "INSERT",
-    "CHARGING", "WITHDRAW", "RETRIEVE", "STOW",
-    "ALIGN_BASE", "DETECT", "POSE", "DOCK", "UNDOCK",
-)
 
 #: Top-level tables that hold exactly one device, and their device family.
 SINGLE_DEVICES = {
@@ -102,101 +97,6 @@ class ServerSettings(_Model):
     max_send_buffer_bytes: int = Field(default=1 << 20, ge=65536)
 
 
-class CycleSettings(_Model):
-    """``[cycle]``: the charge cycle's pace and bounds."""
-
-    profile: Literal["ship", "ugv"] = "ship"
-    #: Period at which states poll their devices.
-    poll_period_s: float = Field(default=0.02, gt=0, le=1.0)
-    #: LOCALISE: the pose must stay within these bounds over the window to count as steady.
-    steady_window_s: float = Field(default=0.5, ge=0, le=30)
-    steady_translation_m: float = Field(default=0.002, gt=0, le=0.1)
-    steady_rotation_rad: float = Field(default=0.01, gt=0, le=0.5)
-    #: LOCALISE: a jump larger than this between consecutive poses is a failure.
-    max_jump_m: float = Field(default=0.02, gt=0, le=1)
-    #: A frame older than this is a failure of the vision states.
-    max_frame_age_s: float = Field(default=0.5, gt=0, le=10)
-    #: Longest time per state; a state that overruns fails.
-    timeouts_s: dict[str, float] = Field(default_factory=dict)
-
-    @field_validator("timeouts_s")
-    @classmethod
-    def _states(cls, v: dict[str, float]) -> dict[str, float]:
-        for key, value in v.items():
-            if key not in CYCLE_STATES:
-                raise ValueError(f"unknown state {key!r} "
-                                 f"(expected one of {', '.join(CYCLE_STATES)})")
-            if not (value > 0 and math.isfinite(value)):
-                raise ValueError(f"timeout of {key} must be a positive number of seconds")
-        return v
-
-    def timeout(self, state: str) -> float:
-        """The bound on ``state`` in seconds (60 s unless configured)."""
-        return self.timeouts_s.get(state, 60.0)
-
-
-class PlanSettings(_Model):
-    """``[plan]``: the arm model, the hand–eye, where the plug goes, and how the arm moves.
-
-    PLAN turns the localised ``T_camera_plate`` into tool poses in the arm base frame
-    (``T_arm_base_camera @ T_camera_plate @ T_plate_place``) and solves them by IK.
-    """
-
-    #: Arm chain (rigd.kinematics TOML), relative to the config file or shipped in rigd.configs.
-    arm_file: str
-    #: Hand–eye calibration (``T_arm_base_camera``), relative to the config file or shipped in
-    #: rigd.calibration.
-    hand_eye_file: str
-    #: Where the arm is stowed with the plug (rad, one per joint).
-    home_joints_rad: tuple[float, ...]
-    #: The tool (plug tip) pose at the place point, in the plate frame (m, rad).
-    place_xyz_m: tuple[float, float, float]
-    place_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    #: Pre-place: this far back along the approach axis from the place pose.
-    preplace_distance_m: float = Field(default=0.08, gt=0, le=1.0)
-    #: PLACE stops this far short, re-localises and corrects the last stretch.
-    correction_distance_m: float = Field(default=0.015, ge=0, le=0.5)
-    #: A correction larger than this is a failure (the plate jumped).
-    max_correction_m: float = Field(default=0.02, gt=0, le=0.5)
-    #: Fractions of the joints' velocity and acceleration limits used on moves.
-    velocity_scale: float = Field(default=0.5, gt=0, le=1.0)
-    acceleration_scale: float = Field(default=0.5, gt=0, le=1.0)
-    #: Reachability: a joint nearer a limit than this, or manipulability below this fraction
-    #: of the arm's typical one, makes a pose unstable (rejected).
-    limit_margin_rad: float = Field(default=0.0873, ge=0, le=1.0)
-    min_manipulability_ratio: float = Field(default=0.1, ge=0, le=1.0)
-    #: A joint is "there" within this distance of its goal.
-    joint_tolerance_rad: float = Field(default=0.005, gt=0, le=0.5)
-    #: An IK answer further than this from where the arm is (any one joint, rad) is never moved
-    #: to: PLAN and the move refuse it, naming the joint and the distance.
-    max_joint_jump_rad: float = Field(default=2.0, gt=0, le=6.3)
-    #: Among IK branches of one zone, the cost in rad of joint travel of a branch right at the
-    #: limit margin (falling to 0 at twice the margin) and of one at a singularity (falling
-    #: to 0 at the arm's typical manipulability).
-    branch_limit_weight_rad: float = Field(default=0.2, ge=0, le=10.0)
-    branch_manipulability_weight_rad: float = Field(default=0.2, ge=0, le=10.0)
-
-
-class PlatformSettings(_Model):
-    """``[platform]``: the alignment platform's INSERT/WITHDRAW parameters."""
-
-    #: Servo drive positions (by drive name) for the connection position and for home.
-    connect_positions_m: dict[str, float] = Field(default_factory=dict)
-    home_positions_m: dict[str, float] = Field(default_factory=dict)
-    drive_speed_m_s: float = Field(default=0.1, gt=0, le=5)
-    axis_speed_m_s: float = Field(default=0.02, gt=0, le=5)
-    axis_home_m: float = 0.0
-    #: The linear axis never goes beyond this in INSERT.
-    axis_limit_m: float = Field(default=0.05, gt=0, le=2)
-    #: Displacement reading with the plug seated, and its tolerance.
-    seated_m: float = 0.0
-    seated_tolerance_m: float = Field(default=0.0005, gt=0, le=0.02)
-    #: During CHARGING a reading further than this from the seated value is a fault.
-    drift_limit_m: float = Field(default=0.004, gt=0, le=0.1)
-    #: A reading that changes less than this while the axis moves this far is frozen.
-    insert_steps: int = Field(default=5, ge=1, le=50)
-
-
 @dataclass(frozen=True)
 class DeviceSpec:
     """One configured device: its section name, family and validated backend settings."""
@@ -214,13 +114,23 @@ class Config:
     daemon: DaemonSettings
     server: ServerSettings
     cycle: CycleSettings
-    plan: PlanSettings | None
-    platform: PlatformSettings
-    sim: SimSettings | None
+    #: ``[sim]`` (``rigd.mocks.world.SimSettings``, the simulator's model), else None.
+    sim: Any
     devices: dict[str, DeviceSpec]
     raw: dict[str, Any]
-    #: ``[ugv]`` (rigd.ugv.UgvSettings) for the ugv profile, else None.
-    ugv: Any = None
+    #: The cycle profile's tables (``[plan]``, ``[platform]`` … by name), validated by its
+    #: models (``Profile.tables``); a table the profile does not require may be absent.
+    tables: dict[str, Settings] = dataclasses.field(default_factory=dict)
+
+    @property
+    def plan(self) -> Any:
+        """The ship profile's ``[plan]`` (``rigd.profiles.ship.PlanSettings``), else None."""
+        return self.tables.get("plan")
+
+    @property
+    def ugv(self) -> Any:
+        """The ugv profile's ``[ugv]`` (``rigd.profiles.ugv.UgvSettings``), else None."""
+        return self.tables.get("ugv")
 
     def with_overrides(self, socket_path: str | None = None,
                        state_dir: str | None = None) -> Config:
@@ -280,12 +190,19 @@ def _device(path: str, section: str, family: str, table: Any) -> DeviceSpec:
 
 def parse(data: dict[str, Any], path: str = "<config>") -> Config:
     """Validate a decoded TOML document. Raises ConfigError naming the key."""
-    known = {"daemon", "server", "cycle", "plan", "platform", "sim", "ugv", *SINGLE_DEVICES,
+    cycle = _validate(CycleSettings, data.get("cycle", {}), path, "cycle")
+    profile = _profile(cycle, path)
+    known = {"daemon", "server", "cycle", "sim", *profile.tables, *SINGLE_DEVICES,
              *MULTI_DEVICES}
     for key in data:
         if key not in known:
             raise ConfigError(f"{path}: [{key}]: unknown table (expected one of "
-                              f"{', '.join(sorted(known))})")
+                              f"{', '.join(sorted(known))}; the {profile.name} profile's "
+                              f"tables: {', '.join(profile.tables) or 'none'})")
+    for state in cycle.timeouts_s:
+        if state not in profile.next:
+            raise ConfigError(f"{path}: [cycle] timeouts_s: unknown state {state!r} (the "
+                              f"{profile.name} profile's states: {', '.join(profile.next)})")
     devices: dict[str, DeviceSpec] = {}
     for section, family in SINGLE_DEVICES.items():
         if section in data:
@@ -296,61 +213,59 @@ def parse(data: dict[str, Any], path: str = "<config>") -> Config:
             raise ConfigError(f"{path}: [{section}] must be a table of named devices")
         for name, table in group.items():
             devices[f"{section}.{name}"] = _device(path, f"{section}.{name}", family, table)
+    tables: dict[str, Settings] = {}
+    for name, model in profile.tables.items():
+        if name in data:
+            tables[name] = _validate(model, data[name], path, name)
+        elif name not in profile.required:
+            tables[name] = _validate(model, {}, path, name)
     cfg = Config(
         path=path,
         daemon=_validate(DaemonSettings, data.get("daemon", {}), path, "daemon"),
         server=_validate(ServerSettings, data.get("server", {}), path, "server"),
-        cycle=_validate(CycleSettings, data.get("cycle", {}), path, "cycle"),
-        plan=_validate(PlanSettings, data["plan"], path, "plan") if "plan" in data else None,
-        platform=_validate(PlatformSettings, data.get("platform", {}), path, "platform"),
-        sim=_validate(SimSettings, data["sim"], path, "sim") if "sim" in data else None,
+        cycle=cycle,
+        sim=_sim(data["sim"], path) if "sim" in data else None,
         devices=devices,
         raw=data,
-        ugv=_ugv(data, path),
+        tables=tables,
     )
-    _cross_check(cfg)
+    _cross_check(cfg, profile)
     return cfg
 
 
-def _ugv(data: dict[str, Any], path: str) -> Any:
-    """The ``[ugv]`` table, validated by the ugv profile's own settings model."""
-    if "ugv" not in data:
-        return None
-    from rigd.ugv import UgvSettings
-
-    return _validate(UgvSettings, data["ugv"], path, "ugv")
-
-
-def _cross_check(cfg: Config) -> None:
-    path = cfg.path
-    from rigd.cycle import load_profile
+def _profile(cycle: CycleSettings, path: str) -> Profile[Any]:
+    """The profile ``[cycle] profile`` names. Raises ConfigError (unknown, not available)."""
+    from rigd.profiles import load_profile
 
     try:
-        profile = load_profile(cfg.cycle.profile)
+        return load_profile(cycle.profile)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: [cycle] profile: {exc}") from None
     except ImportError as exc:
-        raise ConfigError(f"{path}: [cycle] profile: {cfg.cycle.profile!r} is not "
+        raise ConfigError(f"{path}: [cycle] profile: {cycle.profile!r} is not "
                           f"available ({exc})") from None
+
+
+def _sim(table: Any, path: str) -> Any:
+    """``[sim]``, validated by the simulator's own model (imported only for a config that
+    has the table: a station's daemon never loads the simulator)."""
+    from rigd.mocks.world import SimSettings
+
+    return _validate(SimSettings, table, path, "sim")
+
+
+def _cross_check(cfg: Config, profile: Profile[Any]) -> None:
+    path = cfg.path
     for name in profile.devices:
         if name not in cfg.devices:
             raise ConfigError(f"{path}: [{name}]: missing table (the {profile.name} profile "
                               "needs it)")
-    if cfg.plan is None and profile.name == "ship":
-        raise ConfigError(f"{path}: [plan]: missing table (the ship profile needs it)")
-    if cfg.ugv is None and profile.name == "ugv":
-        raise ConfigError(f"{path}: [ugv]: missing table (the ugv profile needs it)")
-    drives = {n.split(".", 1)[1] for n in cfg.devices if n.startswith("servo_drives.")}
-    for key in ("connect_positions_m", "home_positions_m"):
-        names = set(getattr(cfg.platform, key))
-        if names != drives:
-            raise ConfigError(f"{path}: [platform] {key}: expected one value per servo drive "
-                              f"({', '.join(sorted(drives)) or 'none configured'}), "
-                              f"got {', '.join(sorted(names)) or 'none'}")
-    if cfg.plan is not None and "arm" in cfg.devices:
-        arm = cfg.devices["arm"].settings
-        joints = tuple(getattr(arm, "joints", ()) or ())
-        if joints and len(cfg.plan.home_joints_rad) != len(joints):
-            raise ConfigError(f"{path}: [plan] home_joints_rad: expected {len(joints)} values, "
-                              "one per arm joint")
+    for name in profile.required:
+        if name not in cfg.tables:
+            raise ConfigError(f"{path}: [{name}]: missing table (the {profile.name} profile "
+                              "needs it)")
+    if profile.check is not None:
+        profile.check(cfg)
     uses_mock = any(getattr(s.settings, "driver", "") == "mock" for s in cfg.devices.values())
     if uses_mock and cfg.sim is None:
         raise ConfigError(f"{path}: [sim]: missing table (driver = \"mock\" devices act on the "

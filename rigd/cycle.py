@@ -1,42 +1,45 @@
-"""The charge cycle: a state machine given as a table, and the work done in each state.
+"""The cycle engine: runs a cycle profile's state machine on the rig, journals and publishes it.
 
-Forward path (ship profile, paper 000)::
+The engine knows no profile by name. A :class:`Profile` (``rigd.profiles``) brings its states
+and their work as tables — the first state, forward transitions (``next``), the first state of
+the undo path from each state (``undo``), a handler per state, the states of the undo path
+itself, the devices it needs, its restart hints — and :attr:`Profile.prepare`, which turns the
+validated configuration into a factory of the profile's per-cycle context. The runner
+(:class:`Cycle`) makes a fresh context as each cycle (or recovery) starts and hands it to the
+handlers as :attr:`Cycle.context`; steps several profiles share are in :mod:`rigd.steps`.
 
-    IDLE → ACQUIRE → LOCALISE → PLAN → APPROACH → PLACE → RELEASE → RETRACT → INSERT
-         → CHARGING → WITHDRAW → RETRIEVE → STOW → IDLE
-
-``abort`` runs the undo path from where the rig is (:data:`UNDO`): nothing to undo before
-APPROACH; with the plug still in the gripper the arm stows it; with the plug on the platform
-the arm takes it back; with the platform forward it withdraws first. A state that fails for a
-reason of its own (target lost, pose rejected) runs the same undo path. A device error, or a
+``abort`` runs the undo path from where the rig is (``profile.undo``). A state that fails for
+a reason of its own (target lost, pose rejected) runs the same undo path. A device error, or a
 state that overruns its timeout, latches FAULT: every device is stopped, and ``reset`` then
 ``abort`` (from the held state) undoes the cycle. ``estop`` latches ESTOPPED the same way.
-
 Every transition is journalled before the new state's work starts, and published as an event.
+
+Simulation truth reaches the cycle one way: an optional :class:`Truth` given to the runner at
+construction (the simulator implements it, ``rigd.mocks.truth``; a station has none). Handlers
+journal what it answers beside what the rig measured.
 """
 
 from __future__ import annotations
 
+import abc
 import asyncio
 import contextlib
-import functools
 import logging
+import math
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, Generic, TypeVar
 
 import numpy as np
+from pydantic import Field, field_validator
 
 from rigd import devices as dev
-from rigd.config import Config
 from rigd.errors import (
     CommandError,
-    ConfigError,
     CycleError,
     CycleTimeout,
     DeviceError,
-    DeviceFault,
     DeviceTimeout,
     JournalError,
     Latched,
@@ -44,52 +47,82 @@ from rigd.errors import (
     RigError,
 )
 from rigd.journal import Journal
-from rigd.planner import Planner, backed_off, load_arm_for, pose, pose_error, resolve_file
 from rigd.safety import Latch, Safety
+from rigd.settings import Settings
 
 log = logging.getLogger("rigd.cycle")
 T = TypeVar("T")
+#: A profile's per-cycle context type.
+C = TypeVar("C")
 
-IDLE, ACQUIRE, LOCALISE, PLAN, APPROACH, PLACE, RELEASE, RETRACT = (
-    "IDLE", "ACQUIRE", "LOCALISE", "PLAN", "APPROACH", "PLACE", "RELEASE", "RETRACT")
-INSERT, CHARGING, WITHDRAW, RETRIEVE, STOW = ("INSERT", "CHARGING", "WITHDRAW", "RETRIEVE",
-                                               "STOW")
+IDLE = "IDLE"
 ESTOPPED, FAULT = "ESTOPPED", "FAULT"
 #: What ``status`` and events show for a rig held where a cycle stopped (its latch cleared,
 #: or a restarted daemon), with ``held`` naming that state: nothing moves until ``abort``.
 HELD = "HELD"
 
-#: Forward transitions: state → next state when its work is done.
-NEXT: dict[str, str] = {
-    ACQUIRE: LOCALISE, LOCALISE: PLAN, PLAN: APPROACH, APPROACH: PLACE, PLACE: RELEASE,
-    RELEASE: RETRACT, RETRACT: INSERT, INSERT: CHARGING, CHARGING: WITHDRAW,
-    WITHDRAW: RETRIEVE, RETRIEVE: STOW, STOW: IDLE,
-}
-
-#: On abort (or a state's own failure) in a state: the first state of the undo path, by where
-#: the rig is. Nothing moved before APPROACH; the plug is in the gripper until RELEASE; on the
-#: platform after it; the platform is forward from INSERT to WITHDRAW. The undo path then
-#: follows NEXT (WITHDRAW → RETRIEVE → STOW → IDLE).
-UNDO: dict[str, str] = {
-    ACQUIRE: IDLE, LOCALISE: IDLE, PLAN: IDLE,
-    APPROACH: STOW, PLACE: STOW,
-    RELEASE: RETRIEVE, RETRACT: RETRIEVE,
-    INSERT: WITHDRAW, CHARGING: WITHDRAW, WITHDRAW: WITHDRAW,
-    RETRIEVE: RETRIEVE, STOW: STOW,
-}
-
-#: States of the undo path: abort there changes nothing (the rig is already going home).
-UNDO_PATH = frozenset({WITHDRAW, RETRIEVE, STOW})
-
-STATES = (IDLE, *NEXT.keys(), ESTOPPED, FAULT, HELD)
+#: The engine's own states; a profile adds its forward states.
+STATES = (IDLE, ESTOPPED, FAULT, HELD)
 
 
-Handler = Callable[["Cycle"], Awaitable[None]]
+class CycleSettings(Settings):
+    """``[cycle]``: the profile, the cycle's pace and bounds (the steady and jump bounds are the
+    ship profile's LOCALISE; ``timeouts_s`` keys are checked against the profile's states)."""
+
+    #: The cycle profile (a name in ``rigd.profiles.PROFILES``; checked when the config is).
+    profile: str = "ship"
+    #: Period at which states poll their devices.
+    poll_period_s: float = Field(default=0.02, gt=0, le=1.0)
+    #: LOCALISE: the pose must stay within these bounds over the window to count as steady.
+    steady_window_s: float = Field(default=0.5, ge=0, le=30)
+    steady_translation_m: float = Field(default=0.002, gt=0, le=0.1)
+    steady_rotation_rad: float = Field(default=0.01, gt=0, le=0.5)
+    #: LOCALISE: a jump larger than this between consecutive poses is a failure.
+    max_jump_m: float = Field(default=0.02, gt=0, le=1)
+    #: A frame older than this is a failure of the vision states.
+    max_frame_age_s: float = Field(default=0.5, gt=0, le=10)
+    #: Longest time per state; a state that overruns fails.
+    timeouts_s: dict[str, float] = Field(default_factory=dict)
+
+    @field_validator("timeouts_s")
+    @classmethod
+    def _positive(cls, v: dict[str, float]) -> dict[str, float]:
+        for key, value in v.items():
+            if not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"timeout of {key} must be a positive number of seconds")
+        return v
+
+    def timeout(self, state: str) -> float:
+        """The bound on ``state`` in seconds (60 s unless configured)."""
+        return self.timeouts_s.get(state, 60.0)
+
+
+class Truth(abc.ABC):
+    """What only a simulation knows, for the journal (never for control): the one seam by
+    which simulation truth reaches the cycle. Each answer is None where the simulation does
+    not know it. Implemented by ``rigd.mocks.truth.SimTruth``."""
+
+    @abc.abstractmethod
+    async def camera_target(self, frame: dev.Frame) -> np.ndarray | None:
+        """The true pose (4×4, m) of what the camera looks for (plate, port) in the camera
+        frame at ``frame``'s time, or None when ``frame`` is not a simulated one."""
+
+    @abc.abstractmethod
+    async def placement_error(self) -> tuple[float, float] | None:
+        """How far the plug tip is from where it should be now: (m, rad)."""
+
+    @abc.abstractmethod
+    async def base_pose(self) -> tuple[float, float, float] | None:
+        """The mobile base's true planar pose in the station frame (x m, y m, θ rad)."""
+
+
+Handler = Callable[["Cycle[C]"], Awaitable[None]]
 
 
 @dataclass(frozen=True)
-class Profile:
-    """A cycle profile as tables: its first state, forward and undo transitions, handlers.
+class Profile(Generic[C]):
+    """A cycle profile as tables: its first state, forward and undo transitions, handlers,
+    what its states leave true if the daemon dies there, and how it makes its context.
 
     ``undo[s]`` is the first state of the undo path from ``s`` (``IDLE``: nothing to undo);
     the undo path then follows ``next``. States in ``undo_path`` are the undo path itself:
@@ -97,35 +130,31 @@ class Profile:
 
     name: str
     first: str
-    next: dict[str, str]
-    undo: dict[str, str]
-    handlers: dict[str, Handler]
+    next: Mapping[str, str]
+    undo: Mapping[str, str]
+    handlers: Mapping[str, Handler[C]]
     undo_path: frozenset[str]
     #: Device sections the profile needs.
     devices: tuple[str, ...]
+    #: Restart hints: for each state, what is physically true if the daemon died there (a
+    #: restarted daemon latches FAULT with it).
+    hints: Mapping[str, str]
+    #: Settings tables the profile owns (``[plan]``, ``[ugv]`` …) and their models; the config
+    #: validates each one present, and an absent one from its defaults unless it is required.
+    tables: Mapping[str, type[Settings]]
+    #: Tables of :attr:`tables` that must be present.
+    required: tuple[str, ...]
+    #: ``prepare(config)`` → a factory of the per-cycle context, given the validated config
+    #: (``rigd.config.Config``; typed loosely so that no profile imports the config module).
+    #: Raises ConfigError for what the profile cannot use (files, joints).
+    prepare: Callable[[Any], Callable[[], C]]
+    #: Profile-specific cross-checks of a validated config; raise ConfigError.
+    check: Callable[[Any], None] | None = None
 
     @property
     def states(self) -> tuple[str, ...]:
         """Every state of the profile, IDLE first."""
         return (IDLE, *self.next)
-
-
-#: Where each profile lives (imported when a config asks for it).
-PROFILES: dict[str, str] = {"ship": "rigd.cycle:SHIP", "ugv": "rigd.ugv:UGV"}
-
-
-def load_profile(name: str) -> Profile:
-    """The profile called ``name``. Raises ConfigError for an unknown one."""
-    import importlib
-
-    try:
-        module, _, attr = PROFILES[name].partition(":")
-    except KeyError:
-        raise ConfigError(f"unknown cycle profile {name!r} (profiles: "
-                          f"{', '.join(PROFILES)})") from None
-    prof = getattr(importlib.import_module(module), attr)
-    assert isinstance(prof, Profile)
-    return prof
 
 
 @dataclass(frozen=True)
@@ -137,9 +166,9 @@ class Transition:
     target: str
 
 
-def transition_table(profile: Profile | None = None) -> list[Transition]:
-    """The whole state machine of a profile (default ship) as rows (docs and tests read it)."""
-    p = profile or SHIP
+def transition_table(profile: Profile[Any]) -> list[Transition]:
+    """The whole state machine of a profile as rows (docs and tests read it)."""
+    p = profile
     rows = [Transition(IDLE, "start", p.first)]
     rows += [Transition(s, "done", n) for s, n in p.next.items()]
     rows += [Transition(s, "abort", u) for s, u in p.undo.items()]
@@ -240,13 +269,20 @@ class Rig:
         return result
 
 
-class Cycle:
-    """Runs charge cycles on a :class:`Rig`; reports through the journal and the event bus."""
+class Cycle(Generic[C]):
+    """Runs cycles of one profile on a :class:`Rig`; reports through the journal and the event
+    bus. ``context`` is the profile's per-cycle context (a fresh one as each cycle or recovery
+    starts, from the factory ``profile.prepare`` made); ``truth`` is the simulation's truth
+    (None on a station)."""
 
-    def __init__(self, config: Config, devices: dict[str, dev.Device], safety: Safety,
-                 journal: Journal, events: EventBus) -> None:
-        self.config = config
-        self.cfg = config.cycle
+    def __init__(self, profile: Profile[C], settings: CycleSettings,
+                 new_context: Callable[[], C], devices: dict[str, dev.Device], safety: Safety,
+                 journal: Journal, events: EventBus, truth: Truth | None = None) -> None:
+        self.profile = profile
+        self.cfg = settings
+        self.new_context = new_context
+        self.context: C = new_context()
+        self.truth = truth
         self.rig = Rig(devices, safety)
         self.safety = safety
         self.journal = journal
@@ -262,13 +298,6 @@ class Cycle:
         safety.on_latch.append(self._on_latch)
         journal.on_write_error = self._journal_failed
         self._journal_faults: set[asyncio.Task[bool]] = set()
-        #: Joint targets of the present plan (preplace, near, place), rad.
-        self.joint_plan: dict[str, np.ndarray] = {}
-        self.profile = load_profile(config.cycle.profile)
-        self.planner = make_planner(config) if self.profile.name == "ship" else None
-        #: Simulation only: the world's true placement error (m, rad) of the plug tip now.
-        self.truth_placement: Callable[[], Awaitable[tuple[float, float] | None]] | None = None
-        self.pose: dev.PoseEstimate | None = None
         #: Awaited at the entry of every state, after it is journalled (a seam for tests and
         #: tools that need the rig to pause at a known state).
         self.enter_hook: Callable[[str], Awaitable[None]] | None = None
@@ -303,9 +332,9 @@ class Cycle:
                 await asyncio.wait_for(asyncio.shield(self.task), 5.0)
         if self.running or self.state != IDLE:
             raise CommandError("busy", f"a cycle is running (state {self.state})")
-        if profile != self.cfg.profile:
+        if profile != self.profile.name:
             raise CommandError("bad_args", f"profile {profile!r} is not configured "
-                               f"(this station runs {self.cfg.profile!r})")
+                               f"(this station runs {self.profile.name!r})")
         cycle = await self.journal.begin_cycle(profile)
         if self.safety.latch is not None or self.running or self.held is not None:
             # an estop (or another start) came in while the journal was writing
@@ -316,6 +345,7 @@ class Cycle:
             raise Latched(f"not started: {reason}")
         self.record = CycleRecord(cycle, profile, time.monotonic())
         self.undoing = False
+        self.context = self.new_context()
         # the first transition is made (journalled and published) before the reply, so a
         # client that polls ``status`` after an accepted start sees the cycle, never IDLE
         first = self.profile.first
@@ -334,12 +364,13 @@ class Cycle:
         if self.held is not None:
             held = self.held
             # journalled first: a refused write must leave the rig held, not home
-            cycle = await self.journal.begin_cycle(f"{self.cfg.profile}:recovery")
+            cycle = await self.journal.begin_cycle(f"{self.profile.name}:recovery")
             self.held = None
-            self.record = CycleRecord(cycle, f"{self.cfg.profile}:recovery", time.monotonic(),
+            self.record = CycleRecord(cycle, f"{self.profile.name}:recovery", time.monotonic(),
                                       recovery=True)
             self.undoing = True
             self.state = held
+            self.context = self.new_context()
             self.task = asyncio.create_task(self._run(self.profile.undo[held],
                                                       f"{reason} (from held {held})"),
                                             name=f"recovery-{cycle}")
@@ -515,379 +546,7 @@ class Cycle:
                                                             latched, self.held))
         self.journal.track(task)
 
-    # -- helpers used by the state handlers ------------------------------------------------
+    # -- helpers used by the state handlers (the shared steps are in rigd.steps) ----------
     async def sleep(self) -> None:
         """One poll period."""
         await asyncio.sleep(self.cfg.poll_period_s)
-
-    async def fresh_frame(self) -> tuple[dev.Frame, dev.CameraIntrinsics]:
-        """A frame from the camera, refused if older than ``max_frame_age_s``."""
-        cam = self.rig.get("camera", dev.Camera)
-        frame = await self.rig.call(cam, cam.capture, timeout_s=cam.settings.timeout_s + 1.0)
-        age = frame.age()
-        if age > self.cfg.max_frame_age_s:
-            raise CycleError(self.state, f"camera frame is {age:.3f} s old "
-                             f"(limit {self.cfg.max_frame_age_s} s)")
-        return frame, cam.intrinsics()
-
-    async def read_q(self) -> np.ndarray:
-        """Present arm joints (rad)."""
-        arm = self.rig.get("arm", dev.Arm)
-        js = await self.rig.call(arm, arm.read_joints)
-        return np.asarray(js.positions, dtype=np.float64)
-
-    async def move_arm(self, joints: tuple[float, ...] | np.ndarray,
-                       planner: Planner | None = None,
-                       tolerance_rad: float | None = None) -> None:
-        """Move the arm to ``joints`` along a synchronised trapezoidal joint trajectory.
-
-        Setpoints are streamed every poll period slightly ahead of time, each with the
-        trajectory's speed as the joints' speed cap; no setpoint lies outside the joint limits
-        (both ends are inside and the box of limits is convex). Returns when the arm is within
-        ``tolerance_rad`` (default ``[plan] joint_tolerance_rad``) of the goal and still.
-        ``planner`` defaults to the ship profile's. Raises CycleError (move refused) and
-        DeviceError."""
-        arm = self.rig.get("arm", dev.Arm)
-        planner = planner or self.planner
-        if tolerance_rad is None:
-            assert self.config.plan is not None
-            tolerance_rad = self.config.plan.joint_tolerance_rad
-        assert planner is not None
-        goal = np.asarray(joints, dtype=np.float64)
-        q0 = await self.read_q()
-        try:
-            traj = planner.trajectory(q0, goal)
-        except ValueError as exc:
-            raise CycleError(self.state, f"arm move refused: {exc}") from None
-        vmax = planner.model.max_velocity
-        t0 = time.monotonic()
-        lead = 2 * self.cfg.poll_period_s
-        while True:
-            t = time.monotonic() - t0
-            q, qd = traj.sample(min(t + lead, traj.duration_s))
-            caps = np.clip(np.abs(qd) * 1.3 + 0.05, 0.05, vmax)
-            await self.rig.call(arm, functools.partial(arm.move_joints, tuple(map(float, q)),
-                                                       tuple(map(float, caps))), motion=True)
-            if t + lead >= traj.duration_s:
-                break
-            self.emit_progress(move_s=round(t, 2), of_s=round(traj.duration_s, 2))
-            await self.sleep()
-        while True:
-            js = await self.rig.call(arm, arm.read_joints)
-            err = float(np.max(np.abs(np.asarray(js.positions) - goal)))
-            if err <= tolerance_rad and not js.moving:
-                return
-            await self.sleep()
-
-    async def wait_drive(self, d: dev.ServoDrive | dev.LinearAxis, target: float) -> float:
-        """Wait until a drive is in position at ``target``; returns its position.
-
-        The displacement sensor is told the platform moves meanwhile (its frozen check)."""
-        sensor = self.rig.devices.get("displacement")
-        if isinstance(sensor, dev.DisplacementSensor):
-            sensor.note_motion(True)
-        try:
-            while True:
-                st = await self.rig.call(d, d.status)
-                if st.alarm is not None:
-                    raise DeviceFault(d.name, f"alarm {st.alarm} ({st.state})")
-                if st.in_position and not st.moving and abs(st.position_m - target) < 1e-3:
-                    return st.position_m
-                await self.sleep()
-        finally:
-            if isinstance(sensor, dev.DisplacementSensor):
-                sensor.note_motion(False)
-
-    async def read_gap(self) -> float:
-        """One displacement reading (m)."""
-        s = self.rig.get("displacement", dev.DisplacementSensor)
-        return (await self.rig.call(s, s.read)).value_m
-
-
-# -- the work of each state ------------------------------------------------------------------
-async def _acquire(c: Cycle) -> None:
-    loc = c.rig.get("localiser", dev.Localiser)
-    attempts = 0
-    while True:
-        frame, intr = await c.fresh_frame()
-        attempts += 1
-        try:
-            n = await c.rig.call(loc, functools.partial(loc.detect, frame, intr))
-        except LocaliseError as exc:
-            c.emit_progress(attempts=attempts, last=str(exc))
-            continue
-        if n >= 4:
-            c.emit_progress(attempts=attempts, targets=n)
-            return
-        c.emit_progress(attempts=attempts, targets=n)
-
-
-_pose_delta = pose_error
-
-
-async def _localise(c: Cycle) -> None:
-    loc = c.rig.get("localiser", dev.Localiser)
-    window: list[dev.PoseEstimate] = []
-    t_first: float | None = None
-    while True:
-        frame, intr = await c.fresh_frame()
-        try:
-            est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
-        except LocaliseError as exc:
-            raise CycleError(LOCALISE, f"target lost: {exc}") from None
-        if window:
-            dt, _ = _pose_delta(window[-1].T_camera_plate, est.T_camera_plate)
-            if dt > c.cfg.max_jump_m:
-                raise CycleError(LOCALISE, f"pose jumped {dt * 1e3:.1f} mm between frames "
-                                 f"(limit {c.cfg.max_jump_m * 1e3:.1f} mm)")
-        window.append(est)
-        window = [e for e in window if est.t - e.t <= c.cfg.steady_window_s]
-        t_first = est.t if t_first is None else t_first
-        span_t = est.t - t_first
-        worst_t = max(_pose_delta(e.T_camera_plate, est.T_camera_plate)[0] for e in window)
-        worst_r = max(_pose_delta(e.T_camera_plate, est.T_camera_plate)[1] for e in window)
-        c.emit_progress(frames=len(window), spread_mm=round(worst_t * 1e3, 3))
-        if (span_t >= c.cfg.steady_window_s and worst_t <= c.cfg.steady_translation_m
-                and worst_r <= c.cfg.steady_rotation_rad):
-            if c.record is not None:
-                T = est.T_camera_plate
-                c.record.plan["T_camera_plate"] = np.round(T, 6).tolist()
-                truth = frame.meta.get("T_camera_plate") if frame.meta.get("sim") else None
-                if truth is not None:  # simulation: how far the vision stage was off
-                    et, er = _pose_delta(np.asarray(truth), T)
-                    c.record.plan["vision_error_mm"] = round(et * 1e3, 4)
-                    c.record.plan["vision_error_deg"] = round(float(np.degrees(er)), 4)
-            c.pose = est
-            return
-
-
-async def _targets_from(c: Cycle, T_camera_plate: np.ndarray, state: str,
-                        with_place: bool = True) -> dict[str, np.ndarray]:
-    """Solve pre-place, near and place joints for a plate pose (each must be STABLE)."""
-    assert c.planner is not None
-    tg = c.planner.targets(T_camera_plate)
-    q_now = await c.read_q()
-    q_pre = await c.planner.solve_async(tg.preplace, q_now, "pre-place", state)
-    q_near = await c.planner.solve_async(tg.near, q_pre, "near-place", state)
-    out = {"preplace": q_pre, "near": q_near, "T_place": tg.place}
-    if with_place:
-        out["place"] = await c.planner.solve_async(tg.place, q_near, "place", state)
-    return out
-
-
-async def _plan(c: Cycle) -> None:
-    est = c.pose
-    if est is None:
-        raise CycleError(PLAN, "no localised pose")
-    c.joint_plan = await _targets_from(c, est.T_camera_plate, PLAN)
-    if c.record is not None:
-        T = c.joint_plan["T_place"]
-        c.record.plan["place_xyz_m"] = np.round(T[:3, 3], 5).tolist()
-        c.record.plan["place_joints_rad"] = np.round(c.joint_plan["place"], 5).tolist()
-
-
-async def _approach(c: Cycle) -> None:
-    await c.move_arm(c.joint_plan["preplace"])
-
-
-async def _place(c: Cycle) -> None:
-    """To the near pose; re-localise; correct the last stretch; measure the final error."""
-    assert c.planner is not None and c.config.plan is not None
-    await c.move_arm(c.joint_plan["near"])
-    loc = c.rig.get("localiser", dev.Localiser)
-    frame, intr = await c.fresh_frame()
-    try:
-        est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
-    except LocaliseError as exc:
-        raise CycleError(PLACE, f"target lost before the last stretch: {exc}") from None
-    T_new = c.planner.targets(est.T_camera_plate).place
-    shift, _ = _pose_delta(c.joint_plan["T_place"], T_new)
-    if shift > c.config.plan.max_correction_m:
-        raise CycleError(PLACE, f"the place pose moved {shift * 1e3:.1f} mm since PLAN "
-                         f"(limit {c.config.plan.max_correction_m * 1e3:.1f} mm)")
-    q_place = await c.planner.solve_async(T_new, c.joint_plan["near"], "corrected place",
-                                          PLACE)
-    c.joint_plan.update(place=q_place, T_place=T_new)
-    await c.move_arm(q_place)
-    q = await c.read_q()
-    err_m, err_rad = _pose_delta(c.planner.fk(q), T_new)
-    if c.record is not None:
-        c.record.plan.update(correction_mm=round(shift * 1e3, 3),
-                             arm_error_mm=round(err_m * 1e3, 4),
-                             arm_error_deg=round(float(np.degrees(err_rad)), 4))
-        truth = await c.truth_placement() if c.truth_placement is not None else None
-        if truth is not None:
-            c.record.plan.update(placement_error_mm=round(truth[0] * 1e3, 3),
-                                 placement_error_deg=round(float(np.degrees(truth[1])), 3))
-
-
-async def _release(c: Cycle) -> None:
-    g = c.rig.get("gripper", dev.Gripper)
-    await c.rig.call(g, g.release, motion=True)
-    while True:
-        st = await c.rig.call(g, g.read)
-        if not st.moving and not st.grasped:
-            return
-        await c.sleep()
-
-
-async def _retract(c: Cycle) -> None:
-    await c.move_arm(c.joint_plan["preplace"])
-
-
-async def _insert(c: Cycle) -> None:
-    p = c.config.platform
-    drives = c.rig.drives()
-    for name, d in drives.items():
-        await c.rig.call(d, functools.partial(d.move_to, p.connect_positions_m[name],
-                                              p.drive_speed_m_s), motion=True)
-    for name, d in drives.items():
-        await c.wait_drive(d, p.connect_positions_m[name])
-    axis = c.rig.get("linear_axis", dev.LinearAxis)
-    await c.rig.call(axis, axis.enable, motion=True)
-    # closed loop on the displacement sensor: step the axis by the measured gap
-    for _ in range(c.config.platform.insert_steps):
-        gap = await c.read_gap()
-        error = gap - p.seated_m
-        c.emit_progress(gap_mm=round(gap * 1e3, 3))
-        if abs(error) <= p.seated_tolerance_m:
-            return
-        st = await c.rig.call(axis, axis.status)
-        target = st.position_m + error
-        if not p.axis_home_m <= target <= p.axis_limit_m:
-            raise CycleError(INSERT, f"socket out of reach: the axis would need "
-                             f"{target * 1e3:.2f} mm (limit {p.axis_limit_m * 1e3:.2f} mm)")
-        await c.rig.call(axis, functools.partial(axis.move_to, target, p.axis_speed_m_s),
-                         motion=True)
-        moved_from = gap
-        await c.wait_drive(axis, target)
-        after = await c.read_gap()
-        if abs(target - st.position_m) > 0.002 and abs(after - moved_from) < 0.0005:
-            raise DeviceFault("displacement", f"reading frozen at {after * 1e3:.2f} mm while the "
-                              f"axis moved {abs(target - st.position_m) * 1e3:.1f} mm")
-    gap = await c.read_gap()
-    if abs(gap - p.seated_m) > p.seated_tolerance_m:
-        raise CycleError(INSERT, f"plug not seated after {p.insert_steps} steps: gap "
-                         f"{gap * 1e3:.2f} mm")
-
-
-async def _charging(c: Cycle) -> None:
-    p = c.config.platform
-    ch = c.rig.get("charger", dev.Charger)
-    await c.rig.call(ch, ch.start_charge, motion=True)
-    while True:
-        gap = await c.read_gap()
-        if abs(gap - p.seated_m) > p.drift_limit_m:
-            raise DeviceFault("displacement", f"plug drifted {abs(gap - p.seated_m) * 1e3:.2f} mm "
-                              f"from seated (limit {p.drift_limit_m * 1e3:.2f} mm): the ship moved")
-        st = await c.rig.call(ch, ch.status)
-        if st.fault:
-            raise DeviceFault(ch.name, st.fault)
-        c.emit_progress(energy_kwh=round(st.energy_j / 3.6e6, 4), gap_mm=round(gap * 1e3, 3))
-        if st.complete:
-            await c.rig.call(ch, ch.stop_charge)
-            if c.record is not None:
-                c.record.plan["energy_kwh"] = round(st.energy_j / 3.6e6, 4)
-            return
-        await c.sleep()
-
-
-async def _withdraw(c: Cycle) -> None:
-    p = c.config.platform
-    ch = c.rig.get("charger", dev.Charger)
-    await c.rig.call(ch, ch.stop_charge)
-    axis = c.rig.get("linear_axis", dev.LinearAxis)
-    st = await c.rig.call(axis, axis.status)
-    if not st.enabled:
-        await c.rig.call(axis, axis.enable, motion=True)
-    await c.rig.call(axis, functools.partial(axis.move_to, p.axis_home_m, p.axis_speed_m_s),
-                     motion=True)
-    await c.wait_drive(axis, p.axis_home_m)
-    await c.rig.call(axis, axis.disable)
-    drives = c.rig.drives()
-    for name, d in drives.items():
-        await c.rig.call(d, functools.partial(d.move_to, p.home_positions_m[name],
-                                              p.drive_speed_m_s), motion=True)
-    for name, d in drives.items():
-        await c.wait_drive(d, p.home_positions_m[name])
-
-
-async def _fresh_pose(c: Cycle, state: str) -> np.ndarray:
-    loc = c.rig.get("localiser", dev.Localiser)
-    frame, intr = await c.fresh_frame()
-    try:
-        est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
-    except LocaliseError as exc:
-        raise CycleError(state, f"target lost: {exc}") from None
-    return est.T_camera_plate
-
-
-async def _retrieve(c: Cycle) -> None:
-    """Take the plug back from the platform: re-localise (the ship moved), approach, grip."""
-    g = c.rig.get("gripper", dev.Gripper)
-    st = await c.rig.call(g, g.read)
-    if st.grasped:
-        return  # the plug never left the gripper (abort during RELEASE)
-    c.joint_plan = await _targets_from(c, await _fresh_pose(c, RETRIEVE), RETRIEVE)
-    await c.move_arm(c.joint_plan["preplace"])
-    await c.move_arm(c.joint_plan["place"])
-    await c.rig.call(g, g.grip, motion=True)
-    while True:
-        st = await c.rig.call(g, g.read)
-        if not st.moving:
-            if not st.grasped:
-                raise DeviceFault(g.name, "closed without the plug: plug not where expected")
-            return
-        await c.sleep()
-
-
-async def _stow(c: Cycle) -> None:
-    """Back off along the approach axis from wherever the arm is, then go home."""
-    plan = c.config.plan
-    assert plan is not None and c.planner is not None
-    q = await c.read_q()
-    home = np.asarray(plan.home_joints_rad)
-    if float(np.max(np.abs(q - home))) <= plan.joint_tolerance_rad:
-        return
-    retreat = backed_off(c.planner.fk(q), plan.preplace_distance_m)
-    try:
-        q_back = await c.planner.solve_async(retreat, q, "retreat", STOW)
-    except CycleError:
-        q_back = None  # no straight retreat from here (e.g. folded near home): go home
-    if q_back is not None:
-        await c.move_arm(q_back)
-    await c.move_arm(home)
-
-
-def make_planner(config: Config) -> Planner | None:
-    """The IK planner of ``[plan]``, with the arm model's limits cut to the arm device's."""
-    plan = config.plan
-    if plan is None:
-        return None
-    from rigd.calibration.hand_eye import load_hand_eye
-    from rigd.kinematics import ReachabilityMargins
-
-    model = load_arm_for(config, plan.arm_file, "[plan] arm_file")
-    T_hand_eye = load_hand_eye(resolve_file(plan.hand_eye_file, config.path, "rigd.calibration",
-                                            "[plan] hand_eye_file"))
-    return Planner(model, T_hand_eye, pose(plan.place_xyz_m, plan.place_rpy_rad),
-                   plan.preplace_distance_m, plan.correction_distance_m,
-                   ReachabilityMargins(limit_rad=plan.limit_margin_rad,
-                                       min_manipulability_ratio=plan.min_manipulability_ratio,
-                                       limit_weight_rad=plan.branch_limit_weight_rad,
-                                       manipulability_weight_rad=(
-                                           plan.branch_manipulability_weight_rad)),
-                   plan.velocity_scale, plan.acceleration_scale,
-                   max_joint_jump_rad=plan.max_joint_jump_rad)
-
-
-HANDLERS: dict[str, Callable[[Cycle], Awaitable[None]]] = {
-    ACQUIRE: _acquire, LOCALISE: _localise, PLAN: _plan, APPROACH: _approach, PLACE: _place,
-    RELEASE: _release, RETRACT: _retract, INSERT: _insert, CHARGING: _charging,
-    WITHDRAW: _withdraw, RETRIEVE: _retrieve, STOW: _stow,
-}
-
-SHIP = Profile("ship", ACQUIRE, NEXT, UNDO, HANDLERS, UNDO_PATH,
-               ("arm", "gripper", "camera", "localiser", "linear_axis", "displacement",
-                "charger"))
-

@@ -1,7 +1,10 @@
 """The composition root: config → world → devices → cycle → server; signals and systemd.
 
-:class:`Daemon` builds the simulated world when the config has a ``[sim]`` table, opens the
-journal (and comes up latched in FAULT if the previous process died mid-cycle), builds and
+:class:`Daemon` opens the journal, loads the configured cycle profile (``rigd.profiles``) and
+prepares its context, builds the simulated world when the config has a ``[sim]`` table (the
+only place the daemon imports the simulator, and only then; the world's truth reaches the
+cycle as one :class:`~rigd.cycle.Truth`), builds every device and the cycle runner, comes up
+latched in FAULT with the profile's restart hint if the previous process died mid-cycle,
 opens every device, then serves the command socket. Its control loop polls device health
 (a fault latches FAULT) and pings systemd's watchdog only while the loop runs on time, so a
 stalled loop lets systemd act. SIGTERM/SIGINT stop every device and close the journal.
@@ -24,9 +27,10 @@ from typing import TYPE_CHECKING, Any
 from rigd import __version__
 from rigd import devices as dev
 from rigd.config import Config
-from rigd.cycle import IDLE, STATES, Cycle, EventBus
+from rigd.cycle import IDLE, STATES, Cycle, EventBus, Truth
 from rigd.errors import CommandError, DeviceError, JournalError, RigError
 from rigd.journal import Journal
+from rigd.profiles import load_profile
 from rigd.safety import Latch, Safety, assess
 from rigd.server import Peer, Server, _jsonable
 
@@ -37,20 +41,6 @@ log = logging.getLogger("rigd.daemon")
 
 #: The largest cycle number (SQLite's INTEGER PRIMARY KEY is a signed 64-bit integer).
 MAX_CYCLE = 2**63 - 1
-
-#: What to tell the operator about a cycle interrupted in each state.
-INTERRUPTED_HINT = {
-    "APPROACH": "the arm holds the plug away from home",
-    "PLACE": "the arm holds the plug near the platform",
-    "RELEASE": "the plug may be on the platform",
-    "RETRACT": "the plug is on the platform",
-    "INSERT": "the plug may be in the socket",
-    "CHARGING": "the plug is in the socket",
-    "WITHDRAW": "the plug may be in the socket",
-    "RETRIEVE": "the plug may be on the platform",
-    "STOW": "the arm holds the plug away from home",
-}
-
 
 def sd_notify(message: str) -> bool:
     """Send ``message`` to systemd's ``$NOTIFY_SOCKET`` if set; returns whether it was sent."""
@@ -102,7 +92,9 @@ class Daemon:
         self.events = EventBus()
         self.journal = Journal(Path(config.daemon.state_dir) / "journal.sqlite3")
         self.safety = Safety(self.devices)
-        self.cycle: Cycle | None = None
+        self.cycle: Cycle[Any] | None = None
+        #: The simulated world as the daemon's mocks reach it (``rigd.mocks.world_link``).
+        self._world_link: Any = None
         self.server: Server | None = None
         self.stopping = asyncio.Event()
         self.t_start = time.monotonic()
@@ -129,7 +121,7 @@ class Daemon:
                                       latched.get("state")))
         elif state != IDLE:
             how = "unclean shutdown" if last["running"] else "daemon stopped"
-            hint = INTERRUPTED_HINT.get(state, "nothing had moved yet")
+            hint = self.cycle.profile.hints.get(state, f"no restart hint for {state}")
             self.safety.restore(Latch("fault", f"{how} during {state}: {hint}", None,
                                       time.monotonic(), state))
         assert self.cycle is not None
@@ -159,7 +151,8 @@ class Daemon:
 
     async def _start_sim(self) -> None:
         """The simulated world and emulators: built here, or (``sim_endpoints``) attached to
-        those ``rigd sim`` serves; either way the cycle gets the world's placement truth."""
+        those ``rigd sim`` serves; either way the daemon keeps the world's link (the mocks'
+        context and the cycle's truth)."""
         if self.config.sim is None:
             return
         from rigd.mocks import sim
@@ -174,8 +167,15 @@ class Daemon:
             self.world = World(self.config.sim, config_path=self.config.path)
             self._emulators = await sim.start_emulators(self.world, self.config.sim)
             link = as_link(self.world)
-        if self.cycle is not None and link is not None:
-            self.cycle.truth_placement = link.placement_error
+        self._world_link = link
+
+    def _truth(self) -> Truth | None:
+        """The simulation's truth for the cycle (None without ``[sim]``)."""
+        if self.config.sim is None:
+            return None
+        from rigd.mocks.truth import SimTruth
+
+        return SimTruth(self._world_link, self.devices)
 
     def _build_devices(self) -> None:
         emus = self._emulators
@@ -373,10 +373,13 @@ class Daemon:
             await asyncio.to_thread(self.journal.open_sync)
         except JournalError:
             raise
-        self.cycle = Cycle(self.config, self.devices, self.safety, self.journal, self.events)
+        profile = load_profile(self.config.cycle.profile)
+        new_context = profile.prepare(self.config)
         try:
             await self._start_sim()
             self._build_devices()
+            self.cycle = Cycle(profile, self.config.cycle, new_context, self.devices,
+                               self.safety, self.journal, self.events, self._truth())
             self._restore_state()
             await self.journal.close_open_cycles("fault", "the daemon ended during the cycle")
             await self._open_devices()
@@ -401,7 +404,7 @@ class Daemon:
         finally:
             await self._shutdown()
 
-    async def _journal_final_state(self, cycle: Cycle) -> None:
+    async def _journal_final_state(self, cycle: Cycle[Any]) -> None:
         """Write where the rig is as the daemon stops (what the next start reads). A journal
         that cannot be written (a full disk) is logged, never an error of the shutdown: the
         last row written stays, and it names the state the rig was latched or held in."""

@@ -14,7 +14,7 @@ from typing import Any
 
 import pytest
 
-from rigd.cycle import SHIP
+from rigd.profiles.ship import SHIP
 
 CYCLE_STATES = tuple(SHIP.next)
 

@@ -2,7 +2,8 @@
 then start it again on the same journal: it comes up latched in FAULT naming the interrupted
 state with the hint for it, held in that state, with the killed cycle closed as ``fault``;
 ``reset`` then ``abort`` brings the rig home (the recovery cycle ends ``aborted``) and the rig
-is IDLE and unlatched.
+is IDLE and unlatched. The same for the ugv profile killed in DOCK (its own hint: the arm may
+hold the plug in the UGV's port, not "nothing had moved yet").
 
 Each kill config makes the state under test last (ACQUIRE never sees enough targets, the arm
 or the gripper is slow, the charge is long); STOW lasts seconds anyway. The five runs go
@@ -18,13 +19,15 @@ import signal
 import subprocess
 import tempfile
 import time
+import tomllib
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from rigd.daemon import INTERRUPTED_HINT
 from rigd.mocks.sim import with_mock_devices
+from rigd.profiles import ugv
+from rigd.profiles.ship import HINTS
 
 #: The state to kill in, and the overrides (over the all-mock base) that make it last.
 KILL_AT: dict[str, dict[str, Any]] = {
@@ -82,10 +85,24 @@ def _config(tools: Any, folder: Path, name: str, overrides: dict[str, Any]) -> P
     return dest
 
 
+def _ugv_config(tools: Any, folder: Path, name: str, overrides: dict[str, Any]) -> Path:
+    """sim-ugv.toml, all-mock, a 320×240 camera, the UGV a short way out (as tests/unit's
+    test_ugv), with ``overrides``."""
+    data = with_mock_devices(tomllib.loads((tools.REPO / "config" / "sim-ugv.toml").read_text()))
+    data["camera"] = {"driver": "mock_ugv_rgbd", "scale": 0.5, "fps": 10.0, "timeout_s": 5.0,
+                      "max_age_s": 2.5, "estop_category": 2}
+    data["sim"].update(charge_time_s=0.3, base_start_xy_m=[0.85, 0.04],
+                       base_start_theta_rad=0.08)
+    dest = folder / name
+    dest.write_text(tools.dumps_toml(tools.merged(data, overrides)), encoding="utf-8")
+    return dest
+
+
 async def _kill_and_recover(tools: Any, connect: Any, folder: Path, state: str,
-                            daemons: list[Daemon]) -> None:
-    kill_cfg = _config(tools, folder, "kill.toml", KILL_AT[state])
-    ok_cfg = _config(tools, folder, "ok.toml", {})
+                            daemons: list[Daemon], kill_cfg: Path | None = None,
+                            ok_cfg: Path | None = None, hint: str | None = None) -> None:
+    kill_cfg = kill_cfg or _config(tools, folder, "kill.toml", KILL_AT[state])
+    ok_cfg = ok_cfg or _config(tools, folder, "ok.toml", {})
     d = Daemon(tools, kill_cfg, folder, 0)
     daemons.append(d)
     await d.ready()
@@ -105,7 +122,7 @@ async def _kill_and_recover(tools: Any, connect: Any, folder: Path, state: str,
     st = await conn.call("status")
     lat = st["latched"]
     assert st["state"] == "FAULT" and lat["kind"] == "fault", st
-    hint = INTERRUPTED_HINT.get(state, NOTHING_MOVED)
+    hint = hint or HINTS.get(state, NOTHING_MOVED)
     assert lat["reason"] == f"unclean shutdown during {state}: {hint}", lat
     assert lat["state"] == state and st["held"] == state, st
     assert st["last_cycle"] == cycle, st
@@ -143,3 +160,23 @@ async def test_kill_at_five_points_and_recover(tools: Any, connect: Any) -> None
             d.kill()
         for f in folders.values():
             shutil.rmtree(f, ignore_errors=True)
+
+
+async def test_ugv_killed_in_dock_comes_back_with_its_hint(tools: Any, connect: Any) -> None:
+    """A ugv daemon SIGKILLed while the arm docks comes back latched with the ugv profile's
+    DOCK hint (before, the hints knew only ship states: "nothing had moved yet")."""
+    folder = Path(tempfile.mkdtemp(prefix="rigd-kugv-", dir="/tmp"))
+    daemons: list[Daemon] = []
+    # a slow arm makes DOCK last (and its timeout long enough not to end it first)
+    slow = {"arm": {"max_velocity_rad_s": [0.05] * 4},
+            "cycle": {"timeouts_s": {"DOCK": 600.0}}}
+    try:
+        hint = ugv.HINTS[ugv.DOCK]
+        assert hint != NOTHING_MOVED
+        await _kill_and_recover(tools, connect, folder, ugv.DOCK, daemons,
+                                kill_cfg=_ugv_config(tools, folder, "kill.toml", slow),
+                                ok_cfg=_ugv_config(tools, folder, "ok.toml", {}), hint=hint)
+    finally:
+        for d in daemons:
+            d.kill()
+        shutil.rmtree(folder, ignore_errors=True)

@@ -13,8 +13,8 @@ from typing import Any
 import pytest
 
 from rigd import config as cfgmod
-from rigd.cycle import load_profile
 from rigd.errors import ConfigError
+from rigd.profiles import load_profile
 
 REPO = Path(__file__).resolve().parents[2]
 SIM_TOML = REPO / "config" / "sim.toml"

@@ -22,9 +22,10 @@ from rigd.daemon import Daemon
 from rigd.errors import CommandError, LocaliseError
 from rigd.mocks.devices import MockDevice
 from rigd.mocks.sim import with_mock_devices
+from rigd.profiles import ship
 
-FORWARD = [cy.ACQUIRE, cy.LOCALISE, cy.PLAN, cy.APPROACH, cy.PLACE, cy.RELEASE, cy.RETRACT,
-           cy.INSERT, cy.CHARGING, cy.WITHDRAW, cy.RETRIEVE, cy.STOW]
+FORWARD = [ship.ACQUIRE, ship.LOCALISE, ship.PLAN, ship.APPROACH, ship.PLACE, ship.RELEASE,
+           ship.RETRACT, ship.INSERT, ship.CHARGING, ship.WITHDRAW, ship.RETRIEVE, ship.STOW]
 
 
 def fast_config(tmp: Path, **sim: Any) -> cfgmod.Config:
@@ -77,16 +78,16 @@ async def rig(tmp_path: Path) -> AsyncIterator[Rig]:
 
 
 def test_table_covers_every_state() -> None:
-    rows = cy.transition_table()
+    rows = cy.transition_table(ship.SHIP)
     for s in FORWARD:
         events = {t.event for t in rows if t.source == s}
         assert {"done", "abort", "estop", "fault"} <= events, s
-    assert set(cy.UNDO) == set(FORWARD)
+    assert set(ship.UNDO) == set(FORWARD)
     # the undo path always leads home
     for s in FORWARD:
-        state, seen = cy.UNDO[s], 0
+        state, seen = ship.UNDO[s], 0
         while state != cy.IDLE:
-            state = cy.NEXT[state]
+            state = ship.NEXT[state]
             seen += 1
             assert seen < 10
 
@@ -123,12 +124,12 @@ async def test_abort_in_every_state(rig: Rig, state: str) -> None:
         ev = q.get_nowait()
         if ev and ev["event"] == "state":
             visited.append(ev["state"])
-    first = cy.UNDO[state]
+    first = ship.UNDO[state]
     expected = []
     s = first
     while s != cy.IDLE:
         expected.append(s)
-        s = cy.NEXT[s]
+        s = ship.NEXT[s]
     assert visited == [*expected, cy.IDLE]
     h = await rig.last_outcome()
     assert h["outcome"] == "aborted"
@@ -214,11 +215,11 @@ async def test_command_error_of_a_device_latches_fault(rig: Rig) -> None:
         while rig.d.safety.latch is None:
             await asyncio.sleep(0.01)
     assert rig.d.safety.latch.device == "servo_drives.feed"
-    assert rig.d.safety.latch.state == cy.INSERT
+    assert rig.d.safety.latch.state == ship.INSERT
 
 
 async def test_stale_camera_frames_latch_fault(rig: Rig) -> None:
-    await rig.start_and_pause(cy.LOCALISE)
+    await rig.start_and_pause(ship.LOCALISE)
     rig.mock("camera").inject("stale", op="read")
     rig.resume.set()
     async with asyncio.timeout(5):
@@ -229,7 +230,7 @@ async def test_stale_camera_frames_latch_fault(rig: Rig) -> None:
 
 
 async def test_lost_target_fails_localise_and_returns_idle(rig: Rig) -> None:
-    await rig.start_and_pause(cy.LOCALISE)
+    await rig.start_and_pause(ship.LOCALISE)
     loc = rig.d.devices["localiser"]
 
     async def lost(*_: Any) -> Any:

@@ -31,6 +31,7 @@ from test_cycle import fast_data
 from rigd import config as cfgmod
 from rigd import cycle as cy
 from rigd.errors import CommandError
+from rigd.profiles import ship
 
 KINDS = ("timeout", "disconnect", "error", "stale")
 DEVICES = ("arm", "gripper", "camera", "localiser", "linear_axis", "displacement", "charger",
@@ -112,9 +113,9 @@ async def _cell(h: DaemonHandle, wd: Watchdog, column: str, name: str, kind: str
     problems: list[str] = []
     mocks = {n: h.mock(n) for n in h.d.devices}
     if column == "early":
-        await h.start_and_pause(cy.ACQUIRE)
+        await h.start_and_pause(ship.ACQUIRE)
     elif column == "mid":
-        await h.start_and_pause(cy.APPROACH)
+        await h.start_and_pause(ship.APPROACH)
     t0 = time.monotonic()
     mocks[name].inject(kind, after_s=0.1 if column == "mid" else 0.0,
                        reason=f"matrix {kind}")

@@ -16,10 +16,10 @@ import pytest
 from inproc import DaemonHandle, running
 
 from rigd import config as cfgmod
-from rigd import cycle as cy
 from rigd.mocks.devices import MockDevice
 from rigd.mocks.modbus_emu import ALARM_COMM_LOSS, ModbusEmulator
 from rigd.mocks.sim import with_mock_devices
+from rigd.profiles import ship
 
 MODBUS_DEVICES = {"servo_drives.feed", "displacement"}
 LINK = {"latency_s": 0.005, "jitter_s": 0.005, "loss": 0.001, "seed": 7}
@@ -66,7 +66,7 @@ class Station(DaemonHandle):
         return next(h for h in emus.handles if isinstance(h, ModbusEmulator))
 
 
-@pytest.mark.parametrize("state", [cy.INSERT, cy.CHARGING])
+@pytest.mark.parametrize("state", [ship.INSERT, ship.CHARGING])
 async def test_link_lost_mid_state_latches_and_stops(tmp_path: Path, state: str) -> None:
     async with running(link_config(tmp_path), Station, ready_s=20.0, stop_s=20.0) as st:
         await st.start_and_pause(state, timeout=40.0)
@@ -75,7 +75,7 @@ async def test_link_lost_mid_state_latches_and_stops(tmp_path: Path, state: str)
         before = {n: len(d.stops) for n, d in mocks.items()}
         st.resume.set()
         # mid-state: the feed drive is on its way in, or the charger delivers
-        if state == cy.INSERT:
+        if state == ship.INSERT:
             await st.until(lambda: w.drives["feed"].moving(), 10.0)
         else:
             await st.until(lambda: w.charging, 10.0)

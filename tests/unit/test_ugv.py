@@ -17,13 +17,13 @@ from inproc import ME, DaemonHandle, running
 from rigd import config as cfgmod
 from rigd import cycle as cy
 from rigd import devices as dev
-from rigd import ugv
 from rigd.errors import CycleError
 from rigd.kinematics import load_arm_file
 from rigd.mocks import ugv_sim
 from rigd.mocks.devices import MockBase
 from rigd.mocks.rgbd import UgvBody, UgvScene
 from rigd.mocks.sim import with_mock_devices
+from rigd.profiles import ugv
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "sim-ugv.toml"
 
@@ -174,8 +174,8 @@ async def test_full_ugv_cycle_completes(near_any: Station) -> None:
     await near.until_idle()
     h = await near.last_outcome()
     assert h["outcome"] == "completed", h
-    assert list(h["durations_s"]) == [ugv.ALIGN_BASE, ugv.DETECT, ugv.POSE, cy.PLAN, ugv.DOCK,
-                                      cy.CHARGING, ugv.UNDOCK]
+    assert list(h["durations_s"]) == [ugv.ALIGN_BASE, ugv.DETECT, ugv.POSE, ugv.PLAN, ugv.DOCK,
+                                      ugv.CHARGING, ugv.UNDOCK]
     assert h["placement_error_mm"] <= 8.0 and h["energy_kwh"] > 0
     assert h["alignment_s"] > 0 and h["docking_s"] > 0
     assert not near.base_moving() and near.arm_home()
@@ -221,7 +221,7 @@ async def test_abort_during_dock_undocks(near: Station) -> None:
     h = await near.last_outcome()
     assert h["outcome"] == "aborted" and "abort in DOCK" in " ".join(h["faults"]), h
     assert near.arm_home()
-    assert ugv.UNDOCK in h["durations_s"] and cy.CHARGING not in h["durations_s"]
+    assert ugv.UNDOCK in h["durations_s"] and ugv.CHARGING not in h["durations_s"]
 
 
 async def test_estop_during_align_base_leaves_the_base_at_zero(near: Station) -> None:

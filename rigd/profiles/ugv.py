@@ -36,7 +36,6 @@ Units: metres, radians, seconds. Frames as in DESIGN.md; ``station`` is z up, th
 
 from __future__ import annotations
 
-import abc
 import asyncio
 import bisect
 import contextlib
@@ -45,7 +44,7 @@ import itertools
 import logging
 import math
 import time
-import weakref
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -54,19 +53,32 @@ from pydantic import Field, field_validator, model_validator
 from scipy.spatial.transform import Rotation
 
 from rigd import devices as dev
-from rigd.cycle import CHARGING, IDLE, PLAN, Profile
+from rigd import steps
+from rigd.cycle import IDLE, Cycle, Handler, Profile
 from rigd.errors import ConfigError, CycleError, DeviceError, DeviceFault, LocaliseError
 from rigd.planner import Planner, backed_off, load_arm_for, pose, resolve_file
 from rigd.settings import Settings
 from rigd.vision.rgbd import RgbdLocaliser, RgbdPose, RgbdSettings, make_port_detector
 
 if TYPE_CHECKING:
-    from rigd.cycle import Cycle
     from rigd.kinematics import ArmModel
 
 log = logging.getLogger("rigd.ugv")
 
 ALIGN_BASE, DETECT, POSE, DOCK, UNDOCK = "ALIGN_BASE", "DETECT", "POSE", "DOCK", "UNDOCK"
+#: Named as the ship profile's states of the same work (the journal's keys match).
+PLAN, CHARGING = "PLAN", "CHARGING"
+
+#: What is physically true if the daemon died in each state (a restart latches FAULT with it).
+HINTS: dict[str, str] = {
+    ALIGN_BASE: "the UGV may have moved (its base was being driven); the arm is home",
+    DETECT: "the arm is home; the UGV stands where ALIGN_BASE left it",
+    POSE: "the arm is home; the UGV stands where ALIGN_BASE left it",
+    PLAN: "the arm is home; the UGV stands where ALIGN_BASE left it",
+    DOCK: "the arm holds the plug away from home, maybe in the UGV's port",
+    CHARGING: "the plug is in the UGV's port",
+    UNDOCK: "the arm holds the plug away from home, maybe in the UGV's port",
+}
 
 #: Names of Algorithm 1's stages (journal and messages).
 STAGES = ("turn to target", "drive to target", "turn to final heading")
@@ -363,103 +375,127 @@ class OdometryTrack:
 
 
 # --------------------------------------------------------------------------------------------
-# simulation truth (implemented by the simulated station; a real one has none)
-
-
-class DockTruth(abc.ABC):
-    """What only a simulation knows: the true dock error and the base's true pose."""
-
-    @abc.abstractmethod
-    def truth_dock_error(self) -> tuple[float, float] | None:
-        """How far the plug tip is from the true seat: (m, rad of the approach axis)."""
-
-    @abc.abstractmethod
-    def truth_base_pose(self) -> PlanarPose | None:
-        """The UGV's true planar pose in the station frame."""
-
-
-# --------------------------------------------------------------------------------------------
 # per-cycle context
+
+
+class UgvStation:
+    """What every ugv cycle of one daemon shares, built on first use from the config: the
+    localiser (detector + Algorithms 2–3), ``T_station_camera`` and the planner."""
+
+    def __init__(self, config: Any) -> None:
+        s = config.tables.get("ugv")
+        if not isinstance(s, UgvSettings):
+            raise ConfigError(f"{config.path}: [ugv]: missing table (the ugv profile needs it)")
+        self.config = config
+        self.settings = s
+        self._localiser: RgbdLocaliser | None = None
+        self._T_station_camera: np.ndarray | None = None
+        self._planner: Planner | None = None
+
+    def hand_eye(self) -> np.ndarray:
+        """``T_arm_base_camera`` (4×4 m), inline or from its file. Raises ConfigError."""
+        s = self.settings
+        if s.T_arm_base_camera is not None:
+            return _matrix(s.T_arm_base_camera)
+        from rigd.calibration.hand_eye import load_hand_eye
+
+        assert s.hand_eye_file is not None
+        return load_hand_eye(resolve_file(s.hand_eye_file, self.config.path,
+                                          "rigd.calibration", "[ugv] hand_eye_file"))
+
+    @property
+    def localiser(self) -> RgbdLocaliser:
+        """The port localiser. Raises ConfigError for a missing detector model file."""
+        if self._localiser is None:
+            s = self.settings
+            if s.model_file is None:
+                det = make_port_detector(None, s.prompt, margin=s.detector_margin)
+            else:
+                det = make_port_detector(resolve_file(s.model_file, self.config.path,
+                                                      "rigd.configs", "[ugv] model_file"),
+                                         s.prompt)
+            self._localiser = RgbdLocaliser(det, s.rgbd)
+        return self._localiser
+
+    @property
+    def T_station_camera(self) -> np.ndarray:
+        """The camera in the station frame (4×4 m). Raises ConfigError (hand-eye file)."""
+        if self._T_station_camera is None:
+            self._T_station_camera = self.settings.T_station_arm_base() @ self.hand_eye()
+        return self._T_station_camera
+
+    @property
+    def planner(self) -> Planner:
+        """The IK planner of ``[ugv]``, the arm's limits cut to the device's.
+
+        Raises ConfigError for a missing arm file or joints that do not match the arm model."""
+        if self._planner is None:
+            from rigd.kinematics import ReachabilityMargins
+
+            s = self.settings
+            model = load_arm_for(self.config, s.arm_file, "[ugv] arm_file")
+            if len(s.home_joints_rad) != len(model.joints):
+                raise ConfigError(f"{self.config.path}: [ugv] home_joints_rad: expected "
+                                  f"{len(model.joints)} values, one per arm joint")
+            T_port_dock = pose(s.plug_xyz_port_m, (math.pi, 0.0, 0.0))  # tool z into the port
+            self._planner = Planner(model, self.hand_eye(), T_port_dock, s.predock_distance_m,
+                                    0.0, ReachabilityMargins(
+                                        limit_rad=s.limit_margin_rad,
+                                        min_manipulability_ratio=s.min_manipulability_ratio),
+                                    s.velocity_scale, s.acceleration_scale)
+        return self._planner
 
 
 @dataclass
 class UgvContext:
-    """What the ugv states share: the localiser, the planner, the latest results."""
+    """What the ugv states share within one cycle: the station's parts and the latest
+    results (the port's box and pose, the dock plan)."""
 
-    settings: UgvSettings
-    localiser: RgbdLocaliser
-    T_station_camera: np.ndarray
-    planner: Planner | None = None
+    station: UgvStation
     box: tuple[float, float, float, float] | None = None
     T_camera_port: np.ndarray | None = None
     joints: dict[str, np.ndarray] = field(default_factory=dict)
     T_dock: np.ndarray | None = None
 
+    @property
+    def settings(self) -> UgvSettings:
+        """``[ugv]``."""
+        return self.station.settings
 
-_contexts: weakref.WeakKeyDictionary[Any, UgvContext] = weakref.WeakKeyDictionary()
+    @property
+    def localiser(self) -> RgbdLocaliser:
+        """The station's port localiser (built on first use; ConfigError)."""
+        return self.station.localiser
 
-
-def _settings(c: Cycle) -> UgvSettings:
-    s = c.config.ugv
-    if not isinstance(s, UgvSettings):
-        raise CycleError(c.state, "the ugv profile needs a [ugv] table")
-    return s
-
-
-def _hand_eye(c: Cycle, s: UgvSettings) -> np.ndarray:
-    if s.T_arm_base_camera is not None:
-        return _matrix(s.T_arm_base_camera)
-    from rigd.calibration.hand_eye import load_hand_eye
-
-    assert s.hand_eye_file is not None
-    return load_hand_eye(resolve_file(s.hand_eye_file, c.config.path, "rigd.calibration",
-                                      "[ugv] hand_eye_file"))
+    @property
+    def T_station_camera(self) -> np.ndarray:
+        """The camera in the station frame (built on first use; ConfigError)."""
+        return self.station.T_station_camera
 
 
-def context(c: Cycle) -> UgvContext:
-    """The ugv context of cycle runner ``c`` (built on first use). Raises ConfigError for a
-    missing hand-eye or detector model file."""
-    ctx = _contexts.get(c)
-    if ctx is None:
-        s = _settings(c)
-        if s.model_file is None:
-            det = make_port_detector(None, s.prompt, margin=s.detector_margin)
-        else:
-            det = make_port_detector(resolve_file(s.model_file, c.config.path, "rigd.configs",
-                                                  "[ugv] model_file"), s.prompt)
-        T_station_camera = s.T_station_arm_base() @ _hand_eye(c, s)
-        ctx = UgvContext(s, RgbdLocaliser(det, s.rgbd), T_station_camera)
-        _contexts[c] = ctx
-    return ctx
+Ugv = Cycle[UgvContext]
 
 
-def planner(c: Cycle, ctx: UgvContext) -> Planner:
-    """The IK planner of ``[ugv]`` (built on first use), the arm's limits cut to the device's.
-
-    Raises ConfigError for a missing arm file or joints that do not match the arm model."""
-    if ctx.planner is None:
-        from rigd.kinematics import ReachabilityMargins
-
-        s = ctx.settings
-        model = load_arm_for(c.config, s.arm_file, "[ugv] arm_file")
-        if len(s.home_joints_rad) != len(model.joints):
-            raise ConfigError(f"{c.config.path}: [ugv] home_joints_rad: expected "
-                              f"{len(model.joints)} values, one per arm joint")
-        T_port_dock = pose(s.plug_xyz_port_m, (math.pi, 0.0, 0.0))  # tool z into the port
-        ctx.planner = Planner(model, _hand_eye(c, s), T_port_dock, s.predock_distance_m, 0.0,
-                              ReachabilityMargins(limit_rad=s.limit_margin_rad,
-                                                  min_manipulability_ratio=(
-                                                      s.min_manipulability_ratio)),
-                              s.velocity_scale, s.acceleration_scale)
-    return ctx.planner
+def prepare(config: Any) -> Callable[[], UgvContext]:
+    """The factory of ugv contexts for ``config``; the station's parts are built when a
+    cycle first needs them (ConfigError then fails that cycle). Raises ConfigError without
+    ``[ugv]``."""
+    station = UgvStation(config)
+    return lambda: UgvContext(station)
 
 
-async def locate(c: Cycle, ctx: UgvContext) -> tuple[RgbdPose, dev.Frame]:
+def planner(c: Ugv, ctx: UgvContext) -> Planner:
+    """The IK planner of ``[ugv]`` (built on first use). Raises ConfigError as
+    :attr:`UgvStation.planner`."""
+    return ctx.station.planner
+
+
+async def locate(c: Ugv, ctx: UgvContext) -> tuple[RgbdPose, dev.Frame]:
     """One fresh frame and the port's pose in it (detector + Algorithms 2–3, off the loop).
 
     Raises LocaliseError (no port, no pose), CycleError (stale frame, localiser overran
     ``locate_timeout_s``) and DeviceError from the camera."""
-    frame, intr = await c.fresh_frame()
+    frame, intr = await steps.fresh_frame(c)
     try:
         async with asyncio.timeout(ctx.settings.locate_timeout_s):
             est = await asyncio.to_thread(ctx.localiser.locate, frame, intr)
@@ -469,7 +505,7 @@ async def locate(c: Cycle, ctx: UgvContext) -> tuple[RgbdPose, dev.Frame]:
     return est, frame
 
 
-async def _locate_tracking(c: Cycle, ctx: UgvContext, base: dev.MobileBase,
+async def _locate_tracking(c: Ugv, ctx: UgvContext, base: dev.MobileBase,
                            track: OdometryTrack) -> tuple[RgbdPose, dev.Frame]:
     """:func:`locate`, sampling the base's odometry into ``track`` every poll period while
     the frame is captured and processed (and once more when it is done).
@@ -491,14 +527,7 @@ async def _locate_tracking(c: Cycle, ctx: UgvContext, base: dev.MobileBase,
                 await task
 
 
-def _truth(c: Cycle) -> DockTruth | None:
-    for d in c.rig.devices.values():
-        if isinstance(d, DockTruth):
-            return d
-    return None
-
-
-def _plan(c: Cycle, **kv: Any) -> None:
+def _plan(c: Ugv, **kv: Any) -> None:
     if c.record is not None:
         c.record.plan.update(kv)
 
@@ -507,7 +536,7 @@ def _plan(c: Cycle, **kv: Any) -> None:
 # the states
 
 
-async def stop_base(c: Cycle, base: dev.MobileBase) -> None:
+async def stop_base(c: Ugv, base: dev.MobileBase) -> None:
     """Command zero velocity, bounded by the base's timeout and never latch-gated (stopping
     is always allowed). A failure is logged; it is raised unless the task is being cancelled
     (an abort or e-stop must not be turned into another error: Safety stops the base too).
@@ -522,10 +551,10 @@ async def stop_base(c: Cycle, base: dev.MobileBase) -> None:
             raise
 
 
-async def _align_base(c: Cycle) -> None:
+async def _align_base(c: Ugv) -> None:
     """Algorithm 1 (see the module docstring). Raises CycleError (target lost, stage timeout,
     stale frame) and DeviceError; the base is commanded to zero however the state ends."""
-    ctx = context(c)
+    ctx = c.context
     s = ctx.settings
     ctx.box = ctx.T_camera_port = ctx.T_dock = None
     ctx.joints = {}
@@ -573,22 +602,22 @@ async def _align_base(c: Cycle) -> None:
           alignment_frame_lag_s=round(float(np.median(lags)), 3) if lags else None,
           alignment_stage_s=[round(b - a, 3) for a, b in itertools.pairwise(starts)],
           base_pose_estimate=[round(p.x, 4), round(p.y, 4), round(p.theta, 4)] if p else None)
-    truth = _truth(c)
-    tb = truth.truth_base_pose() if truth is not None else None
-    if tb is not None and p is not None:
+    t = await c.truth.base_pose() if c.truth is not None else None
+    if t is not None and p is not None:
+        tb = PlanarPose(*t)
         _plan(c, base_pose_truth=[round(tb.x, 4), round(tb.y, 4), round(tb.theta, 4)],
               base_estimate_error_mm=round(math.hypot(tb.x - p.x, tb.y - p.y) * 1e3, 2),
               base_estimate_error_deg=round(math.degrees(abs(wrap(tb.theta - p.theta))), 3))
 
 
-async def _detect(c: Cycle) -> None:
+async def _detect(c: Ugv) -> None:
     """The port's box in ``detect_frames`` frames in a row. Raises CycleError (stale frame;
     the state's timeout bounds the search) and DeviceError."""
-    ctx = context(c)
+    ctx = c.context
     t0 = time.monotonic()
     run = attempts = 0
     while run < ctx.settings.detect_frames:
-        frame, _ = await c.fresh_frame()
+        frame, _ = await steps.fresh_frame(c)
         attempts += 1
         if frame.color is None:
             raise CycleError(DETECT, "the camera gives no colour image")
@@ -613,12 +642,12 @@ def _mean_pose(poses: list[np.ndarray]) -> np.ndarray:
     return T
 
 
-async def _pose(c: Cycle) -> None:
+async def _pose(c: Ugv) -> None:
     """WPCA pose over ``pose_frames`` steady frames. Raises CycleError (target lost for more
     than ``max_lost_frames`` frames in a row, stale frame) and DeviceError."""
     from rigd.planner import pose_error
 
-    ctx = context(c)
+    ctx = c.context
     s = ctx.settings
     t0 = time.monotonic()
     window: list[np.ndarray] = []
@@ -646,7 +675,7 @@ async def _pose(c: Cycle) -> None:
     ctx.T_camera_port = T
     _plan(c, pose_s=round(time.monotonic() - t0, 3),
           T_camera_port=np.round(T, 6).tolist())
-    truth = frame.meta.get("T_camera_port") if frame is not None and frame.meta.get("sim") \
+    truth = await c.truth.camera_target(frame) if c.truth is not None and frame is not None \
         else None
     if truth is not None:
         Tt = np.asarray(truth)
@@ -681,10 +710,10 @@ def project_approach(model: ArmModel, T: np.ndarray) -> tuple[np.ndarray, float]
     return out, angle
 
 
-async def _plan_state(c: Cycle) -> None:
+async def _plan_state(c: Ugv) -> None:
     """IK for pre-dock and dock; both must be STABLE. Raises CycleError (no pose, approach
     correction too large, not STABLE)."""
-    ctx = context(c)
+    ctx = c.context
     s = ctx.settings
     if ctx.T_camera_port is None:
         raise CycleError(PLAN, "no port pose")
@@ -695,7 +724,7 @@ async def _plan_state(c: Cycle) -> None:
                          f"off its axis (limit {math.degrees(s.max_approach_correction_rad):.1f}"
                          "°): align the base better")
     T_pre = backed_off(T_dock, s.predock_distance_m)
-    q_now = await c.read_q()
+    q_now = await steps.read_q(c)
     q_pre = await pl.solve_async(T_pre, q_now, "pre-dock", PLAN)
     q_dock = await pl.solve_async(T_dock, q_pre, "dock", PLAN)
     ctx.joints = {"predock": q_pre, "dock": q_dock}
@@ -705,10 +734,10 @@ async def _plan_state(c: Cycle) -> None:
           approach_correction_deg=round(math.degrees(angle), 3))
 
 
-async def move_arm(c: Cycle, q_goal: np.ndarray) -> None:
-    """:meth:`Cycle.move_arm` with the ugv profile's planner and joint tolerance."""
-    ctx = context(c)
-    await c.move_arm(q_goal, planner(c, ctx), ctx.settings.joint_tolerance_rad)
+async def move_arm(c: Ugv, q_goal: np.ndarray) -> None:
+    """:func:`rigd.steps.move_arm` with the ugv profile's planner and joint tolerance."""
+    ctx = c.context
+    await steps.move_arm(c, planner(c, ctx), q_goal, ctx.settings.joint_tolerance_rad)
 
 
 def approach_error(T_tool: np.ndarray, T_target: np.ndarray) -> tuple[float, float]:
@@ -719,10 +748,10 @@ def approach_error(T_tool: np.ndarray, T_target: np.ndarray) -> tuple[float, flo
     return d, math.acos(max(-1.0, min(1.0, cosang)))
 
 
-async def _dock(c: Cycle) -> None:
+async def _dock(c: Ugv) -> None:
     """Pre-dock → dock; measure and journal the final error. Raises CycleError (no plan,
     final error above ``max_dock_error_m``) and DeviceError."""
-    ctx = context(c)
+    ctx = c.context
     if ctx.T_dock is None or "dock" not in ctx.joints:
         raise CycleError(DOCK, "no dock plan")
     pl = planner(c, ctx)
@@ -731,12 +760,11 @@ async def _dock(c: Cycle) -> None:
     t1 = time.monotonic()
     await move_arm(c, ctx.joints["dock"])
     t2 = time.monotonic()
-    err_m, err_rad = approach_error(pl.fk(await c.read_q()), ctx.T_dock)
+    err_m, err_rad = approach_error(pl.fk(await steps.read_q(c)), ctx.T_dock)
     _plan(c, docking_s=round(t2 - t0, 3), predock_s=round(t1 - t0, 3),
           insert_s=round(t2 - t1, 3), arm_error_mm=round(err_m * 1e3, 4),
           arm_error_deg=round(math.degrees(err_rad), 4))
-    truth = _truth(c)
-    te = truth.truth_dock_error() if truth is not None else None
+    te = await c.truth.placement_error() if c.truth is not None else None
     if te is not None:
         _plan(c, placement_error_mm=round(te[0] * 1e3, 3),
               placement_error_deg=round(math.degrees(te[1]), 3))
@@ -745,7 +773,7 @@ async def _dock(c: Cycle) -> None:
                          f"(limit {ctx.settings.max_dock_error_m * 1e3:.2f} mm)")
 
 
-async def _charging(c: Cycle) -> None:
+async def _charging(c: Ugv) -> None:
     """Start the charger and wait until it reports complete. Raises DeviceError (charger
     refuses: no plug seated, or reports a fault)."""
     ch = c.rig.get("charger", dev.Charger)
@@ -762,40 +790,34 @@ async def _charging(c: Cycle) -> None:
         await c.sleep()
 
 
-async def _undock(c: Cycle) -> None:
+async def _undock(c: Ugv) -> None:
     """Stop charging, back off along the approach axis from wherever the arm is, then home.
     Raises DeviceError and CycleError (a move refused)."""
-    ctx = context(c)
+    ctx = c.context
     s = ctx.settings
     ch = c.rig.get("charger", dev.Charger)
     await c.rig.call(ch, ch.stop_charge)
-    pl = planner(c, ctx)
     t0 = time.monotonic()
-    q = await c.read_q()
-    home = np.asarray(s.home_joints_rad, dtype=np.float64)
-    if float(np.max(np.abs(q - home))) > s.joint_tolerance_rad:
-        retreat = backed_off(pl.fk(q), s.predock_distance_m)
-        try:
-            q_back: np.ndarray | None = await pl.solve_async(retreat, q, "retreat", UNDOCK)
-        except CycleError as exc:
-            log.info("no straight retreat (%s): going home directly", exc.reason)
-            q_back = None
-        if q_back is not None:
-            await move_arm(c, q_back)
-        await move_arm(c, home)
+    await steps.stow(c, planner(c, ctx), s.home_joints_rad, s.predock_distance_m,
+                     s.joint_tolerance_rad, UNDOCK)
     _plan(c, undock_s=round(time.monotonic() - t0, 3))
 
 
-HANDLERS = {ALIGN_BASE: _align_base, DETECT: _detect, POSE: _pose, PLAN: _plan_state,
-            DOCK: _dock, CHARGING: _charging, UNDOCK: _undock}
+HANDLERS: Mapping[str, Handler[UgvContext]] = {
+    ALIGN_BASE: _align_base, DETECT: _detect, POSE: _pose, PLAN: _plan_state, DOCK: _dock,
+    CHARGING: _charging, UNDOCK: _undock}
 
-UGV = Profile(
+UGV: Profile[UgvContext] = Profile(
     "ugv", ALIGN_BASE,
     next={ALIGN_BASE: DETECT, DETECT: POSE, POSE: PLAN, PLAN: DOCK, DOCK: CHARGING,
           CHARGING: UNDOCK, UNDOCK: IDLE},
     undo={ALIGN_BASE: IDLE, DETECT: IDLE, POSE: IDLE, PLAN: IDLE, DOCK: UNDOCK,
           CHARGING: UNDOCK, UNDOCK: UNDOCK},
-    handlers=HANDLERS,  # type: ignore[arg-type]
+    handlers=HANDLERS,
     undo_path=frozenset({UNDOCK}),
     devices=("base", "camera", "arm", "charger"),
+    hints=HINTS,
+    tables={"ugv": UgvSettings},
+    required=("ugv",),
+    prepare=prepare,
 )
