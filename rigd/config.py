@@ -25,7 +25,7 @@ import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, Field, ValidationError, field_validator
 
@@ -33,6 +33,9 @@ from rigd import devices as dev
 from rigd.cycle import CycleSettings, Profile
 from rigd.errors import BackendUnavailable, ConfigError
 from rigd.settings import Settings, read_text
+
+if TYPE_CHECKING:  # the type only: [sim] is validated by the simulator, imported then
+    from rigd.mocks.world import SimSettings
 
 #: Top-level tables that hold exactly one device, and their device family.
 SINGLE_DEVICES = {
@@ -114,8 +117,8 @@ class Config:
     daemon: DaemonSettings
     server: ServerSettings
     cycle: CycleSettings
-    #: ``[sim]`` (``rigd.mocks.world.SimSettings``, the simulator's model), else None.
-    sim: Any
+    #: ``[sim]`` (the simulator's own model), else None.
+    sim: SimSettings | None
     devices: dict[str, DeviceSpec]
     raw: dict[str, Any]
     #: The cycle profile's tables (``[plan]``, ``[platform]`` … by name), validated by its
@@ -246,12 +249,13 @@ def _profile(cycle: CycleSettings, path: str) -> Profile[Any]:
                           f"available ({exc})") from None
 
 
-def _sim(table: Any, path: str) -> Any:
+def _sim(table: Any, path: str) -> SimSettings:
     """``[sim]``, validated by the simulator's own model (imported only for a config that
     has the table: a station's daemon never loads the simulator)."""
     from rigd.mocks.world import SimSettings
 
-    return _validate(SimSettings, table, path, "sim")
+    sim: SimSettings = _validate(SimSettings, table, path, "sim")
+    return sim
 
 
 def _cross_check(cfg: Config, profile: Profile[Any]) -> None:
