@@ -23,6 +23,7 @@ import asyncio
 import math
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -712,6 +713,11 @@ class TruthLocaliserSettings(MockSettings):
     """The simulation's stand-in localiser (fault injection as every mock)."""
 
     targets: int = Field(default=4, ge=1)
+    #: What :meth:`TruthLocaliser.track` takes for the plate's targets (m) and its window
+    #: margin (px), as the mono localiser's ``track_margin_px``.
+    plate_targets_m: tuple[tuple[float, float], ...] = (
+        (-0.06, -0.04), (0.06, -0.04), (0.06, 0.04), (-0.06, 0.04))
+    track_margin_px: float = Field(default=12.0, gt=0)
 
 
 class TruthLocaliser(MockDevice, dev.Localiser):
@@ -766,4 +772,33 @@ class TruthLocaliser(MockDevice, dev.Localiser):
         T[:3, :3] = (dR * Rotation.from_matrix(T[:3, :3])).as_matrix()
         t = frame.t - 10.0 if self._active("localise") == "stale" else frame.t
         return dev.PoseEstimate(t=t, T_camera_plate=T, reprojection_rms_px=0.0,
-                                frame_seq=frame.seq)
+                                frame_seq=frame.seq, sigma_t_m=s.localiser_noise_m,
+                                sigma_r_rad=s.localiser_noise_rad)
+
+    async def track(self, frame: dev.Frame, intrinsics: dev.CameraIntrinsics,
+                    prior: dev.PoseEstimate | None) -> dev.PoseEstimate:
+        """As :meth:`localise` (faults injected on ``localise`` apply), the path as the mono
+        localiser's would be: ``"windowed"`` when ``prior`` predicts every target within
+        ``track_margin_px`` of where the truth puts it, ``"fallback"`` when not, ``"full"``
+        without a prior."""
+        est = await self.localise(frame, intrinsics)
+        if prior is None:
+            return est
+        assert isinstance(self.settings, TruthLocaliserSettings)
+        K = np.asarray(intrinsics.K, np.float64)
+        pts = np.array([[x, y, 0.0] for x, y in self.settings.plate_targets_m])
+        moved = float(np.max(np.linalg.norm(
+            _project(K, np.asarray(prior.T_camera_plate), pts)
+            - _project(K, self._truth(frame), pts), axis=1)))
+        if moved <= self.settings.track_margin_px:
+            return replace(est, path="windowed")
+        return replace(est, path="fallback",
+                       fallback_reason=f"the plate moved {moved:.1f} px from the prior "
+                                       f"(window margin {self.settings.track_margin_px} px)")
+
+
+def _project(K: np.ndarray, T: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Pinhole projection (no distortion) of N×3 points of frame T (T_camera_x) → N×2 px."""
+    pc = pts @ T[:3, :3].T + T[:3, 3]
+    uv = pc @ K.T
+    return np.asarray(uv[:, :2] / uv[:, 2:3])

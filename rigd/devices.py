@@ -170,12 +170,23 @@ class Frame(Stamped):
 
 @dataclass(frozen=True, slots=True)
 class PoseEstimate(Stamped):
-    """A localised plate: ``T_camera_plate`` (4×4, metres) and its quality."""
+    """A localised plate: ``T_camera_plate`` (4×4, metres) and its quality.
+
+    ``sigma_t_m`` / ``sigma_r_rad`` are the pose's 1σ uncertainty (translation, m; rotation,
+    rad) where the backend estimates it, else None. ``path`` says how it was found: ``"full"``
+    (coarse detection, matching and the fine stage), ``"windowed"`` (the fine stage only, in
+    windows predicted from a prior pose; :meth:`Localiser.track`) or ``"fallback"`` (the
+    windowed pass failed, for ``fallback_reason``, and the full pipeline ran).
+    """
 
     T_camera_plate: np.ndarray = field(default_factory=lambda: np.eye(4))
     reprojection_rms_px: float = 0.0
     centres_px: tuple[tuple[float, float], ...] = ()
     frame_seq: int = 0
+    sigma_t_m: float | None = None
+    sigma_r_rad: float | None = None
+    path: str = "full"
+    fallback_reason: str = ""
 
 
 class Device(abc.ABC):
@@ -390,6 +401,16 @@ class Localiser(Device):
     @abc.abstractmethod
     async def localise(self, frame: Frame, intrinsics: CameraIntrinsics) -> PoseEstimate:
         """Fine stage: the plate pose in ``frame``. Raises LocaliseError with the reason."""
+
+    async def track(self, frame: Frame, intrinsics: CameraIntrinsics,
+                    prior: PoseEstimate | None) -> PoseEstimate:
+        """The plate pose in ``frame`` given the last one (``prior``, or None when lost).
+
+        A backend that can follows the plate from ``prior`` (fine stage only, in windows
+        predicted from it, sized by its uncertainty) and falls back to :meth:`localise` when
+        that fails; the result's ``path`` says which ran. This default always localises.
+        Raises LocaliseError with the reason."""
+        return await self.localise(frame, intrinsics)
 
     async def stop(self, category: StopCategory) -> None:
         """Nothing moves in a localiser."""

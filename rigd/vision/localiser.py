@@ -35,6 +35,7 @@ from rigd.errors import ConfigError, DeviceTimeout, LocaliseError
 from rigd.vision.detect import ContourDetector, Detection, Detector, OnnxDetector, to_grey
 from rigd.vision.pose import (
     PoseLimits,
+    PoseSolution,
     canonical_symmetry,
     check_plausible,
     match_targets,
@@ -49,10 +50,12 @@ from rigd.vision.subpixel import (
     centre_bias_px,
     distort_px,
     fit_photometric,
+    fit_photometric_many,
     imaged_circle,
     refine_target,
     undistort_px,
 )
+from rigd.vision.window import check_in_windows, predict_windows, recentre, window_margin_px
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,8 @@ class LocaliseResult:
     ``T_camera_plate`` (4×4, m); ``centres_px`` the image (distorted pixels) of each target's
     centre in plate-file order, perspective bias removed; ``reprojection_rms_px`` the RMS
     between those centres and the pose's projection; ``detections`` every coarse detection;
-    ``fits`` the fine-stage fit of each target in plate order; ``timing_ms`` per stage.
+    ``fits`` the fine-stage fit of each target in plate order; ``timing_ms`` per stage;
+    ``path`` and ``fallback_reason`` as in :class:`~rigd.devices.PoseEstimate`.
     """
 
     T_camera_plate: np.ndarray
@@ -71,6 +75,8 @@ class LocaliseResult:
     detections: list[Detection]
     fits: list[TargetFit]
     timing_ms: dict[str, float] = field(default_factory=dict)
+    path: str = "full"
+    fallback_reason: str = ""
 
 
 def check_image(image: Any, intrinsics: CameraIntrinsics) -> np.ndarray:
@@ -85,6 +91,30 @@ def check_image(image: Any, intrinsics: CameraIntrinsics) -> np.ndarray:
     if (w, h) != (intrinsics.width, intrinsics.height):
         raise LocaliseError(f"image is {w}×{h} px but the camera calibration is "
                             f"{intrinsics.width}×{intrinsics.height} px")
+    return grey
+
+
+def check_shape(image: Any, intrinsics: CameraIntrinsics) -> tuple[int, int]:
+    """(h, w) of ``image`` after the checks of :func:`check_image`, without converting it."""
+    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3):
+        return check_image(image, intrinsics).shape  # raises with the reason
+    if image.dtype != np.uint8 or (image.ndim == 3 and image.shape[2] not in (1, 3)):
+        return check_image(image, intrinsics).shape
+    h, w = image.shape[:2]
+    if (w, h) != (intrinsics.width, intrinsics.height):
+        raise LocaliseError(f"image is {w}×{h} px but the camera calibration is "
+                            f"{intrinsics.width}×{intrinsics.height} px")
+    return h, w
+
+
+def window_grey(image: np.ndarray, boxes: list[tuple[int, int, int, int]]) -> np.ndarray:
+    """A grey image of ``image``'s size, converted only inside ``boxes`` (zero elsewhere):
+    the windowed pass reads nothing else, and a whole 1280×720 conversion costs ~0.5 ms."""
+    if image.ndim == 2:
+        return image
+    grey = np.zeros(image.shape[:2], np.uint8)
+    for x0, y0, x1, y1 in boxes:
+        grey[y0:y1, x0:x1] = to_grey(image[y0:y1, x0:x1])
     return grey
 
 
@@ -103,8 +133,11 @@ class Pipeline:
     def __init__(self, plate: Plate, detector: Detector | None = None, *,
                  limits: PoseLimits | None = None, bias_iterations: int = 2,
                  max_size_mismatch: float = 0.3, edge_refine: bool = False,
-                 photometric: bool = True, fine_workers: int = 1) -> None:
+                 photometric: bool = True, fine_workers: int = 1,
+                 track_iterations: int = 4) -> None:
         self.plate = plate
+        #: Photometric iterations of the windowed pass (:meth:`track`), which starts closer.
+        self.track_iterations = track_iterations
         #: The fine stage refines the targets on this many threads; 1 (the default) runs them
         #: one after the other, which measured faster here: the photometric fit is partly
         #: pure Python and holds the GIL (2 threads: 0.76–0.91× the speed of 1).
@@ -174,15 +207,89 @@ class Pipeline:
         else:
             fits = [refine(i, j) for i, j in jobs]
         t3 = time.perf_counter()
-        obj = self.plate.points_m
         measured = np.array([f.centre_px for f in fits])
-        sol = solve_ippe(obj, measured, K)[0]
+        sol = solve_ippe(self.plate.points_m, measured, K)[0]
+        T, centres, rms, fits = self._pose(sol, measured, fits, K)
+        t4 = time.perf_counter()
+        return LocaliseResult(
+            T_camera_plate=T, centres_px=distort_px(centres, K, D),
+            reprojection_rms_px=rms, detections=dets, fits=fits,
+            timing_ms={"coarse": (t1 - t0) * 1e3, "match": (t2 - t1) * 1e3,
+                       "fine": (t3 - t2) * 1e3, "pose": (t4 - t3) * 1e3,
+                       "total": (t4 - t0) * 1e3})
+
+    def track(self, image: np.ndarray, intrinsics: CameraIntrinsics, T_prior: np.ndarray,
+              margin_px: float) -> LocaliseResult:
+        """The fine stage only, in windows predicted from ``T_prior`` (4×4) and ``margin_px``
+        wider than each predicted outline (:mod:`rigd.vision.window`); path ``"windowed"``.
+
+        Raises LocaliseError when a target is not where the prior says or the pose fails
+        the checks of :meth:`run`."""
+        t0 = time.perf_counter()
+        shape = check_shape(image, intrinsics)
+        K = np.asarray(intrinsics.K, np.float64)
+        D = np.asarray(intrinsics.D, np.float64)
+        T_prior = np.asarray(T_prior, np.float64)
+        windows = predict_windows(K, D, T_prior, self.plate, margin_px, shape)
+        grey = window_grey(image, [w.box for w in windows])
+        t1 = time.perf_counter()
+        conics = []
+        for i, win in enumerate(windows):
+            try:
+                conics.append(recentre(grey, win, K, D))
+            except LocaliseError as exc:
+                raise LocaliseError(f"target {i}: {exc}") from exc
+        pfs = fit_photometric_many(grey, conics, K, D, iterations=self.track_iterations,
+                                   tukey_from=max(self.track_iterations // 2, 1))
+        fits = [TargetFit(centre_px=pf.centre_px, ellipse=pf.ellipse,
+                          first_ellipse=((0.0, 0.0), (0.0, 0.0), 0.0),
+                          edges_px=np.zeros((0, 2)), fit_rms_px=pf.noise_grey,
+                          box=(float(w.box[0]), float(w.box[1]), float(w.box[2] - 1),
+                               float(w.box[3] - 1)))
+                for pf, w in zip(pfs, windows, strict=True)]
+        t2 = time.perf_counter()
+        measured = np.array([f.centre_px for f in fits])
+        sol = refine_lm(self.plate.points_m, measured, K, T_prior)
+        T, centres, rms, fits = self._pose(sol, measured, fits, K, edges=False)
+        check_in_windows(K, T, self.plate, windows, margin_px)
+        t3 = time.perf_counter()
+        return LocaliseResult(
+            T_camera_plate=T, centres_px=distort_px(centres, K, D),
+            reprojection_rms_px=rms, detections=[], fits=fits, path="windowed",
+            timing_ms={"window": (t1 - t0) * 1e3, "fine": (t2 - t1) * 1e3,
+                       "pose": (t3 - t2) * 1e3, "total": (t3 - t0) * 1e3})
+
+    def follow(self, image: np.ndarray, intrinsics: CameraIntrinsics,
+               T_prior: np.ndarray | None, margin_px: float) -> LocaliseResult:
+        """:meth:`track` from ``T_prior``, falling back to :meth:`run` (path ``"fallback"``,
+        with the reason) when that fails; :meth:`run` alone without a prior.
+
+        Raises LocaliseError when the full pipeline fails too (naming both reasons)."""
+        if T_prior is None:
+            return self.run(image, intrinsics)
+        try:
+            return self.track(image, intrinsics, T_prior, margin_px)
+        except LocaliseError as exc:
+            reason = str(exc)
+        try:
+            res = self.run(image, intrinsics)
+        except LocaliseError as exc:
+            raise LocaliseError(f"{exc} (and the windowed pass: {reason})") from exc
+        return replace(res, path="fallback", fallback_reason=reason)
+
+    def _pose(self, sol: PoseSolution, measured: np.ndarray, fits: list[TargetFit],
+              K: np.ndarray, *, edges: bool = True,
+              ) -> tuple[np.ndarray, np.ndarray, float, list[TargetFit]]:
+        """Bias-corrected refinement of ``sol`` on the ellipse centres ``measured`` (ideal
+        px, plate order), the canonical pose and the checks → (T, centres, rms, fits), the
+        last two permuted to the canonical pose's target order. Raises LocaliseError."""
+        obj = self.plate.points_m
         centres = measured
         for _ in range(self.bias_iterations):
             centres = measured - centre_bias_px(K, sol.T, obj[:, :2], self.plate.radius_m)
             sol = refine_lm(obj, centres, K, sol.T)
         rms = sol.rms_px
-        if self.edge_refine:
+        if self.edge_refine and edges:
             esol, _ = refine_on_edges([f.edges_px for f in fits], self.plate, K, sol.T)
             sol = esol
             centres = measured - centre_bias_px(K, sol.T, obj[:, :2], self.plate.radius_m)
@@ -192,13 +299,7 @@ class Pipeline:
         fits = [fits[k] for k in perm]
         check_plausible(T, rms, self.plate, self.limits)
         self._check_sizes(T, fits, K)
-        t4 = time.perf_counter()
-        return LocaliseResult(
-            T_camera_plate=T, centres_px=distort_px(centres, K, D),
-            reprojection_rms_px=rms, detections=dets, fits=fits,
-            timing_ms={"coarse": (t1 - t0) * 1e3, "match": (t2 - t1) * 1e3,
-                       "fine": (t3 - t2) * 1e3, "pose": (t4 - t3) * 1e3,
-                       "total": (t4 - t0) * 1e3})
+        return T, centres, rms, fits
 
     def _check_sizes(self, T: np.ndarray, fits: list[TargetFit], K: np.ndarray) -> None:
         """Each fitted ellipse must be about as large as the pose says the target appears."""
@@ -238,6 +339,11 @@ class MonoLocaliserSettings(DeviceSettings):
     onnx_threads: int = Field(default=2, ge=1, le=16)
     #: Threads of the fine stage (one target each at a time); see Pipeline.
     fine_workers: int = Field(default=1, ge=1, le=16)
+    #: Tracking (:meth:`MonoLocaliser.track`): each window reaches this far beyond the outline
+    #: the prior pose predicts (px), for the motion since the prior ...
+    track_margin_px: float = Field(default=12.0, ge=2, le=200)
+    #: ... plus this many of the prior's σ (``sigma_t_m``, ``sigma_r_rad``) seen at its range.
+    track_sigmas: float = Field(default=3.0, ge=0, le=10)
 
     @model_validator(mode="after")
     def _consistent(self) -> Self:
@@ -358,8 +464,30 @@ class MonoLocaliser(Localiser):
         Raises LocaliseError with the reason, DeviceTimeout on overrun."""
         res: LocaliseResult = await self._run("localisation", self.pipeline.run,
                                               self._image(frame), intrinsics)
+        return self._estimate(frame, res)
+
+    async def track(self, frame: Frame, intrinsics: CameraIntrinsics,
+                    prior: PoseEstimate | None) -> PoseEstimate:
+        """The pose in ``frame`` followed from ``prior`` (:meth:`Pipeline.follow`: windows
+        ``track_margin_px`` + ``track_sigmas`` σ of the prior wide, the full pipeline when that
+        fails or without a prior); ``path`` says which ran.
+
+        Raises LocaliseError with the reason, DeviceTimeout on overrun."""
+        T_prior, margin = None, self.s.track_margin_px
+        if prior is not None:
+            T_prior = np.asarray(prior.T_camera_plate, np.float64)
+            margin = window_margin_px(np.asarray(intrinsics.K, np.float64), T_prior,
+                                      self.pipeline.plate, base_px=self.s.track_margin_px,
+                                      sigma_t_m=prior.sigma_t_m, sigma_r_rad=prior.sigma_r_rad,
+                                      sigmas=self.s.track_sigmas)
+        res: LocaliseResult = await self._run("tracking", self.pipeline.follow,
+                                              self._image(frame), intrinsics, T_prior, margin)
+        return self._estimate(frame, res)
+
+    @staticmethod
+    def _estimate(frame: Frame, res: LocaliseResult) -> PoseEstimate:
         return PoseEstimate(
             t=frame.t, T_camera_plate=res.T_camera_plate,
             reprojection_rms_px=res.reprojection_rms_px,
             centres_px=tuple((float(u), float(v)) for u, v in res.centres_px),
-            frame_seq=frame.seq)
+            frame_seq=frame.seq, path=res.path, fallback_reason=res.fallback_reason)

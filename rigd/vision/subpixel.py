@@ -21,6 +21,7 @@ Units: pixels (OpenCV convention: integer coordinates are pixel centres); metres
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -162,6 +163,29 @@ def undistort_px(pts: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
         return np.zeros((0, 2))
     src = np.ascontiguousarray(pts, np.float64).reshape(-1, 1, 2)
     return cv2.undistortPoints(src, K, D, None, None, K, _UNDISTORT_CRITERIA).reshape(-1, 2)
+
+
+@lru_cache(maxsize=4)
+def _undistort_map(shape: tuple[int, int], kb: bytes, db: bytes) -> np.ndarray:
+    """Ideal pixel coordinates (H×W×2) of every pixel of an image of ``shape`` (h, w)."""
+    h, w = shape
+    K = np.frombuffer(kb, np.float64).reshape(3, 3)
+    D = np.frombuffer(db, np.float64)
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    out = undistort_px(np.stack([u.ravel(), v.ravel()], axis=1), K, D).reshape(h, w, 2)
+    out.setflags(write=False)
+    return out
+
+
+def undistort_pixels(pix: np.ndarray, K: np.ndarray, D: np.ndarray,
+                     shape: tuple[int, int]) -> np.ndarray:
+    """Integer pixels ``pix`` (N×2, (u, v)) of an image of ``shape`` (h, w) → ideal pixel
+    points (N×2): the same figures as :func:`undistort_px`, looked up in a map computed once
+    per camera (about 0.5 s, 15 MB at 1280×720) instead of iterated per call."""
+    m = _undistort_map((int(shape[0]), int(shape[1])),
+                       np.ascontiguousarray(K, np.float64).tobytes(),
+                       np.ascontiguousarray(D, np.float64).ravel().tobytes())
+    return np.take(m.reshape(-1, 2), pix[:, 1] * int(shape[1]) + pix[:, 0], axis=0)
 
 
 def distort_px(pts: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
@@ -434,7 +458,7 @@ def _conic_to_centre_form(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def fit_photometric(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.ndarray, *,
                     blur0_px: float = 1.0, iterations: int = 6, band_sigmas: float = 3.5,
-                    robust: float = 4.685) -> PhotometricFit:
+                    robust: float = 4.685, tukey_from: int = 3) -> PhotometricFit:
     """Maximum-likelihood refinement of one target's ellipse on the grey values themselves.
 
     Every pixel within ``band_sigmas`` blur σ of the ellipse ``C0`` (ideal px of ``K``) is
@@ -443,21 +467,66 @@ def fit_photometric(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.ndarr
     pixel's ideal position to the ellipse, dark and light levels ``a``, ``b``, blur ``s``
     (Gaussian σ including the pixel's area) and relative gradient ``g``; Gauss–Newton on all
     of them (10 parameters), robustly weighted against
-    flakes, streaks and speckle (Huber, then from the fourth iteration Tukey's biweight, both
-    at ``robust`` × the residuals' robust σ; ``robust = 0`` turns the weighting off).
+    flakes, streaks and speckle (Huber, then from iteration ``tukey_from`` (counted from 0)
+    Tukey's biweight, both at ``robust`` × the residuals' robust σ; ``robust = 0`` turns the
+    weighting off). Started close (the windowed pass), fewer iterations do as well.
     Unlike sub-pixel edge points, this uses every pixel of the edge profile with its proper
     weight, and the profile's width is estimated rather than assumed, so it needs no
     blur-factor correction; the Sampson distance's distortion of the profile is point-symmetric
     about the centre and so leaves the centre unbiased. Raises LocaliseError if the fit fails.
     """
+    band = _photometric_band(grey, np.asarray(C0, np.float64), K, D, blur0_px, band_sigmas)
+    return _photometric_solve([band], iterations, robust, tukey_from, [""])[0]
+
+
+def fit_photometric_many(grey: np.ndarray, conics: Sequence[np.ndarray], K: np.ndarray,
+                         D: np.ndarray, *, blur0_px: float = 1.0, iterations: int = 6,
+                         band_sigmas: float = 3.5, robust: float = 4.685,
+                         tukey_from: int = 3) -> list[PhotometricFit]:
+    """:func:`fit_photometric` of several ellipses at once (the same figures): each target's
+    fit is its own, but the Gauss–Newton iterations run on all their pixels together, which
+    costs about a third of fitting them one by one (the arrays are short and numpy's
+    per-operation overhead dominates). Raises LocaliseError naming the target (its index in
+    ``conics``) for the first fit that fails."""
+    bands = []
+    for k, C0 in enumerate(conics):
+        try:
+            bands.append(_photometric_band(grey, np.asarray(C0, np.float64), K, D,
+                                           blur0_px, band_sigmas))
+        except LocaliseError as exc:
+            raise LocaliseError(f"target {k}: {exc}") from exc
+    return _photometric_solve(bands, iterations, robust, tukey_from,
+                              [f"target {k}: " for k in range(len(bands))])
+
+
+@dataclass
+class _Band:
+    """One target's pixels set up for the photometric fit: the initial centre ``c`` (ideal
+    px), the length unit ``R0`` (px), the pixels' ideal coordinates ``X`` about ``c`` in R0
+    units, their grey values, and the initial parameters (centre offset 2, A 3, a, b, log s,
+    gradient 2)."""
+
+    c: np.ndarray
+    R0: float
+    X: np.ndarray
+    vals: np.ndarray
+    params: np.ndarray
+
+
+def _photometric_band(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.ndarray,
+                      blur0_px: float, band_sigmas: float) -> _Band:
+    """The pixels within ``band_sigmas`` blur σ of ``C0`` and the fit's starting point."""
     h, w = grey.shape[:2]
-    c, A = _conic_to_centre_form(np.asarray(C0, np.float64))
+    c, A = _conic_to_centre_form(C0)
     ev = np.linalg.eigvalsh(A)
     if ev[0] <= 0:
         raise LocaliseError("conic is not an ellipse")
     R0 = float(1.0 / math.sqrt(ev[0]))  # semi-major axis: the local length unit
     margin = band_sigmas * max(blur0_px, 1.0) + 2.0
-    cd = distort_px(c[None], K, D)[0]
+    # one projection gives the centre and the local affine model of the distortion
+    e = 2.0
+    cj = distort_px(np.array([c, c + np.array([e, 0.0]), c + np.array([0.0, e])]), K, D)
+    cd = cj[0]
     rr = R0 + margin + 2.0
     x0, x1 = max(int(cd[0] - rr), 0), min(int(cd[0] + rr) + 2, w)
     y0, y1 = max(int(cd[1] - rr), 0), min(int(cd[1] + rr) + 2, h)
@@ -467,22 +536,20 @@ def fit_photometric(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.ndarr
     pix = np.stack([uu.ravel(), vv.ravel()], axis=1)
     # preselect the band through the local affine model of the distortion (generous margin),
     # then undistort only those pixels exactly
-    e = 2.0
-    cj = distort_px(np.array([c, c + np.array([e, 0.0]), c + np.array([0.0, e])]), K, D)
     Jd = np.column_stack([cj[1] - cj[0], cj[2] - cj[0]]) / e
     approx = (pix - cj[0]) @ np.linalg.inv(Jd).T + c
     za = (approx - c) / R0
     qa = za @ (A * R0 * R0)
-    da = (np.sum(za * qa, axis=1) - 1.0) / np.maximum(2.0 * np.hypot(qa[:, 0], qa[:, 1]),
+    da = (np.sum(za * qa, axis=1) - 1.0) / np.maximum(2.0 * _norm2(qa[:, 0], qa[:, 1]),
                                                       1e-12) * R0
     pix = pix[np.abs(da) <= margin + 1.5]
-    und = undistort_px(pix.astype(np.float64), K, D)
+    und = undistort_pixels(pix, K, D, (h, w))
     # local coordinates in units of R0 about the initial centre
     z0 = (und - c) / R0
     An = A * R0 * R0
     q = z0 @ An
     F = np.sum(z0 * q, axis=1) - 1.0
-    G = 2.0 * np.hypot(q[:, 0], q[:, 1])
+    G = 2.0 * _norm2(q[:, 0], q[:, 1])
     d0 = F / np.maximum(G, 1e-12) * R0
     sel = np.abs(d0) <= margin
     if sel.sum() < 30:
@@ -491,73 +558,111 @@ def fit_photometric(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.ndarr
     vals = np.asarray(grey[pix[sel, 1], pix[sel, 0]], np.float64)
     d0 = d0[sel]
     inner, outer = d0 < -1.5, d0 > 1.5
-    a = float(np.median(vals[inner])) if inner.sum() >= 5 else float(vals.min())
-    b = float(np.median(vals[outer])) if outer.sum() >= 5 else float(vals.max())
-    xm = X.mean(axis=0)
-    Xc = X - xm
-    # parameters: centre offset (2, R0 units), A (3), a, b, log s (s in R0 units), g (2)
-    p = np.array([0.0, 0.0, An[0, 0], An[0, 1], An[1, 1]])
+    a = _median(vals[inner]) if inner.sum() >= 5 else float(vals.min())
+    b = _median(vals[outer]) if outer.sum() >= 5 else float(vals.max())
     ls = math.log(max(blur0_px, 0.3) / R0)
-    g = np.zeros(2)  # relative illumination gradient (per R0, along u, v)
+    params = np.array([0.0, 0.0, An[0, 0], An[0, 1], An[1, 1], a, b, ls, 0.0, 0.0])
+    return _Band(c=c, R0=R0, X=X, vals=vals, params=params)
+
+
+def _photometric_solve(bands: list[_Band], iterations: int, robust: float, tukey_from: int,
+                       labels: Sequence[str]) -> list[PhotometricFit]:
+    """Gauss–Newton of every band's model at once (see :func:`fit_photometric`); each band
+    stops on its own when its centre step is below 1e-6 R0. Errors start with the band's
+    label."""
+    n = len(bands)
+    if n == 0:
+        return []
+    counts = [len(b.vals) for b in bands]
+    ends = np.cumsum(counts)
+    segs = [slice(int(e - c), int(e)) for c, e in zip(counts, ends, strict=True)]
+    tid = np.repeat(np.arange(n), counts)
+    X = np.concatenate([b.X for b in bands])
+    vals = np.concatenate([b.vals for b in bands])
+    Xc = X - np.concatenate([np.broadcast_to(b.X.mean(axis=0), b.X.shape) for b in bands])
+    P = np.stack([b.params for b in bands])  # per band: cx cy A11 A12 A22 a b log s g0 g1
+    active = np.ones(n, bool)
+    Hs = [np.eye(10) for _ in range(n)]
+    sigmas = np.ones(n)
     wts = np.ones(len(vals))
-    H = np.eye(10)
-    sigma = 1.0
     for it in range(iterations):
-        z = X - p[:2]
-        qx = p[2] * z[:, 0] + p[3] * z[:, 1]
-        qy = p[3] * z[:, 0] + p[4] * z[:, 1]
+        pp = np.take(P, tid, axis=0)
+        z = X - pp[:, :2]
+        p2, p3, p4 = pp[:, 2], pp[:, 3], pp[:, 4]
+        qx = p2 * z[:, 0] + p3 * z[:, 1]
+        qy = p3 * z[:, 0] + p4 * z[:, 1]
         F = z[:, 0] * qx + z[:, 1] * qy - 1.0
-        qn = np.maximum(np.hypot(qx, qy), 1e-12)
-        G = 2.0 * qn
-        d = F / G
-        s = math.exp(ls)
+        qn = np.maximum(_norm2(qx, qy), 1e-12)
+        d = F / (2.0 * qn)
+        s = np.exp(pp[:, 7])
         t = d / s
-        Phi = 0.5 * (1.0 + _erf(t / math.sqrt(2.0)))
+        Phi = _ndtr(t)
         phi = np.exp(-0.5 * t * t) * (1.0 / math.sqrt(2.0 * math.pi))
-        light_f = 1.0 + g[0] * Xc[:, 0] + g[1] * Xc[:, 1]
+        light_f = 1.0 + pp[:, 8] * Xc[:, 0] + pp[:, 9] * Xc[:, 1]
+        a, b = pp[:, 5], pp[:, 6]
         base = a + (b - a) * Phi
         res = vals - base * light_f
-        # ∂d/∂θ = ∂F/∂θ / G − F ∂G/∂θ / G²,  G = 2|q|, q = A z
-        fg = F / (G * G)
-        # centre: ∂F/∂c = −2q, ∂|q|/∂c = −A q / |q|
-        aqx = p[2] * qx + p[3] * qy
-        aqy = p[3] * qx + p[4] * qy
-        dcx = -2.0 * qx / G + fg * 2.0 * aqx / qn
-        dcy = -2.0 * qy / G + fg * 2.0 * aqy / qn
-        d11 = z[:, 0] ** 2 / G - fg * 2.0 * qx * z[:, 0] / qn
-        d12 = 2.0 * z[:, 0] * z[:, 1] / G - fg * 2.0 * (qx * z[:, 1] + qy * z[:, 0]) / qn
-        d22 = z[:, 1] ** 2 / G - fg * 2.0 * qy * z[:, 1] / qn
+        # ∂d/∂θ = ∂F/∂θ / G − F ∂G/∂θ / G²,  G = 2|q|, q = A z; with u = 1/|q| and
+        # w = 2F/(G²|q|): centre (∂F/∂c = −2q, ∂|q|/∂c = −A q/|q|): −q u + w A q;
+        # A's entries: (z zᵀ) u/2 − w (q zᵀ) (symmetrised for the off-diagonal)
+        u = 1.0 / qn
+        wq = F * u * u * u * 0.5
+        aqx = p2 * qx + p3 * qy
+        aqy = p3 * qx + p4 * qy
+        J = np.empty((10, len(vals)))
         dm = (b - a) * phi / s * light_f
-        J = np.column_stack([dcx * dm, dcy * dm, d11 * dm, d12 * dm, d22 * dm,
-                             (1.0 - Phi) * light_f, Phi * light_f, -dm * d,
-                             base * Xc[:, 0], base * Xc[:, 1]])
-        sigma = max(1.4826 * float(np.median(np.abs(res))), 1e-3)
+        z0, z1 = z[:, 0], z[:, 1]
+        hu = 0.5 * u
+        J[0] = (wq * aqx - qx * u) * dm
+        J[1] = (wq * aqy - qy * u) * dm
+        J[2] = (z0 * (z0 * hu - wq * qx)) * dm
+        J[3] = (z0 * z1 * u - wq * (qx * z1 + qy * z0)) * dm
+        J[4] = (z1 * (z1 * hu - wq * qy)) * dm
+        J[5] = (1.0 - Phi) * light_f
+        J[6] = Phi * light_f
+        J[7] = -dm * d
+        J[8] = base * Xc[:, 0]
+        J[9] = base * Xc[:, 1]
+        absres = np.abs(res)
+        for k, sg in enumerate(segs):
+            if active[k]:
+                sigmas[k] = max(1.4826 * _median(absres[sg]), 1e-3)
         if robust > 0 and it > 0:
-            e = np.abs(res) / (robust * sigma)
-            if it >= 3:
+            e = absres / (robust * sigmas[tid])
+            if it >= tukey_from:
                 wts = np.where(e < 1.0, (1.0 - e * e) ** 2, 0.0)
             else:
                 wts = np.where(e <= 1.0, 1.0, 1.0 / np.maximum(e, 1e-12))
-        Jw = J * wts[:, None]
-        H = Jw.T @ J
-        try:
-            step = np.linalg.solve(H + np.diag(np.diag(H)) * 1e-9, Jw.T @ res)
-        except np.linalg.LinAlgError as exc:
-            raise LocaliseError("photometric fit is singular") from exc
-        if not np.all(np.isfinite(step)):
-            raise LocaliseError("photometric fit diverged")
-        step[7] = float(np.clip(step[7], -0.5, 0.5))
-        p += step[:5]
-        a += float(step[5])
-        b += float(step[6])
-        ls += float(step[7])
-        g += step[8:]
-        if abs(step[0]) + abs(step[1]) < 1e-6 and it > 0:
+        Jw = J * wts
+        for k, sg in enumerate(segs):
+            if not active[k]:
+                continue
+            H = Jw[:, sg] @ J[:, sg].T
+            Hs[k] = H
+            try:
+                step = np.linalg.solve(H + np.diag(np.diag(H)) * 1e-9, Jw[:, sg] @ res[sg])
+            except np.linalg.LinAlgError as exc:
+                raise LocaliseError(f"{labels[k]}photometric fit is singular") from exc
+            if not np.all(np.isfinite(step)):
+                raise LocaliseError(f"{labels[k]}photometric fit diverged")
+            step[7] = float(np.clip(step[7], -0.5, 0.5))
+            P[k] += step
+            if abs(step[0]) + abs(step[1]) < 1e-6 and it > 0:
+                active[k] = False
+        if not active.any():
             break
+    return [_photometric_result(labels[k], band, P[k], Hs[k], float(sigmas[k]))
+            for k, band in enumerate(bands)]
+
+
+def _photometric_result(label: str, band: _Band, p: np.ndarray, H: np.ndarray,
+                        sigma: float) -> PhotometricFit:
+    """The fit of one band from its final parameters. Raises LocaliseError."""
     An = np.array([[p[2], p[3]], [p[3], p[4]]])
+    a, b, R0 = float(p[5]), float(p[6]), band.R0
     if np.linalg.eigvalsh(An)[0] <= 0 or not b > a:
-        raise LocaliseError("photometric fit found no dark ellipse")
-    centre = c + p[:2] * R0
+        raise LocaliseError(f"{label}photometric fit found no dark ellipse")
+    centre = band.c + p[:2] * R0
     A_px = An / (R0 * R0)
     Cm = np.block([[A_px, (-A_px @ centre)[:, None]],
                    [(-A_px @ centre)[None, :], np.array([[float(centre @ A_px @ centre) - 1]])]])
@@ -567,12 +672,27 @@ def fit_photometric(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.ndarr
         cov = np.full((2, 2), np.nan)
     return PhotometricFit(centre_px=(float(centre[0]), float(centre[1])),
                           ellipse=Ellipse(Cm / np.linalg.norm(Cm)), cov_px2=cov,
-                          dark_grey=a, light_grey=b, blur_px=math.exp(ls) * R0,
-                          noise_grey=sigma, n_pixels=len(vals))
+                          dark_grey=a, light_grey=b, blur_px=math.exp(float(p[7])) * R0,
+                          noise_grey=sigma, n_pixels=len(band.vals))
 
 
-def _erf(x: np.ndarray) -> np.ndarray:
-    """Vectorised error function (scipy's, imported lazily)."""
-    from scipy.special import erf
+def _norm2(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """√(x² + y²) elementwise: ``np.hypot`` is ~5× slower, and no value here nears overflow."""
+    return np.asarray(np.sqrt(x * x + y * y))
 
-    return np.asarray(erf(x))
+
+def _median(x: np.ndarray) -> float:
+    """``np.median`` of a 1-D array, by one partition (np.median's overhead is ~5×)."""
+    n = len(x)
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    part = np.partition(x, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2)
+
+
+def _ndtr(x: np.ndarray) -> np.ndarray:
+    """Standard normal CDF Φ, vectorised (scipy's, imported lazily)."""
+    from scipy.special import ndtr
+
+    return np.asarray(ndtr(x))

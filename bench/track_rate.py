@@ -1,0 +1,176 @@
+"""Tracking frame rate of the monocular localiser: full pipeline against the windowed pass.
+
+Renders ``--sequences`` moving sequences (1280×720, the simulated camera and plate; each from
+a base pose drawn as ``bench/localise.py`` draws its scenes, distance 0.5–1.5 m, tilt ≤ 40°)
+of ``--frames`` frames at ``--fps``, the plate moving as a berthed ship does: heave ±40 mm
+over 6 s, sway ±15 mm over 9 s, surge ±10 mm over 11 s, roll ±1° over 7 s, pitch ±0.7° over
+8 s. On every frame it runs, single-threaded (OpenMP, BLAS and OpenCV held to one thread):
+
+* full: :meth:`Pipeline.run` (coarse detection, matching, fine stage, pose);
+* windowed: :meth:`Pipeline.follow` from the previous windowed result (the first frame of a
+  sequence, and any frame after a miss, runs the full pipeline).
+
+It prints the median time per frame (wall clock and CPU time of this process, ms) and the
+frames/s they make, the ratio of the two paths, how often each path ran, and the pose error
+of both against the truth (translation of the plate origin mm, rotation degrees: median, p95,
+max). A LocaliseError counts as a miss. The machine may be shared: read the CPU-time figures.
+
+    python bench/track_rate.py --sequences 3 --frames 60
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"  # before numpy is imported: one core
+
+import argparse  # noqa: E402
+import math  # noqa: E402
+import signal  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass, field, replace  # noqa: E402
+from types import FrameType  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from rigd.calibration.camera import SIM_CAMERA_FILE, load_camera_info  # noqa: E402
+from rigd.calibration.plate import SIM_PLATE_FILE, load_plate  # noqa: E402
+from rigd.errors import LocaliseError  # noqa: E402
+from rigd.mocks.render import random_scene, render_scene, rotation  # noqa: E402
+from rigd.vision.localiser import LocaliseResult, Pipeline  # noqa: E402
+
+#: (axis in the camera frame, amplitude m or rad, period s) of each motion component.
+TRANSLATIONS = ((np.array([0.0, -1.0, 0.0]), 0.040, 6.0), (np.array([1.0, 0.0, 0.0]), 0.015, 9.0),
+                (np.array([0.0, 0.0, 1.0]), 0.010, 11.0))
+ROTATIONS = ((np.array([1.0, 0.0, 0.0]), math.radians(1.0), 7.0),
+             (np.array([0.0, 1.0, 0.0]), math.radians(0.7), 8.0))
+#: Window margin (px) for the motion between frames.
+MARGIN_PX = 12.0
+
+
+def moving_pose(T0: np.ndarray, t_s: float, phase: float) -> np.ndarray:
+    """``T0`` (T_camera_plate) displaced by the berth motion at time ``t_s``."""
+    T = T0.copy()
+    for k, (axis, amp, period) in enumerate(TRANSLATIONS):
+        T[:3, 3] += axis * amp * math.sin(2 * math.pi * t_s / period + phase * (k + 1))
+    R = np.eye(3)
+    for k, (axis, amp, period) in enumerate(ROTATIONS):
+        R = rotation(axis, amp * math.sin(2 * math.pi * t_s / period + phase * (k + 2))) @ R
+    T[:3, :3] = T0[:3, :3] @ R
+    return T
+
+
+def pose_errors(T: np.ndarray, G: np.ndarray) -> tuple[float, float]:
+    """(translation error m, rotation error rad) of T against ground truth G."""
+    dt = float(np.linalg.norm(T[:3, 3] - G[:3, 3]))
+    dR = T[:3, :3].T @ G[:3, :3]
+    return dt, math.acos(float(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+
+
+@dataclass
+class PathStats:
+    """Times and errors of one path."""
+
+    wall_ms: list[float] = field(default_factory=list)
+    cpu_ms: list[float] = field(default_factory=list)
+    err_m: list[float] = field(default_factory=list)
+    err_rad: list[float] = field(default_factory=list)
+    misses: int = 0
+
+    def time(self, fn: object, *args: object) -> LocaliseResult | None:
+        """Run ``fn(*args)``, record its time; None (a miss) on LocaliseError."""
+        w0, c0 = time.perf_counter(), time.process_time()
+        try:
+            res = fn(*args)  # type: ignore[operator]
+        except LocaliseError:
+            res = None
+            self.misses += 1
+        self.wall_ms.append((time.perf_counter() - w0) * 1e3)
+        self.cpu_ms.append((time.process_time() - c0) * 1e3)
+        assert res is None or isinstance(res, LocaliseResult)
+        return res
+
+    def error(self, res: LocaliseResult | None, G: np.ndarray) -> None:
+        if res is not None:
+            dt, dr = pose_errors(res.T_camera_plate, G)
+            self.err_m.append(dt)
+            self.err_rad.append(dr)
+
+    def row(self, name: str) -> str:
+        w, c = float(np.median(self.wall_ms)), float(np.median(self.cpu_ms))
+        t = np.asarray(self.err_m) * 1e3
+        r = np.degrees(np.asarray(self.err_rad))
+        err = (f"{np.median(t):6.3f} {np.percentile(t, 95):6.3f} {t.max():6.3f} | "
+               f"{np.median(r):6.3f} {np.percentile(r, 95):6.3f} {r.max():6.3f}"
+               if len(t) else "-")
+        return (f"{name:9} {w:8.2f} {1000 / w:7.0f} {c:8.2f} {1000 / c:7.0f} "
+                f"{self.misses:6d} | {err}")
+
+
+def on_signal(signum: int, _frame: FrameType | None) -> None:
+    raise SystemExit(128 + signum)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the benchmark; returns the exit status."""
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sequences", type=int, default=3)
+    ap.add_argument("--frames", type=int, default=60, help="frames per sequence")
+    ap.add_argument("--fps", type=float, default=30.0, help="camera frame rate")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args(argv)
+    if args.sequences < 1 or args.frames < 2 or args.fps <= 0:
+        ap.error("need --sequences >= 1, --frames >= 2, --fps > 0")
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    cv2.setNumThreads(1)
+    intr = load_camera_info(SIM_CAMERA_FILE)
+    plate = load_plate(SIM_PLATE_FILE)
+    pipe = Pipeline(plate)
+    rng = np.random.default_rng(args.seed)
+    full, win = PathStats(), PathStats()
+    paths: dict[str, int] = {}
+    t_start = time.perf_counter()
+    for _ in range(args.sequences):
+        base = random_scene(rng, intr, plate, weather="clear", fresh_noise=False)
+        phase = float(rng.uniform(0, 2 * math.pi))
+        prior: np.ndarray | None = None
+        for k in range(args.frames):
+            T = moving_pose(base.T_camera_plate, k / args.fps, phase)
+            view = render_scene(intr, plate, replace(base, T_camera_plate=T,
+                                                     seed=int(rng.integers(2**31))))
+            if k == 0:
+                pipe.run(view.image, intr)  # warm the caches (undistortion map, imports)
+            res_f = full.time(pipe.run, view.image, intr)
+            full.error(res_f, view.T_camera_plate)
+            res_w = win.time(pipe.follow, view.image, intr, prior, MARGIN_PX)
+            win.error(res_w, view.T_camera_plate)
+            if res_w is not None:
+                paths[res_w.path] = paths.get(res_w.path, 0) + 1
+            prior = None if res_w is None else res_w.T_camera_plate
+    elapsed = time.perf_counter() - t_start
+    n = args.sequences * args.frames
+    print(f"rigd tracking benchmark: {args.sequences} sequences × {args.frames} frames at "
+          f"{args.fps:g} frames/s, 1280×720, one thread, {elapsed:.0f} s")
+    print("times: median per frame; errors: translation mm, rotation deg (median p95 max)\n")
+    hdr = (f"{'path':9} {'wall ms':>8} {'fps':>7} {'cpu ms':>8} {'fps':>7} {'misses':>6} | "
+           f"{'trans mm':>20} | {'rot deg':>20}")
+    print(hdr)
+    print("-" * len(hdr))
+    print(full.row("full"))
+    print(win.row("windowed"))
+    ratio = float(np.median(full.cpu_ms)) / float(np.median(win.cpu_ms))
+    print(f"\nwindowed vs full: {ratio:.2f}× faster (CPU time); paths over {n} frames: "
+          + ", ".join(f"{k} {v}" for k, v in sorted(paths.items())))
+    fps = 1000 / float(np.median(win.cpu_ms))
+    print(f"target ≥ 60 frames/s while tracking: {'met' if fps >= 60 else 'NOT met'} "
+          f"({fps:.0f} frames/s by CPU time, {1000 / float(np.median(win.wall_ms)):.0f} by "
+          "wall clock)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
