@@ -134,7 +134,7 @@ class Pipeline:
                  limits: PoseLimits | None = None, bias_iterations: int = 2,
                  max_size_mismatch: float = 0.3, edge_refine: bool = False,
                  photometric: bool = True, fine_workers: int = 1,
-                 track_iterations: int = 4) -> None:
+                 track_iterations: int = 3) -> None:
         self.plate = plate
         #: Photometric iterations of the windowed pass (:meth:`track`), which starts closer.
         self.track_iterations = track_iterations
@@ -188,10 +188,12 @@ class Pipeline:
         match = match_targets(rough, [d.diameter_px for d in dets], self.plate, K,
                               max_tilt_rad=self.limits.max_tilt_rad)
         t2 = time.perf_counter()
+        threaded = self.fine_workers > 1
+
         def refine(i: int, j: int) -> TargetFit:
             try:
                 fit = refine_target(grey, dets[j].box, K, D)
-                if self.photometric:
+                if self.photometric and threaded:
                     pf = fit_photometric(grey, fit.ellipse.C, K, D)
                     fit = replace(fit, centre_px=pf.centre_px, ellipse=pf.ellipse)
                 return fit
@@ -199,13 +201,17 @@ class Pipeline:
                 raise LocaliseError(f"target {i}: {exc}") from exc
 
         jobs = list(enumerate(match.detections))
-        if self.fine_workers > 1 and len(jobs) > 1:
+        if threaded and len(jobs) > 1:
             if self._pool is None:
                 self._pool = concurrent.futures.ThreadPoolExecutor(
                     self.fine_workers, thread_name_prefix="vision-fine")
             fits = list(self._pool.map(lambda ij: refine(*ij), jobs))
         else:
             fits = [refine(i, j) for i, j in jobs]
+            if self.photometric:  # all targets in one pass: the same figures, faster
+                pfs = fit_photometric_many(grey, [f.ellipse.C for f in fits], K, D)
+                fits = [replace(f, centre_px=pf.centre_px, ellipse=pf.ellipse)
+                        for f, pf in zip(fits, pfs, strict=True)]
         t3 = time.perf_counter()
         measured = np.array([f.centre_px for f in fits])
         sol = solve_ippe(self.plate.points_m, measured, K)[0]
