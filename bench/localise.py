@@ -10,12 +10,18 @@ distractor circles) and runs on each image:
 * baseline: global Otsu threshold, contours, ``cv2.fitEllipse`` centres, the same choice of
   which blobs are the targets, ``cv2.solvePnP(..., SOLVEPNP_IPPE)`` with the distortion.
 
-It prints, per weather and overall, the detection rate, the translation error of the plate
-origin (median, p95, max; mm), the rotation error (median, p95, max; degrees) and the median
-time of each stage (ms). A pose more than 10 mm off counts as a wrong detection (not in the
-error statistics). Timing is wall-clock on this machine: read medians, not single frames.
+Then ``--hard`` scenes per harbour-light condition (:func:`rigd.mocks.render.hard_scene`,
+1.2–2.6 m, tilt ≤ 55°: ``glare`` a saturating highlight over a target's edge, ``blur`` linear
+motion blur 3–8 px, ``sun`` a 3–6× illumination gradient, ``far`` 2–3 m, tilt ≤ 60°, clear
+or fog), each its own row (``--hard 0`` skips them).
 
-    python bench/localise.py --scenes 240 --seed 1
+It prints, per weather, per condition and overall, the detection rate, the translation error
+of the plate origin (median, p95, max; mm), the rotation error (median, p95, max; degrees)
+and the median time of each stage (ms). A pose more than 10 mm off counts as a wrong
+detection (not in the error statistics). Timing is wall-clock on this machine: read
+medians, not single frames.
+
+    python bench/localise.py --scenes 240 --hard 60 --seed 1
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ from rigd.calibration.camera import SIM_CAMERA_FILE, load_camera_info
 from rigd.calibration.plate import SIM_PLATE_FILE, Plate, load_plate
 from rigd.devices import CameraIntrinsics
 from rigd.errors import LocaliseError
-from rigd.mocks.render import WEATHERS, random_scene, render_scene
+from rigd.mocks.render import HARD_CONDITIONS, WEATHERS, hard_scene, random_scene, render_scene
 from rigd.vision.detect import Detection
 from rigd.vision.localiser import Pipeline
 from rigd.vision.pose import canonical_symmetry, match_targets, to_T
@@ -127,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", type=int, default=240, help="number of scenes (≥ 200 asked)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--hard", type=int, default=30,
+                    help="scenes per harbour-light condition (0: none)")
     ap.add_argument("--edge-refine", action="store_true",
                     help="rigd with the optional edge refinement stage")
     args = ap.parse_args(argv)
@@ -135,24 +143,32 @@ def main(argv: list[str] | None = None) -> int:
     plate = load_plate(SIM_PLATE_FILE)
     pipe = Pipeline(plate, edge_refine=args.edge_refine)
     rng = np.random.default_rng(args.seed)
-    ours: dict[str, Tally] = {w: Tally() for w in (*WEATHERS, "all")}
-    base: dict[str, Tally] = {w: Tally() for w in (*WEATHERS, "all")}
+    rows = (*WEATHERS, "all", *HARD_CONDITIONS, "hard")
+    ours: dict[str, Tally] = {w: Tally() for w in rows}
+    base: dict[str, Tally] = {w: Tally() for w in rows}
     timing: dict[str, list[float]] = {}
+    hard_ms: list[float] = []
     fails: dict[str, int] = {}
     t_start = time.perf_counter()
-    for i in range(args.scenes):
-        spec = random_scene(rng, intr, plate, weather=WEATHERS[i % len(WEATHERS)])
+    scenes = [(WEATHERS[i % len(WEATHERS)], "all") for i in range(args.scenes)]
+    scenes += [(c, "hard") for _ in range(max(args.hard, 0)) for c in HARD_CONDITIONS]
+    for row, group in scenes:
+        spec = (random_scene(rng, intr, plate, weather=row) if group == "all"
+                else hard_scene(rng, intr, plate, row))
         view = render_scene(intr, plate, replace(spec, fresh_noise=True))
         G = view.T_camera_plate
         T: np.ndarray | None
         try:
             res = pipe.run(view.image, intr)
             T = res.T_camera_plate
-            for k, v in res.timing_ms.items():
-                timing.setdefault(k, []).append(v)
+            if group == "all":
+                for k, v in res.timing_ms.items():
+                    timing.setdefault(k, []).append(v)
+            else:
+                hard_ms.append(res.timing_ms["total"])
         except LocaliseError as exc:
             T = None
-            key = str(exc).split("(")[0][:60]
+            key = f"{row}: " + str(exc).split("(")[0][:60].strip()
             fails[key] = fails.get(key, 0) + 1
         t0 = time.perf_counter()
         Tb: np.ndarray | None
@@ -160,20 +176,25 @@ def main(argv: list[str] | None = None) -> int:
             Tb = baseline(view.image, intr, plate)
         except LocaliseError:
             Tb = None
-        timing.setdefault("baseline", []).append((time.perf_counter() - t0) * 1e3)
-        for w in (spec.weather, "all"):
+        if group == "all":
+            timing.setdefault("baseline", []).append((time.perf_counter() - t0) * 1e3)
+        for w in (row, group):
             ours[w].add(T, G)
             base[w].add(Tb, G)
     elapsed = time.perf_counter() - t_start
 
-    print(f"rigd localise benchmark: {args.scenes} scenes, seed {args.seed}, "
-          f"1280×720, {elapsed:.0f} s")
+    print(f"rigd localise benchmark: {args.scenes} scenes + {args.hard} per hard condition, "
+          f"seed {args.seed}, 1280×720, {elapsed:.0f} s")
     print("translation of the plate origin in mm, rotation in degrees: median p95 max\n")
     hdr = f"{'weather':9} {'n':>4} | {'rigd det':>9} {'trans mm':>20} {'rot deg':>18} | " \
           f"{'base det':>9} {'trans mm':>20} {'rot deg':>18}"
     print(hdr)
     print("-" * len(hdr))
-    for w in (*WEATHERS, "all"):
+    for w in rows:
+        if ours[w].n == 0:
+            continue
+        if w == HARD_CONDITIONS[0]:
+            print("-" * len(hdr))
         o, b = ours[w].stats(), base[w].stats()
         print(f"{w:9} {ours[w].n:4d} | {o[0]:>9} {o[1]:>20} {o[2]:>18} | "
               f"{b[0]:>9} {b[1]:>20} {b[2]:>18}")
@@ -189,6 +210,15 @@ def main(argv: list[str] | None = None) -> int:
     if "total" in timing:
         print(f"  rigd coarse+fine: {1000 / np.median(timing['total']):.0f} frames/s "
               "on one core")
+    if hard_ms:
+        print(f"  hard rows total {np.median(hard_ms):7.2f}")
+    if ours["hard"].n:
+        hard_ok = all(ours[c].found >= 0.98 * ours[c].n and ours[c].wrong == 0
+                      and ours[c].p95()[0] <= 0.8 and ours[c].p95()[1] <= 0.3
+                      and max(ours[c].trans_m, default=0.0) <= 0.002
+                      for c in HARD_CONDITIONS if ours[c].n)
+        print(f"hard rows: found ≥ 98 %, p95 ≤ 0.8 mm / 0.3°, max ≤ 2 mm, none wrong: "
+              f"{'met' if hard_ok else 'NOT met'}")
     if fails:
         print("\nrigd failures:", ", ".join(f"{k.strip()} ×{v}" for k, v in fails.items()))
     return 0

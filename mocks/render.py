@@ -19,7 +19,7 @@ plate points (z = 0 on the plate, z into the plate) to the OpenCV camera frame.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import cv2
@@ -56,6 +56,20 @@ class SceneSpec:
     #: Draw fresh Gaussian noise (slow, ~40 ms at 1280×720) instead of a seeded window into a
     #: fixed noise bank (fast; fine for a video stream, where frames need not be independent).
     fresh_noise: bool = False
+    #: Specular glare: a highlight of this peak (grey levels, added to the scene's radiance,
+    #: so it saturates where plate + glare > 255) with Gaussian radius ``glare_radius_px``,
+    #: centred at ``glare_centre_px`` (image px).
+    glare_grey: float = 0.0
+    glare_centre_px: tuple[float, float] = (0.0, 0.0)
+    glare_radius_px: float = 10.0
+    #: A low sun: the scene's illumination changes by this factor across the image, along
+    #: ``sun_direction_rad`` (from image +u): gain 1/√f at one side to √f at the other.
+    sun_gradient: float = 1.0
+    sun_direction_rad: float = 0.0
+    #: Linear motion blur during the exposure: a line kernel this long (px) along
+    #: ``motion_blur_rad`` (from image +u).
+    motion_blur_px: float = 0.0
+    motion_blur_rad: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -325,6 +339,43 @@ def _weather(img: np.ndarray, depth: np.ndarray, weather: str,
     return img.astype(np.float32, copy=False)
 
 
+def motion_kernel(length_px: float, angle_rad: float) -> np.ndarray:
+    """The line kernel (normalised, anti-aliased) of a motion ``length_px`` long along
+    ``angle_rad`` from image +u: what a constant-velocity motion during the exposure does."""
+    n = (math.ceil(length_px) | 1) + 2
+    k = np.zeros((n * 16, n * 16), np.float32)
+    c = (n * 16 - 1) / 2
+    dx, dy = 8 * length_px * math.cos(angle_rad), 8 * length_px * math.sin(angle_rad)
+    cv2.line(k, (round(c - dx), round(c - dy)), (round(c + dx), round(c + dy)), 1.0, 16,
+             cv2.LINE_AA)
+    small = cv2.resize(k, (n, n), interpolation=cv2.INTER_AREA)
+    return np.asarray(small / small.sum(), np.float32)
+
+
+def _harbour_light(img: np.ndarray, spec: SceneSpec) -> np.ndarray:
+    """A low sun's illumination gradient, specular glare and motion blur (in that order:
+    light on the scene, a highlight on top, then the exposure's motion)."""
+    h, w = img.shape
+    if spec.sun_gradient != 1.0:
+        if spec.sun_gradient <= 0:
+            raise ConfigError("render: sun_gradient must be > 0")
+        u, v = np.meshgrid(np.linspace(-0.5, 0.5, w, dtype=np.float32),
+                           np.linspace(-0.5 * h / w, 0.5 * h / w, h, dtype=np.float32))
+        x = u * math.cos(spec.sun_direction_rad) + v * math.sin(spec.sun_direction_rad)
+        img = img * np.power(np.float32(spec.sun_gradient), x)
+    if spec.glare_grey > 0:
+        gu, gv = spec.glare_centre_px
+        r = max(spec.glare_radius_px, 0.5)
+        u = np.arange(w, dtype=np.float32) - np.float32(gu)
+        v = np.arange(h, dtype=np.float32) - np.float32(gv)
+        img = img + np.float32(spec.glare_grey) * np.exp(
+            -(v[:, None] ** 2 + u[None, :] ** 2) / np.float32(2 * r * r))
+    if spec.motion_blur_px > 0:
+        img = cv2.filter2D(img, -1, motion_kernel(spec.motion_blur_px, spec.motion_blur_rad),
+                           borderType=cv2.BORDER_REFLECT)
+    return img.astype(np.float32, copy=False)
+
+
 _BANK_MARGIN = 128
 
 
@@ -376,6 +427,7 @@ def render_scene(intrinsics: CameraIntrinsics, plate: Plate, spec: SceneSpec) ->
     _render_plate(img, depth, intrinsics, plate, T, rng, spec.supersample,
                   flat_light=spec.weather in ("overcast", "fog"))
     img = _weather(img, depth, spec.weather, rng)
+    img = _harbour_light(img, spec)
     if spec.blur_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), spec.blur_px)
     img = img * np.float32(spec.contrast) + np.float32(128.0 * (1 - spec.contrast)
@@ -451,6 +503,49 @@ def plate_pose(distance_m: float, tilt_rad: float = 0.0, roll_rad: float = 0.0,
     T[:3, :3] = Rt @ Rz
     T[:3, 3] = distance_m * d / np.linalg.norm(d)
     return T
+
+
+#: The harbour-light conditions of :func:`hard_scene` (issue 18), each a bench row.
+HARD_CONDITIONS: tuple[str, ...] = ("glare", "blur", "sun", "far")
+
+
+def hard_scene(rng: np.random.Generator, intrinsics: CameraIntrinsics, plate: Plate,
+               condition: str) -> SceneSpec:
+    """A scene of a berth in harbour light: 1.2–2.6 m, tilt ≤ 55°, and ``condition``:
+
+    * ``glare``: a saturating specular highlight (peak 250–600 grey, radius 0.5–1.5 target
+      radii) centred on a random point of a random target's edge;
+    * ``blur``: linear motion blur 3–8 px long in a random direction;
+    * ``sun``: a low sun, illumination changing 3–6× across the image;
+    * ``far``: 2–3 m, tilt ≤ 60°, clear or fog.
+
+    Raises ConfigError for an unknown condition."""
+    if condition not in HARD_CONDITIONS:
+        raise ConfigError(f"render: unknown condition {condition!r} (choices: "
+                          f"{', '.join(HARD_CONDITIONS)})")
+    far = condition == "far"
+    weather = ("clear", "fog")[int(rng.integers(2))] if far else "clear"
+    spec = random_scene(rng, intrinsics, plate, distance_m=(2.0, 3.0) if far else (1.2, 2.6),
+                        max_tilt_rad=math.radians(60 if far else 55), weather=weather)
+    if condition == "glare":
+        T = spec.T_camera_plate
+        i = int(rng.integers(plate.n_targets))
+        a = float(rng.uniform(0, 2 * math.pi))
+        cx, cy = plate.targets_m[i]
+        edge = np.array([[cx + plate.radius_m * math.cos(a), cy + plate.radius_m * math.sin(a),
+                          0.0]])
+        uv = project_points(intrinsics, T, edge)[0]
+        r_px = float(intrinsics.K[0, 0]) * plate.radius_m / float(T[2, 3])
+        return replace(spec, glare_grey=float(rng.uniform(250, 600)),
+                       glare_centre_px=(float(uv[0]), float(uv[1])),
+                       glare_radius_px=float(rng.uniform(0.5, 1.5)) * r_px)
+    if condition == "blur":
+        return replace(spec, motion_blur_px=float(rng.uniform(3, 8)),
+                       motion_blur_rad=float(rng.uniform(0, math.pi)))
+    if condition == "sun":
+        return replace(spec, sun_gradient=float(rng.uniform(3, 6)),
+                       sun_direction_rad=float(rng.uniform(0, 2 * math.pi)))
+    return spec
 
 
 def random_scene(rng: np.random.Generator, intrinsics: CameraIntrinsics, plate: Plate, *,
