@@ -513,8 +513,8 @@ def hard_scene(rng: np.random.Generator, intrinsics: CameraIntrinsics, plate: Pl
                condition: str) -> SceneSpec:
     """A scene of a berth in harbour light: 1.2–2.6 m, tilt ≤ 55°, and ``condition``:
 
-    * ``glare``: a saturating specular highlight (peak 250–600 grey, radius 0.5–1.5 target
-      radii) centred on a random point of a random target's edge;
+    * ``glare``: a saturating specular highlight (peak 250–600 grey, Gaussian radius 0.3–1
+      target radius) centred on a random point of a random target's edge;
     * ``blur``: linear motion blur 3–8 px long in a random direction;
     * ``sun``: a low sun, illumination changing 3–6× across the image;
     * ``far``: 2–3 m, tilt ≤ 60°, clear or fog.
@@ -538,7 +538,7 @@ def hard_scene(rng: np.random.Generator, intrinsics: CameraIntrinsics, plate: Pl
         r_px = float(intrinsics.K[0, 0]) * plate.radius_m / float(T[2, 3])
         return replace(spec, glare_grey=float(rng.uniform(250, 600)),
                        glare_centre_px=(float(uv[0]), float(uv[1])),
-                       glare_radius_px=float(rng.uniform(0.5, 1.5)) * r_px)
+                       glare_radius_px=float(rng.uniform(0.3, 1.0)) * r_px)
     if condition == "blur":
         return replace(spec, motion_blur_px=float(rng.uniform(3, 8)),
                        motion_blur_rad=float(rng.uniform(0, math.pi)))

@@ -36,9 +36,12 @@ from rigd.vision.detect import ContourDetector, Detection, Detector, OnnxDetecto
 from rigd.vision.pose import (
     PoseLimits,
     PoseSolution,
+    PoseUncertainty,
     canonical_symmetry,
+    check_certain,
     check_plausible,
     match_targets,
+    pose_uncertainty,
     refine_lm,
     refine_on_edges,
     reprojection_rms,
@@ -66,7 +69,8 @@ class LocaliseResult:
     centre in plate-file order, perspective bias removed; ``reprojection_rms_px`` the RMS
     between those centres and the pose's projection; ``detections`` every coarse detection;
     ``fits`` the fine-stage fit of each target in plate order; ``timing_ms`` per stage;
-    ``path`` and ``fallback_reason`` as in :class:`~rigd.devices.PoseEstimate`.
+    ``path`` and ``fallback_reason`` as in :class:`~rigd.devices.PoseEstimate`;
+    ``uncertainty`` the pose's (:func:`~rigd.vision.pose.pose_uncertainty`).
     """
 
     T_camera_plate: np.ndarray
@@ -77,6 +81,7 @@ class LocaliseResult:
     timing_ms: dict[str, float] = field(default_factory=dict)
     path: str = "full"
     fallback_reason: str = ""
+    uncertainty: PoseUncertainty | None = None
 
 
 def check_image(image: Any, intrinsics: CameraIntrinsics) -> np.ndarray:
@@ -195,7 +200,8 @@ class Pipeline:
                 fit = refine_target(grey, dets[j].box, K, D)
                 if self.photometric and threaded:
                     pf = fit_photometric(grey, fit.ellipse.C, K, D)
-                    fit = replace(fit, centre_px=pf.centre_px, ellipse=pf.ellipse)
+                    fit = replace(fit, centre_px=pf.centre_px, ellipse=pf.ellipse,
+                                  cov_px2=pf.cov_px2)
                 return fit
             except LocaliseError as exc:
                 raise LocaliseError(f"target {i}: {exc}") from exc
@@ -210,16 +216,17 @@ class Pipeline:
             fits = [refine(i, j) for i, j in jobs]
             if self.photometric:  # all targets in one pass: the same figures, faster
                 pfs = fit_photometric_many(grey, [f.ellipse.C for f in fits], K, D)
-                fits = [replace(f, centre_px=pf.centre_px, ellipse=pf.ellipse)
+                fits = [replace(f, centre_px=pf.centre_px, ellipse=pf.ellipse,
+                                cov_px2=pf.cov_px2)
                         for f, pf in zip(fits, pfs, strict=True)]
         t3 = time.perf_counter()
         measured = np.array([f.centre_px for f in fits])
         sol = solve_ippe(self.plate.points_m, measured, K)[0]
-        T, centres, rms, fits = self._pose(sol, measured, fits, K)
+        T, centres, rms, fits, unc = self._pose(sol, measured, fits, K)
         t4 = time.perf_counter()
         return LocaliseResult(
             T_camera_plate=T, centres_px=distort_px(centres, K, D),
-            reprojection_rms_px=rms, detections=dets, fits=fits,
+            reprojection_rms_px=rms, detections=dets, fits=fits, uncertainty=unc,
             timing_ms={"coarse": (t1 - t0) * 1e3, "match": (t2 - t1) * 1e3,
                        "fine": (t3 - t2) * 1e3, "pose": (t4 - t3) * 1e3,
                        "total": (t4 - t0) * 1e3})
@@ -250,18 +257,20 @@ class Pipeline:
         fits = [TargetFit(centre_px=pf.centre_px, ellipse=pf.ellipse,
                           first_ellipse=((0.0, 0.0), (0.0, 0.0), 0.0),
                           edges_px=np.zeros((0, 2)), fit_rms_px=pf.noise_grey,
+                          cov_px2=pf.cov_px2,
                           box=(float(w.box[0]), float(w.box[1]), float(w.box[2] - 1),
                                float(w.box[3] - 1)))
                 for pf, w in zip(pfs, windows, strict=True)]
         t2 = time.perf_counter()
         measured = np.array([f.centre_px for f in fits])
         sol = refine_lm(self.plate.points_m, measured, K, T_prior)
-        T, centres, rms, fits = self._pose(sol, measured, fits, K, edges=False)
+        T, centres, rms, fits, unc = self._pose(sol, measured, fits, K, edges=False)
         check_in_windows(K, T, self.plate, windows, margin_px)
         t3 = time.perf_counter()
         return LocaliseResult(
             T_camera_plate=T, centres_px=distort_px(centres, K, D),
             reprojection_rms_px=rms, detections=[], fits=fits, path="windowed",
+            uncertainty=unc,
             timing_ms={"window": (t1 - t0) * 1e3, "fine": (t2 - t1) * 1e3,
                        "pose": (t3 - t2) * 1e3, "total": (t3 - t0) * 1e3})
 
@@ -285,10 +294,11 @@ class Pipeline:
 
     def _pose(self, sol: PoseSolution, measured: np.ndarray, fits: list[TargetFit],
               K: np.ndarray, *, edges: bool = True,
-              ) -> tuple[np.ndarray, np.ndarray, float, list[TargetFit]]:
+              ) -> tuple[np.ndarray, np.ndarray, float, list[TargetFit], PoseUncertainty]:
         """Bias-corrected refinement of ``sol`` on the ellipse centres ``measured`` (ideal
-        px, plate order), the canonical pose and the checks → (T, centres, rms, fits), the
-        last two permuted to the canonical pose's target order. Raises LocaliseError."""
+        px, plate order), the canonical pose, its uncertainty and the checks → (T, centres,
+        rms, fits, uncertainty), centres and fits permuted to the canonical pose's target
+        order. Raises LocaliseError."""
         obj = self.plate.points_m
         centres = measured
         for _ in range(self.bias_iterations):
@@ -305,7 +315,9 @@ class Pipeline:
         fits = [fits[k] for k in perm]
         check_plausible(T, rms, self.plate, self.limits)
         self._check_sizes(T, fits, K)
-        return T, centres, rms, fits
+        unc = pose_uncertainty(obj, T, K, centres, [f.cov_px2 for f in fits])
+        check_certain(unc, self.limits)
+        return T, centres, rms, fits, unc
 
     def _check_sizes(self, T: np.ndarray, fits: list[TargetFit], K: np.ndarray) -> None:
         """Each fitted ellipse must be about as large as the pose says the target appears."""
@@ -337,6 +349,13 @@ class MonoLocaliserSettings(DeviceSettings):
     min_distance_m: float = Field(default=0.1, gt=0)
     max_distance_m: float = Field(default=5.0, gt=0)
     max_tilt_rad: float = Field(default=math.radians(70), gt=0, lt=math.pi / 2)
+    #: A pose less certain than this (1σ on its worst axis, from the fit's covariance) is
+    #: reported as not found (LocaliseError with the figures): a refused pose is a retry,
+    #: a wrong one a plug driven into the wrong place.
+    max_sigma_t_m: float = Field(default=PoseLimits.max_sigma_t_m, gt=0)
+    max_sigma_r_rad: float = Field(default=PoseLimits.max_sigma_r_rad, gt=0)
+    #: Centres that fit their pose worse than this χ² (2N − 6 dof) hold a corrupted target.
+    max_chi2: float = Field(default=PoseLimits.max_chi2, gt=0)
     min_radius_px: float = Field(default=4.0, gt=0)
     max_radius_px: float = Field(default=120.0, gt=0)
     bias_iterations: int = Field(default=2, ge=0, le=5)
@@ -393,7 +412,9 @@ def build_pipeline(s: MonoLocaliserSettings) -> Pipeline:
     else:
         detector = ContourDetector(min_radius_px=s.min_radius_px, max_radius_px=s.max_radius_px)
     limits = PoseLimits(max_rms_px=s.max_rms_px, min_distance_m=s.min_distance_m,
-                        max_distance_m=s.max_distance_m, max_tilt_rad=s.max_tilt_rad)
+                        max_distance_m=s.max_distance_m, max_tilt_rad=s.max_tilt_rad,
+                        max_sigma_t_m=s.max_sigma_t_m, max_sigma_r_rad=s.max_sigma_r_rad,
+                        max_chi2=s.max_chi2)
     return Pipeline(plate, detector, limits=limits, bias_iterations=s.bias_iterations,
                     edge_refine=s.edge_refine, fine_workers=s.fine_workers)
 
@@ -496,4 +517,6 @@ class MonoLocaliser(Localiser):
             t=frame.t, T_camera_plate=res.T_camera_plate,
             reprojection_rms_px=res.reprojection_rms_px,
             centres_px=tuple((float(u), float(v)) for u, v in res.centres_px),
-            frame_seq=frame.seq, path=res.path, fallback_reason=res.fallback_reason)
+            frame_seq=frame.seq, path=res.path, fallback_reason=res.fallback_reason,
+            sigma_t_m=None if res.uncertainty is None else res.uncertainty.sigma_t_m,
+            sigma_r_rad=None if res.uncertainty is None else res.uncertainty.sigma_r_rad)

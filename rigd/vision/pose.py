@@ -42,6 +42,12 @@ class PoseLimits:
     min_distance_m: float = 0.1
     max_distance_m: float = 5.0
     max_tilt_rad: float = math.radians(70.0)
+    #: A pose less certain than this (1σ, worst axis) is not reported (m, rad).
+    max_sigma_t_m: float = 0.001
+    max_sigma_r_rad: float = math.radians(0.5)
+    #: Centres whose χ² against their pose exceeds this (with 2N − 6 degrees of freedom) do
+    #: not fit one plate: one of them is corrupted.
+    max_chi2: float = 30.0
 
 
 @dataclass(frozen=True)
@@ -242,6 +248,20 @@ def canonical_symmetry(T: np.ndarray, plate: Plate, K: np.ndarray) -> tuple[np.n
     return best_T, perm
 
 
+def check_certain(u: PoseUncertainty, limits: PoseLimits) -> None:
+    """Raise LocaliseError with the figures if the pose is too uncertain or its centres do
+    not fit one plate."""
+    if u.chi2 > limits.max_chi2:
+        raise LocaliseError(f"the target centres do not fit one plate (χ² {u.chi2:.1f} > "
+                            f"{limits.max_chi2:.1f} with {u.dof} dof): a corrupted target?")
+    if u.sigma_t_m > limits.max_sigma_t_m:
+        raise LocaliseError(f"pose uncertainty σ {1e3 * u.sigma_t_m:.2f} mm exceeds "
+                            f"{1e3 * limits.max_sigma_t_m:.2f} mm")
+    if u.sigma_r_rad > limits.max_sigma_r_rad:
+        raise LocaliseError(f"pose uncertainty σ {math.degrees(u.sigma_r_rad):.3f}° exceeds "
+                            f"{math.degrees(limits.max_sigma_r_rad):.3f}°")
+
+
 def check_plausible(T: np.ndarray, rms_px: float, plate: Plate, limits: PoseLimits) -> None:
     """Raise LocaliseError with the reason if the pose is implausible."""
     if not math.isfinite(rms_px) or rms_px > limits.max_rms_px:
@@ -262,6 +282,55 @@ def check_plausible(T: np.ndarray, rms_px: float, plate: Plate, limits: PoseLimi
     if tilt > limits.max_tilt_rad:
         raise LocaliseError(f"plate tilt {math.degrees(tilt):.1f}° exceeds "
                             f"{math.degrees(limits.max_tilt_rad):.1f}°")
+
+
+@dataclass(frozen=True)
+class PoseUncertainty:
+    """How well the centres fix a pose: 1σ of the translation (m, along its worst axis) and of
+    the rotation (rad, about its worst axis), and the centres' χ² against the pose (with
+    ``dof`` degrees of freedom)."""
+
+    sigma_t_m: float
+    sigma_r_rad: float
+    chi2: float
+    dof: int
+
+
+def pose_uncertainty(obj: np.ndarray, T: np.ndarray, K: np.ndarray, img: np.ndarray,
+                     covs: Sequence[np.ndarray | None], *, floor_px: float = 0.02,
+                     ) -> PoseUncertainty:
+    """First-order covariance of the pose fitted to ``img`` (N×2 ideal px) of ``obj`` (N×3),
+    each point with its 2×2 covariance (px²; None: ``floor_px``² isotropic), every σ at least
+    ``floor_px`` (the fit's covariance knows nothing of model errors). The covariance is
+    (Jᵀ W J)⁻¹ with J the projection's Jacobian in (rotation vector about the plate frame,
+    translation), scaled up by χ²/dof when the residuals exceed what the covariances predict.
+    """
+    n = len(obj)
+    W = np.zeros((2 * n, 2 * n))
+    for i, c in enumerate(covs):
+        C = np.eye(2) * floor_px**2 if c is None or not np.all(np.isfinite(c)) else \
+            np.asarray(c, np.float64) + np.eye(2) * floor_px**2
+        W[2 * i:2 * i + 2, 2 * i:2 * i + 2] = np.linalg.inv(C)
+    base = project_ideal(K, T, obj).ravel()
+    J = np.zeros((2 * n, 6))
+    eps = 1e-6
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = eps
+        Tk = T.copy()
+        Tk[:3, :3] = T[:3, :3] @ cv2.Rodrigues(d[:3])[0]
+        Tk[:3, 3] = T[:3, 3] + d[3:]
+        J[:, k] = (project_ideal(K, Tk, obj).ravel() - base) / eps
+    r = (img - project_ideal(K, T, obj)).ravel()
+    chi2 = float(r @ W @ r)
+    dof = max(2 * n - 6, 1)
+    try:
+        cov = np.linalg.inv(J.T @ W @ J) * max(1.0, chi2 / dof)
+    except np.linalg.LinAlgError:
+        return PoseUncertainty(math.inf, math.inf, chi2, dof)
+    st = math.sqrt(max(float(np.linalg.eigvalsh(cov[3:, 3:])[-1]), 0.0))
+    sr = math.sqrt(max(float(np.linalg.eigvalsh(cov[:3, :3])[-1]), 0.0))
+    return PoseUncertainty(st, sr, chi2, dof)
 
 
 def refine_on_edges(edges_px: Sequence[np.ndarray], plate: Plate, K: np.ndarray,

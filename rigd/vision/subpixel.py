@@ -30,6 +30,10 @@ import numpy as np
 
 from rigd.errors import LocaliseError
 
+#: Grey level from which a pixel counts as saturated (glare), and the largest fraction of a
+#: target's edge band that may be so before the target is left out.
+SATURATED_GREY = 250
+MAX_SATURATED_FRAC = 0.35
 #: Zernike mask size (pixels); the unit disc of the moments has radius ZERNIKE_N / 2 pixels.
 ZERNIKE_N = 7
 #: Undistortion is iterated to this precision (normalised units) — far below the edge noise.
@@ -74,7 +78,8 @@ class TargetFit:
     ``centre_px`` and ``ellipse`` are in ideal (undistorted) pixel coordinates of ``K``;
     ``first_ellipse`` is the Canny-based fit in the distorted image (cv2.fitEllipse form:
     ((u, v), (width, height), angle_deg)). ``edges_px`` are the accepted undistorted sub-pixel
-    edge points; ``fit_rms_px`` their RMS distance to the ellipse.
+    edge points; ``fit_rms_px`` their RMS distance to the ellipse; ``cov_px2`` the 2×2
+    covariance of the centre (px², from the photometric fit) where known.
     """
 
     centre_px: tuple[float, float]
@@ -83,6 +88,7 @@ class TargetFit:
     edges_px: np.ndarray
     fit_rms_px: float
     box: tuple[float, float, float, float]
+    cov_px2: np.ndarray | None = None
 
 
 def conic_centre(C: np.ndarray) -> tuple[float, float]:
@@ -432,7 +438,8 @@ def centre_bias_px(K: np.ndarray, T_camera_plate: np.ndarray, centres_m: np.ndar
 class PhotometricFit:
     """Result of :func:`fit_photometric`: ellipse centre (ideal px), its conic, the 2×2
     covariance of the centre (px²), the fitted dark and light grey levels, the edge blur
-    (Gaussian σ, px), the residual noise (grey) and the number of pixels used."""
+    (Gaussian σ, px), the residual noise (grey), the number of pixels used and the fraction
+    of the edge band left out as saturated."""
 
     centre_px: tuple[float, float]
     ellipse: Ellipse
@@ -442,6 +449,7 @@ class PhotometricFit:
     blur_px: float
     noise_grey: float
     n_pixels: int
+    saturated_frac: float = 0.0
 
 
 def _conic_to_centre_form(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -511,6 +519,7 @@ class _Band:
     X: np.ndarray
     vals: np.ndarray
     params: np.ndarray
+    saturated_frac: float = 0.0
 
 
 def _photometric_band(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.ndarray,
@@ -554,15 +563,32 @@ def _photometric_band(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.nda
     sel = np.abs(d0) <= margin
     if sel.sum() < 30:
         raise LocaliseError("too few pixels around the target")
-    X = z0[sel]
     vals = np.asarray(grey[pix[sel, 1], pix[sel, 0]], np.float64)
+    # a saturated pixel says nothing of the edge under it, nor do its neighbours (the
+    # highlight's rim, blooming): leave them out, and the target if too much of its edge goes
+    sat_frac = 0.0
+    roi = grey[y0:y1, x0:x1]
+    hot = roi >= SATURATED_GREY
+    if hot.any():
+        near = cv2.dilate(hot.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+        p = pix[sel]
+        keep = ~near[p[:, 1] - y0, p[:, 0] - x0]
+        sat_frac = 1.0 - float(keep.mean())
+        if sat_frac > MAX_SATURATED_FRAC:
+            raise LocaliseError(f"{100 * sat_frac:.0f} % of the target's edge is saturated "
+                                "(glare?)")
+        sel[np.flatnonzero(sel)[~keep]] = False
+        vals = vals[keep]
+        if sel.sum() < 30:
+            raise LocaliseError("too few unsaturated pixels around the target")
+    X = z0[sel]
     d0 = d0[sel]
     inner, outer = d0 < -1.5, d0 > 1.5
     a = _median(vals[inner]) if inner.sum() >= 5 else float(vals.min())
     b = _median(vals[outer]) if outer.sum() >= 5 else float(vals.max())
     ls = math.log(max(blur0_px, 0.3) / R0)
     params = np.array([0.0, 0.0, An[0, 0], An[0, 1], An[1, 1], a, b, ls, 0.0, 0.0])
-    return _Band(c=c, R0=R0, X=X, vals=vals, params=params)
+    return _Band(c=c, R0=R0, X=X, vals=vals, params=params, saturated_frac=sat_frac)
 
 
 def _photometric_solve(bands: list[_Band], iterations: int, robust: float, tukey_from: int,
@@ -673,7 +699,8 @@ def _photometric_result(label: str, band: _Band, p: np.ndarray, H: np.ndarray,
     return PhotometricFit(centre_px=(float(centre[0]), float(centre[1])),
                           ellipse=Ellipse(Cm / np.linalg.norm(Cm)), cov_px2=cov,
                           dark_grey=a, light_grey=b, blur_px=math.exp(float(p[7])) * R0,
-                          noise_grey=sigma, n_pixels=len(band.vals))
+                          noise_grey=sigma, n_pixels=len(band.vals),
+                          saturated_frac=band.saturated_frac)
 
 
 def _norm2(x: np.ndarray, y: np.ndarray) -> np.ndarray:
