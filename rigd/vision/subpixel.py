@@ -564,16 +564,29 @@ def _photometric_band(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.nda
     if sel.sum() < 30:
         raise LocaliseError("too few pixels around the target")
     vals = np.asarray(grey[pix[sel, 1], pix[sel, 0]], np.float64)
-    # a saturated pixel says nothing of the edge under it, nor do its neighbours (the
-    # highlight's rim, blooming): leave them out, and the target if too much of its edge goes
+    # A saturated pixel is censored: its true value is anything from SATURATED_GREY up. On
+    # the light side (a plate clipped by a low sun) the model allows for that (a prediction
+    # above it is no error: see _photometric_solve); on the dark side saturation means glare
+    # across the target, and those pixels and their neighbours (the highlight's rim) are left
+    # out, the target refused when that takes more than MAX_SATURATED_FRAC of the edge's dark
+    # side (−2 ≤ d ≤ −1 px)
     sat_frac = 0.0
     roi = grey[y0:y1, x0:x1]
     hot = roi >= SATURATED_GREY
     if hot.any():
-        near = cv2.dilate(hot.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
         p = pix[sel]
-        keep = ~near[p[:, 1] - y0, p[:, 0] - x0]
-        sat_frac = 1.0 - float(keep.mean())
+        ds = d0[sel]
+        ph = hot[p[:, 1] - y0, p[:, 0] - x0]
+        ring = (ds > 1.5)
+        # a highlight's unsaturated rim spoils about half its saturated radius again; a plate
+        # saturated all round (most of the light ring) has no rim to fear
+        clipped_plate = ring.any() and float(ph[ring].mean()) > 0.8
+        reach = 1.5 if clipped_plate else 2.0 + 0.6 * math.sqrt(float(hot.sum()) / math.pi)
+        dist = cv2.distanceTransform((~hot).astype(np.uint8), cv2.DIST_L2, 3)
+        near = dist[p[:, 1] - y0, p[:, 0] - x0] <= reach
+        keep = ~(near & (ds < 0)) if clipped_plate else ~near
+        core = (ds >= -2.0) & (ds <= -1.0)
+        sat_frac = 1.0 - float(keep[core].mean()) if core.any() else 1.0
         if sat_frac > MAX_SATURATED_FRAC:
             raise LocaliseError(f"{100 * sat_frac:.0f} % of the target's edge is saturated "
                                 "(glare?)")
@@ -605,6 +618,7 @@ def _photometric_solve(bands: list[_Band], iterations: int, robust: float, tukey
     tid = np.repeat(np.arange(n), counts)
     X = np.concatenate([b.X for b in bands])
     vals = np.concatenate([b.vals for b in bands])
+    censored = vals >= SATURATED_GREY
     Xc = X - np.concatenate([np.broadcast_to(b.X.mean(axis=0), b.X.shape) for b in bands])
     P = np.stack([b.params for b in bands])  # per band: cx cy A11 A12 A22 a b log s g0 g1
     active = np.ones(n, bool)
@@ -628,6 +642,9 @@ def _photometric_solve(bands: list[_Band], iterations: int, robust: float, tukey
         a, b = pp[:, 5], pp[:, 6]
         base = a + (b - a) * Phi
         res = vals - base * light_f
+        if censored.any():  # a saturated pixel predicted at least as bright is no error
+            over = censored & (res < 0)
+            res[over] = 0.0
         # ∂d/∂θ = ∂F/∂θ / G − F ∂G/∂θ / G²,  G = 2|q|, q = A z; with u = 1/|q| and
         # w = 2F/(G²|q|): centre (∂F/∂c = −2q, ∂|q|/∂c = −A q/|q|): −q u + w A q;
         # A's entries: (z zᵀ) u/2 − w (q zᵀ) (symmetrised for the off-diagonal)
@@ -649,10 +666,13 @@ def _photometric_solve(bands: list[_Band], iterations: int, robust: float, tukey
         J[7] = -dm * d
         J[8] = base * Xc[:, 0]
         J[9] = base * Xc[:, 1]
+        if censored.any():
+            J[:, over] = 0.0
         absres = np.abs(res)
         for k, sg in enumerate(segs):
             if active[k]:
-                sigmas[k] = max(1.4826 * _median(absres[sg]), 1e-3)
+                r = absres[sg] if not censored.any() else absres[sg][~over[sg]]
+                sigmas[k] = max(1.4826 * _median(r), 1e-3) if len(r) else 1.0
         if robust > 0 and it > 0:
             e = absres / (robust * sigmas[tid])
             if it >= tukey_from:
@@ -668,7 +688,8 @@ def _photometric_solve(bands: list[_Band], iterations: int, robust: float, tukey
             try:
                 step = np.linalg.solve(H + np.diag(np.diag(H)) * 1e-9, Jw[:, sg] @ res[sg])
             except np.linalg.LinAlgError as exc:
-                raise LocaliseError(f"{labels[k]}photometric fit is singular") from exc
+                raise LocaliseError(f"{labels[k]}photometric fit is singular "
+                                    f"({len(bands[k].vals)} pixels)") from exc
             if not np.all(np.isfinite(step)):
                 raise LocaliseError(f"{labels[k]}photometric fit diverged")
             step[7] = float(np.clip(step[7], -0.5, 0.5))
