@@ -127,13 +127,9 @@ class Config:
 
     @property
     def plan(self) -> Any:
-        """The ship profile's ``[plan]`` (``rigd.profiles.ship.PlanSettings``), else None."""
+        """``tables["plan"]`` (the ship profile's ``PlanSettings``), else None: a shorthand
+        for tools and tests."""
         return self.tables.get("plan")
-
-    @property
-    def ugv(self) -> Any:
-        """The ugv profile's ``[ugv]`` (``rigd.profiles.ugv.UgvSettings``), else None."""
-        return self.tables.get("ugv")
 
     def with_overrides(self, socket_path: str | None = None,
                        state_dir: str | None = None) -> Config:
@@ -193,7 +189,12 @@ def _device(path: str, section: str, family: str, table: Any) -> DeviceSpec:
 
 def parse(data: dict[str, Any], path: str = "<config>") -> Config:
     """Validate a decoded TOML document. Raises ConfigError naming the key."""
-    cycle = _validate(CycleSettings, data.get("cycle", {}), path, "cycle")
+    from rigd.profiles import DEFAULT
+
+    table = data.get("cycle", {})
+    if isinstance(table, dict):
+        table = {"profile": DEFAULT, **table}
+    cycle = _validate(CycleSettings, table, path, "cycle")
     profile = _profile(cycle, path)
     known = {"daemon", "server", "cycle", "sim", *profile.tables, *SINGLE_DEVICES,
              *MULTI_DEVICES}

@@ -69,8 +69,9 @@ class CycleSettings(Settings):
     """``[cycle]``: the profile, the cycle's pace and bounds (the steady and jump bounds are the
     ship profile's LOCALISE; ``timeouts_s`` keys are checked against the profile's states)."""
 
-    #: The cycle profile (a name in ``rigd.profiles.PROFILES``; checked when the config is).
-    profile: str = "ship"
+    #: The cycle profile: a name in ``rigd.profiles.PROFILES``, checked when the config is
+    #: (which fills in ``rigd.profiles.DEFAULT`` when the key is absent).
+    profile: str
     #: Period at which states poll their devices.
     poll_period_s: float = Field(default=0.02, gt=0, le=1.0)
     #: LOCALISE: the pose must stay within these bounds over the window to count as steady.

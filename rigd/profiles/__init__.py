@@ -22,6 +22,9 @@ PROFILES: dict[str, str] = {
     "ugv": "rigd.profiles.ugv:UGV",
 }
 
+#: The profile of a config whose ``[cycle]`` names none.
+DEFAULT = "ship"
+
 
 def load_profile(name: str) -> Profile[Any]:
     """The profile called ``name``. Raises ConfigError for an unknown one (ImportError, from
