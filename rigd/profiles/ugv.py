@@ -30,6 +30,12 @@ Forward path::
 * **CHARGING** — as in the ship profile: charger start, status until complete.
 * **UNDOCK** — back off along the approach axis, then home (also the undo path).
 
+Settings: ``[ugv]`` (:class:`UgvSettings`, required). The per-cycle context
+(:class:`UgvContext`) holds the port's box and pose and the dock plan of one cycle; the
+localiser, ``T_station_camera`` and the planner are the daemon's :class:`UgvStation`, built
+when a cycle first needs them. :data:`HINTS` says what is physically true if the daemon dies
+in each state (DOCK, CHARGING, UNDOCK: the plug may be in the UGV's port).
+
 Units: metres, radians, seconds. Frames as in DESIGN.md; ``station`` is z up, the UGV's
 ``base`` x forward, z up.
 """
