@@ -356,7 +356,7 @@ def reasons(results: list[CycleResult], limit: int = 3) -> list[str]:
 def run_bench(main: Callable[[], Any]) -> int:
     """Run a bench's async ``main``; an Interrupted run exits 128 + the signal number. The
     daemon's own warnings (a state that failed and went home) are counted, not logged."""
-    logging.basicConfig(level=logging.ERROR, stream=sys.stderr)
+    logging.getLogger("rigd").setLevel(logging.ERROR)  # Python's last resort prints the rest
     try:
         return int(asyncio.run(main()) or 0)
     except Interrupted as exc:
