@@ -14,7 +14,9 @@ threads + decode; median and p95), and the whole coarse + fine pipeline
 (:class:`rigd.vision.localiser.Pipeline` with the ONNX detector) in frames/s on benchmark-style
 scenes (``random_scene``, as ``bench/localise.py``), with its pose success rate (≤ 10 mm).
 
-    python bench/detector.py --model calibration/models/targets_yolo.onnx
+    python -m bench.detector --model calibration/models/targets_yolo.onnx
+
+(run as a module from the repository root: it imports ``tools.dataset``.)
 """
 
 from __future__ import annotations
@@ -30,7 +32,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from rigd.calibration.camera import SIM_CAMERA_FILE, load_camera_info
 from rigd.calibration.plate import SIM_PLATE_FILE, load_plate
 from rigd.errors import LocaliseError

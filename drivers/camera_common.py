@@ -33,7 +33,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from types import ModuleType
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from pydantic import Field
@@ -141,7 +141,7 @@ class ThreadedCamera(dev.Camera):
     (if set) is called from the capture thread for each.
     """
 
-    Settings = CameraSettings
+    Settings: ClassVar[type[dev.DeviceSettings]] = CameraSettings
     #: Deliver every frame: the thread reads the next one only after ``capture`` took the
     #: last (recordings); live cameras keep only the newest frame.
     lossless: bool = False

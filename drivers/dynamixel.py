@@ -990,7 +990,7 @@ class DynamixelBus:
             raise cls(device, f"id {dxl_id}: {what}: {_COMM_TEXT.get(result, str(result))}")
         code = error & ~T.ALERT_BIT
         if code:
-            name = T.StatusError(code).name if code in iter(T.StatusError) else str(code)
+            name = T.StatusError(code).name if code in tuple(T.StatusError) else str(code)
             raise DeviceFault(device, f"id {dxl_id}: {what} refused: {name} error")
 
     def _retry(self, fn: Callable[[], tuple[Any, int, int]]) -> tuple[Any, int, int]:

@@ -8,11 +8,15 @@ CAN channel) in place of the ``sim:`` name.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from rigd.settings import Settings
+
+if TYPE_CHECKING:
+    from rigd.mocks.canopen_emu import CanopenEmulatorSpec
+    from rigd.mocks.modbus_emu import ModbusEmulatorSpec
 
 
 class _Spec(Settings):
@@ -92,7 +96,7 @@ class ModbusEmulatorConfig(_Delegated):
 
     kind: Literal["modbus"]
 
-    def spec(self) -> BaseModel:
+    def spec(self) -> ModbusEmulatorSpec:
         """The validated :class:`~rigd.mocks.modbus_emu.ModbusEmulatorSpec`."""
         from rigd.mocks.modbus_emu import ModbusEmulatorSpec
 
@@ -105,7 +109,7 @@ class CanopenEmulatorConfig(_Delegated):
 
     kind: Literal["canopen402"]
 
-    def spec(self) -> BaseModel:
+    def spec(self) -> CanopenEmulatorSpec:
         """The validated :class:`~rigd.mocks.canopen_emu.CanopenEmulatorSpec`."""
         from rigd.mocks.canopen_emu import CanopenEmulatorSpec
 

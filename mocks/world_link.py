@@ -34,6 +34,7 @@ import json
 import logging
 import os
 import time
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -127,18 +128,21 @@ class LocalWorld(WorldLink):
 
 
 def as_link(context: Any) -> WorldLink | None:
-    """The :class:`WorldLink` of a device context: itself, a World wrapped (once per World),
-    or None."""
+    """The :class:`WorldLink` of a device context: itself, a World wrapped (one link per World
+    while anything holds it), or None."""
     if isinstance(context, WorldLink):
         return context
     if isinstance(context, World):
-        link = getattr(context, "_link", None)
+        link = _LOCAL_LINKS.get(id(context))
         if link is None:
-            link = LocalWorld(context)
-            context._link = link
-        assert isinstance(link, LocalWorld)
+            link = _LOCAL_LINKS[id(context)] = LocalWorld(context)
         return link
     return None
+
+
+#: id(World) -> its LocalWorld, held weakly: the link holds its World, so an id here is never
+#: reused while its entry lives, and World itself needs no attribute for its link.
+_LOCAL_LINKS: weakref.WeakValueDictionary[int, LocalWorld] = weakref.WeakValueDictionary()
 
 
 def _charger(w: World) -> ChargerTruth:

@@ -15,7 +15,7 @@ input pixels and the sigmoid class score, the layout of an ultralytics detection
 ultralytics' metadata (``names`` = "{0: 'target'}", ``imgsz``, ``stride``, ``task``, …), so
 :class:`rigd.vision.detect.OnnxDetector` loads it unchanged.
 
-    python tools/train_detector.py --data /tmp/rigd_det/ds --out calibration/models \\
+    python -m tools.train_detector --data /tmp/rigd_det/ds --out calibration/models \\
         --iters 2400 --batch 12 --crop 256 --lr 4e-3 --val-every 800 --seed 0 --threads 1
 
 Needs the ``train`` extra (torch); the daemon and its tests never import this file.
@@ -39,7 +39,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from tools.dataset import NAMES, evaluate_detections, parse_yolo_labels
 
 PAD = 114
@@ -369,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="stop early after this much training wall time (0: never); the "
                          "iterations done are recorded")
     args = ap.parse_args(argv)
-    cmd = "python tools/train_detector.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    cmd = "python -m tools.train_detector " + " ".join(sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(args.threads)
     torch.set_num_interop_threads(1)
     cv2.setNumThreads(1)

@@ -8,7 +8,6 @@ ground truth; the train/val/test split shares no scene seed.
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,9 +18,8 @@ from rigd.calibration.plate import SIM_PLATE_FILE, load_plate
 from rigd.mocks.render import WEATHERS, SceneSpec, plate_pose, project_points, render_scene
 from rigd.vision.detect import OnnxDetector
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
-from tools.dataset import (  # noqa: E402
+# tools/ is importable here: tests/ is a package, so pytest puts the repository root on sys.path
+from tools.dataset import (
     circle_outlines_px,
     parse_yolo_labels,
     render_sample,
@@ -29,6 +27,7 @@ from tools.dataset import (  # noqa: E402
     yolo_lines,
 )
 
+ROOT = Path(__file__).resolve().parents[2]
 MODEL = ROOT / "calibration" / "models" / "targets_yolo.onnx"
 
 

@@ -1,0 +1,69 @@
+"""The layout the build promises (docs/DESIGN.md, "Layout" and "Packaging").
+
+``rigd.drivers``, ``rigd.mocks``, ``rigd.calibration`` and ``rigd.configs`` are symlinks inside
+``rigd/`` to the top-level folders that hold the code, so the type checker sees their real types
+across the seams; a deliberate type error at a seam must be reported. No script edits sys.path.
+"""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+
+#: import name inside rigd/ -> the top-level folder that is the home of the code
+HOMES = {"drivers": "drivers", "mocks": "mocks", "calibration": "calibration", "configs": "config"}
+
+SEAM = '''
+from rigd.daemon import Daemon
+from rigd.drivers.dynamixel import DynamixelArm
+from rigd.mocks.world import SimSettings, World
+
+
+def seam(world: World, daemon: Daemon) -> None:
+    world.plate_pose("soon")  # a str where a CLOCK_MONOTONIC time goes
+    reveal_type(daemon.world)
+    reveal_type(SimSettings().heave_period_s)
+    reveal_type(DynamixelArm.open)
+'''
+
+
+def _mypy(path: Path) -> str:
+    out = subprocess.run(
+        [sys.executable, "-m", "mypy", "--no-error-summary", "--config-file",
+         str(REPO / "pyproject.toml"), str(path)],
+        cwd=REPO, capture_output=True, text=True, timeout=600, check=False)
+    return out.stdout + out.stderr
+
+
+def test_package_folders_are_links_to_their_homes() -> None:
+    for name, home in HOMES.items():
+        link = REPO / "rigd" / name
+        assert link.is_symlink(), f"rigd/{name} should be a symlink to ../{home}"
+        assert link.resolve() == (REPO / home).resolve()
+
+
+def test_mypy_sees_real_types_at_the_seams(tmp_path: Path) -> None:
+    snippet = tmp_path / "seam.py"
+    snippet.write_text(SEAM)
+    out = _mypy(snippet)
+    assert re.search(r'seam\.py:8: error: Argument 1 to "plate_pose" of "World" has '
+                     r'incompatible type "str"', out), out
+    assert 'Revealed type is "rigd.mocks.world.World | None"' in out, out
+    assert re.search(r'Revealed type is "(builtins\.)?float"', out), out
+    assert re.search(r'Revealed type is "def \(self: rigd\.drivers\.dynamixel\.', out), out
+    assert 'Revealed type is "Any"' not in out, out
+
+
+def test_no_script_edits_sys_path() -> None:
+    edits = [
+        f"{p.relative_to(REPO)}:{n}"
+        for top in ("rigd", "drivers", "mocks", "calibration", "tools", "bench", "tests")
+        for p in (REPO / top).rglob("*.py")
+        for n, line in enumerate(p.read_text().splitlines(), 1)
+        if re.search(r"sys\.path\.(insert|append)|sys\.path\s*[+]?=", line)
+    ]
+    assert edits == []
