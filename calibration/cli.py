@@ -58,7 +58,7 @@ from rigd.calibration.calibrate import (
 )
 from rigd.calibration.camera import load_camera_info, save_camera_info
 from rigd.calibration.hand_eye import save_hand_eye
-from rigd.cli import SubParser, parse_sub_args
+from rigd.cli_common import SubParser, parse_sub_args
 from rigd.devices import CameraIntrinsics
 from rigd.errors import CalibrationError, ConfigError
 from rigd.settings import read_text

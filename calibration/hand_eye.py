@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from rigd.errors import ConfigError
-from rigd.settings import read_text
+from rigd.settings import dump_toml, read_text
 
 
 def parse_hand_eye(doc: object, where: str = "<hand_eye>") -> np.ndarray:
@@ -75,8 +75,6 @@ def hand_eye_toml(T_arm_base_camera: np.ndarray, *, method: str | None = None,
     Raises ConfigError if the transform is not one :func:`parse_hand_eye` accepts (so a file
     the daemon would refuse is never written) or a value cannot be written as TOML.
     """
-    from rigd.config import dump_toml  # rigd.config loads this module lazily, never at import
-
     T = np.asarray(T_arm_base_camera, dtype=np.float64)
     table: dict[str, Any] = {"T_arm_base_camera": [[float(x) for x in row] for row in T]}
     if method is not None:

@@ -30,9 +30,8 @@ from rigd.errors import ConfigError
 from rigd.geometry import T_from_xyz_rpy, invert
 from rigd.kinematics import ArmModel, solve_ik
 from rigd.mocks.render import (
-    _intrinsics_key,
-    _normalised_map,
     edge_subsamples,
+    normalised_map,
     project_points,
     rect_outline,
 )
@@ -112,7 +111,7 @@ def render_board_view(intrinsics: CameraIntrinsics, board: ChessBoard,
     outline = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]], np.float64)
     if np.any(outline @ T[:3, :3].T[:, 2] + T[2, 3] <= 1e-3):
         raise ConfigError("render: the board must lie entirely in front of the camera")
-    nmap = _normalised_map(_intrinsics_key(intrinsics))
+    nmap = normalised_map(intrinsics)
     R, t = T[:3, :3], T[:3, 3]
     Hi = np.linalg.inv(np.column_stack([R[:, 0], R[:, 1], t]))
     normal = R[:, 2]

@@ -73,6 +73,12 @@ def _intrinsics_key(intr: CameraIntrinsics) -> tuple[int, int, bytes, bytes]:
             np.asarray(intr.D, np.float64).ravel().tobytes())
 
 
+def normalised_map(intr: CameraIntrinsics) -> np.ndarray:
+    """Undistorted normalised coordinates (x, y) of every pixel centre of ``intr``'s image,
+    H×W×2 float64 (cached for the last few cameras; do not write to it)."""
+    return _normalised_map(_intrinsics_key(intr))
+
+
 @lru_cache(maxsize=4)
 def _normalised_map(key: tuple[int, int, bytes, bytes]) -> np.ndarray:
     """Undistorted normalised coordinates (x, y) of every pixel centre, H×W×2 float64."""
@@ -207,7 +213,7 @@ def _render_plate(img: np.ndarray, depth: np.ndarray, intr: CameraIntrinsics, pl
                   T: np.ndarray, rng: np.random.Generator, ss: int, flat_light: bool) -> None:
     """Composite the plate into ``img`` (in place), supersampling pixels an edge crosses."""
     h, w = img.shape
-    nmap = _normalised_map(_intrinsics_key(intr))
+    nmap = normalised_map(intr)
     x0, y0, x1, y1 = plate_outline_m(plate)
     border3 = rect_outline(x0, y0, x1, y1, 40)
     pc = border3 @ T[:3, :3].T + T[:3, 3]

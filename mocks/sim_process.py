@@ -88,7 +88,7 @@ def _remove_if_ours(path: str) -> None:
 
 def sim_main(argv: Sequence[str]) -> int:
     """Entry point of ``rigd sim`` (argv after the sub-command)."""
-    from rigd.cli import SubParser, parse_sub_args, setup_logging
+    from rigd.cli_common import SubParser, parse_sub_args, setup_logging
 
     p = SubParser(prog="rigd sim", description="Serve a config's [sim.emulators] and its "
                   "simulated world from this process, for rigd run --sim-endpoints.")

@@ -16,83 +16,19 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
-from typing import Any, NoReturn, TextIO
+from typing import Any
 
 from rigd import __version__
+from rigd.cli_common import (  # LIBRARY_LOGGERS: still importable from here
+    EXIT_CONNECT,
+    EXIT_OK,
+    EXIT_REFUSED,
+    EXIT_USAGE,
+    LIBRARY_LOGGERS,  # noqa: F401
+    setup_logging,
+)
 from rigd.client import DEFAULT_SOCKET, ClientError, RigClient
 from rigd.errors import CommandError, ConfigError, RigError
-
-EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_CONNECT = 0, 1, 2, 3
-
-
-class LogfmtFormatter(logging.Formatter):
-    """``level=info logger=rigd.cycle msg="..."`` lines; journald adds the time stamps."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        msg = record.getMessage().replace("\\", "\\\\").replace('"', '\\"')
-        out = f'level={record.levelname.lower()} logger={record.name} msg="{msg}"'
-        if record.exc_info:
-            out += " exc=" + json.dumps(self.formatException(record.exc_info))
-        return out
-
-
-#: Loggers of the libraries under the drivers. Their lines (pymodbus's "request ask for id=1
-#: but got id=9, Skipping" and ">>>>> send: …" frame dumps on a resync or a silent unit) are
-#: debug detail: the driver says what happened, once, in rigd's words.
-LIBRARY_LOGGERS = ("pymodbus", "canopen", "can", "serial", "dynamixel_sdk")
-
-
-class LibraryToDebug(logging.Filter):
-    """Shows a library's record of any level as a debug line, naming its level and logger."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        """Demote the record if a library logged it; never drops anything."""
-        if record.name.partition(".")[0] in LIBRARY_LOGGERS and record.levelno > logging.DEBUG:
-            record.msg = f"[{record.levelname.lower()} from {record.name}] {record.msg}"
-            record.levelno, record.levelname = logging.DEBUG, "DEBUG"
-        return True
-
-
-def setup_logging(level: str) -> None:
-    """Structured logs to stderr, at ``level``. Library loggers (:data:`LIBRARY_LOGGERS`) are
-    silent unless ``level`` is debug, and then show as debug lines."""
-    h = logging.StreamHandler(sys.stderr)
-    h.setFormatter(LogfmtFormatter())
-    h.addFilter(LibraryToDebug())
-    root = logging.getLogger()
-    root.handlers[:] = [h]
-    root.setLevel(level.upper())
-    verbose = root.level <= logging.DEBUG
-    for name in LIBRARY_LOGGERS:
-        # above CRITICAL: pymodbus then does not even format its frame dumps
-        logging.getLogger(name).setLevel(logging.NOTSET if verbose else logging.CRITICAL + 1)
-
-
-# -- sub-command parsing -----------------------------------------------------------------
-class UsageError(Exception):
-    """argparse found bad usage (the message is formatted: usage line, then the error)."""
-
-
-class SubParser(argparse.ArgumentParser):
-    """An argparse parser that raises :class:`UsageError` instead of exiting, for sub-commands
-    that report on streams of their own (``rigd localise``, ``rigd calibrate``)."""
-
-    def error(self, message: str) -> NoReturn:
-        """Raise UsageError with argparse's text."""
-        raise UsageError(f"{self.format_usage()}{self.prog}: error: {message}\n")
-
-
-def parse_sub_args(parser: argparse.ArgumentParser, argv: Sequence[str],
-                   err: TextIO) -> argparse.Namespace | int:
-    """``parser.parse_args(argv)``, or the exit status the command returns instead: 2 for bad
-    usage (the message written to ``err``), 0 after ``--help``. Raises nothing."""
-    try:
-        return parser.parse_args(argv)
-    except UsageError as exc:
-        err.write(str(exc))
-        return EXIT_USAGE
-    except SystemExit as exc:  # --help
-        return int(exc.code or 0) if isinstance(exc.code, int | None) else EXIT_USAGE
 
 
 # -- rigd run ----------------------------------------------------------------------------

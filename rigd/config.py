@@ -16,9 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
-import json
 import math
-import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +27,8 @@ from pydantic import BaseModel, Field, ValidationError, field_validator
 from rigd import devices as dev
 from rigd.errors import BackendUnavailable, ConfigError
 from rigd.mocks.world import SimSettings
-from rigd.settings import Settings, read_text
+from rigd.server import ServerSettings
+from rigd.settings import Settings, dump_toml, read_text  # noqa: F401 (dump_toml: API)
 
 #: States whose duration the cycle bounds; the keys of ``[cycle.timeouts_s]`` (ship profile,
 #: then the ugv profile's own).
@@ -85,21 +84,6 @@ class DaemonSettings(_Model):
         if not 0 <= mode <= 0o777:
             raise ValueError("expected a mode between 0000 and 0777")
         return v
-
-
-class ServerSettings(_Model):
-    """``[server]``: who may start cycles and reset latches (SO_PEERCRED), and client limits."""
-
-    allow_uids: tuple[int, ...] = ()
-    allow_gids: tuple[int, ...] = ()
-    #: Also allow the uid the daemon runs as (simulation and private test daemons).
-    allow_daemon_user: bool = False
-    max_clients: int = Field(default=64, ge=1, le=4096)
-    #: A connection beyond max_clients has this long to send its first line; only an
-    #: ``estop`` is served then (so no number of idle connections can refuse an e-stop).
-    overflow_line_timeout_s: float = Field(default=1.0, gt=0, le=30)
-    #: A client whose unread replies exceed this is dropped.
-    max_send_buffer_bytes: int = Field(default=1 << 20, ge=65536)
 
 
 class CycleSettings(_Model):
@@ -372,49 +356,3 @@ def embedded_path(name: str = "sim.toml") -> Path:
     """Path of a config file shipped inside the package (``rigd.configs``)."""
     res = importlib.resources.files("rigd.configs").joinpath(name)
     return Path(str(res))
-
-
-def _toml_key(key: str) -> str:
-    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # JSON string escapes are valid TOML basic-string escapes
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise ConfigError(f"cannot write {type(v).__name__} as TOML")
-
-
-def dump_toml(data: dict[str, Any]) -> str:
-    """Write a config document as TOML (tables as ``[a.b]`` headers, scalars and arrays
-    inline); ``tomllib.loads(dump_toml(d)) == d``. Used by tools and tests that derive a config
-    from another. Raises ConfigError for a value TOML cannot hold."""
-    out: list[str] = []
-
-    def table(prefix: list[str], tbl: dict[str, Any]) -> None:
-        scalars = {k: v for k, v in tbl.items() if not isinstance(v, dict)}
-        subs = {k: v for k, v in tbl.items() if isinstance(v, dict)}
-        if prefix and (scalars or not subs):
-            out.append("[" + ".".join(_toml_key(p) for p in prefix) + "]")
-        for k, v in scalars.items():
-            out.append(f"{_toml_key(k)} = {_toml_value(v)}")
-        if scalars:
-            out.append("")
-        for k, v in subs.items():
-            table([*prefix, k], v)
-
-    table([], data)
-    return "\n".join(out) + "\n"

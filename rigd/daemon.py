@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
 import os
 import signal
@@ -28,7 +27,7 @@ from rigd.cycle import IDLE, STATES, Cycle, EventBus
 from rigd.errors import CommandError, DeviceError, JournalError, RigError
 from rigd.journal import Journal
 from rigd.safety import Latch, Safety, assess
-from rigd.server import Peer, Server, _jsonable
+from rigd.server import Peer, Server, encode
 
 if TYPE_CHECKING:
     from rigd.mocks.world import World
@@ -323,7 +322,7 @@ class Daemon:
         if cached is not None and cached[0] == key and now - cached[1] < \
                 self.config.daemon.control_period_s:
             return cached[2]
-        data = json.dumps(self.status(), separators=(",", ":"), default=_jsonable).encode()
+        data = encode(self.status())
         self._status_cache = (key, now, data)
         return data
 
@@ -444,7 +443,7 @@ class Daemon:
                     self.opened.discard(name)
                 if self._emulators is not None:
                     await self._emulators.stop()
-                if cycle is not None and self._restored and self.journal._db is not None:
+                if cycle is not None and self._restored and self.journal.is_open:
                     await self._journal_final_state(cycle)
         except TimeoutError:
             log.error("shutdown did not finish within %.1f s",

@@ -267,6 +267,11 @@ class Journal:
             return None
         return st.f_bavail * st.f_frsize
 
+    @property
+    def is_open(self) -> bool:
+        """The database is open (from a successful :meth:`open` until :meth:`close`)."""
+        return self._db is not None
+
     async def close(self) -> None:
         """Write what is pending, then close the database."""
         if self._pending:

@@ -26,10 +26,28 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
-from rigd.config import ServerSettings
+from pydantic import Field
+
 from rigd.errors import CommandError, RigError
+from rigd.settings import Settings
 
 log = logging.getLogger("rigd.server")
+
+
+class ServerSettings(Settings):
+    """``[server]``: who may start cycles and reset latches (SO_PEERCRED), and client limits."""
+
+    allow_uids: tuple[int, ...] = ()
+    allow_gids: tuple[int, ...] = ()
+    #: Also allow the uid the daemon runs as (simulation and private test daemons).
+    allow_daemon_user: bool = False
+    max_clients: int = Field(default=64, ge=1, le=4096)
+    #: A connection beyond max_clients has this long to send its first line; only an
+    #: ``estop`` is served then (so no number of idle connections can refuse an e-stop).
+    overflow_line_timeout_s: float = Field(default=1.0, gt=0, le=30)
+    #: A client whose unread replies exceed this is dropped.
+    max_send_buffer_bytes: int = Field(default=1 << 20, ge=65536)
+
 
 MAX_LINE = 64 * 1024
 #: Bytes read from a client at a time; the reader yields to the event loop after each chunk.
@@ -215,8 +233,7 @@ class Client:
         """Queue one line; a client that lets its output pile up is dropped."""
         if self.closed:
             return
-        self.send_bytes(json.dumps(obj, separators=(",", ":"), default=_jsonable).encode()
-                        + b"\n")
+        self.send_bytes(encode(obj) + b"\n")
 
     def send_bytes(self, data: bytes) -> None:
         """Queue one encoded line (see :meth:`send`)."""
@@ -419,6 +436,13 @@ class Client:
                 self.drop("event queue overflow")
                 return
             self.send(ev)
+
+
+def encode(obj: Any) -> bytes:
+    """``obj`` as one compact JSON text, UTF-8, no newline: the form of every reply, event and
+    cached status (numpy arrays and scalars become lists and numbers). Raises TypeError for a
+    value JSON cannot hold."""
+    return json.dumps(obj, separators=(",", ":"), default=_jsonable).encode()
 
 
 def _jsonable(obj: Any) -> Any:

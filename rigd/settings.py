@@ -10,6 +10,9 @@ integers still fill float fields, as TOML gives them.
 from __future__ import annotations
 
 import enum
+import json
+import math
+import re
 import types
 import typing
 from pathlib import Path
@@ -17,6 +20,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
 from pydantic_core import InitErrorDetails
+
+from rigd.errors import ConfigError
 
 
 def _kinds(annotation: Any) -> set[str]:
@@ -71,8 +76,6 @@ def read_text(path: str | Path, what: str) -> str:
 
     Raises ConfigError naming the file and what it is: "camera file not found", "cannot read
     config (Permission denied)", "not UTF-8 text (... at byte N)"."""
-    from rigd.errors import ConfigError
-
     p = Path(path)
     try:
         return p.read_text(encoding="utf-8")
@@ -83,3 +86,51 @@ def read_text(path: str | Path, what: str) -> str:
     except UnicodeDecodeError as exc:
         raise ConfigError(f"{p}: {what} is not UTF-8 text ({exc.reason} at byte "
                           f"{exc.start})") from None
+
+
+# -- TOML out (reading is tomllib's) ----------------------------------------------------
+def _toml_key(key: str) -> str:
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # JSON string escapes are valid TOML basic-string escapes
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise ConfigError(f"cannot write {type(v).__name__} as TOML")
+
+
+def dump_toml(data: dict[str, Any]) -> str:
+    """Write a document as TOML (tables as ``[a.b]`` headers, scalars and arrays inline);
+    ``tomllib.loads(dump_toml(d)) == d``. rigd's one TOML writer: hand–eye files, and the
+    tools and tests that derive a config from another. Raises ConfigError for a value TOML
+    cannot hold."""
+    out: list[str] = []
+
+    def table(prefix: list[str], tbl: dict[str, Any]) -> None:
+        scalars = {k: v for k, v in tbl.items() if not isinstance(v, dict)}
+        subs = {k: v for k, v in tbl.items() if isinstance(v, dict)}
+        if prefix and (scalars or not subs):
+            out.append("[" + ".".join(_toml_key(p) for p in prefix) + "]")
+        for k, v in scalars.items():
+            out.append(f"{_toml_key(k)} = {_toml_value(v)}")
+        if scalars:
+            out.append("")
+        for k, v in subs.items():
+            table([*prefix, k], v)
+
+    table([], data)
+    return "\n".join(out) + "\n"

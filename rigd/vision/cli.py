@@ -25,7 +25,7 @@ import numpy as np
 
 from rigd.calibration.camera import load_camera_info
 from rigd.calibration.plate import load_plate
-from rigd.cli import SubParser, parse_sub_args
+from rigd.cli_common import SubParser, parse_sub_args
 from rigd.devices import CameraIntrinsics
 from rigd.errors import ConfigError, LocaliseError
 from rigd.vision.localiser import LocaliseResult, Pipeline

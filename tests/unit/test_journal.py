@@ -467,3 +467,13 @@ async def test_history_shows_an_end_that_could_not_be_written(tmp_path: Path) ->
     assert h["outcome"] == "fault" and h["reason"] == "journal: disk full"
     assert "not written" in h["journal"]
     await j.close()
+
+
+async def test_is_open_from_open_until_close(tmp_path: Path) -> None:
+    """The daemon asks ``is_open`` (not the private database) before its final write."""
+    j = Journal(tmp_path / "journal.sqlite3")
+    assert not j.is_open
+    j.open_sync()
+    assert j.is_open
+    await j.close()
+    assert not j.is_open

@@ -67,3 +67,13 @@ def test_no_script_edits_sys_path() -> None:
         if re.search(r"sys\.path\.(insert|append)|sys\.path\s*[+]?=", line)
     ]
     assert edits == []
+
+
+def test_import_contracts_hold() -> None:
+    """The layers, the simulator kept out of the runtime, no circles: ``[tool.importlinter]``."""
+    exe = Path(sys.executable).with_name("lint-imports")  # the test extra's console script
+    out = subprocess.run([str(exe), "--no-cache", "--no-logo"], cwd=REPO, capture_output=True,
+                         text=True, timeout=600, check=False)
+    assert out.returncode == 0, out.stdout + out.stderr
+    kept = re.search(r"Contracts: (\d+) kept, 0 broken", out.stdout)
+    assert kept is not None and int(kept.group(1)) >= 4, out.stdout

@@ -128,3 +128,13 @@ async def test_lines_split_across_chunks_and_limits() -> None:
                    b"z" * srv.MAX_LINE, b"last"]
     errors = b"".join(w.out).count(b"line_too_long")
     assert errors == 1  # the over-long line is answered once, then discarded
+
+
+def test_encode_is_compact_json_with_numpy_values() -> None:
+    """The one encoder of replies, events and the daemon's cached status."""
+    import numpy as np
+
+    assert srv.encode({"T": np.eye(2), "n": np.int64(3), "ok": True}) == \
+        b'{"T":[[1.0,0.0],[0.0,1.0]],"n":3,"ok":true}'
+    with pytest.raises(TypeError, match="not JSON serialisable: object"):
+        srv.encode({"x": object()})

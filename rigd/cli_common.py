@@ -1,0 +1,87 @@
+"""What every command-line entry point shares: exit codes, log set-up, sub-command parsing.
+
+A leaf: it imports nothing of rigd, so ``rigd.cli`` and the sub-commands it dispatches to
+(``rigd.vision.cli``, ``rigd.calibration.cli``, ``rigd.mocks.sim_process``) all import it and
+never each other back (python-can's ``can/cli.py`` plays the same part there).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+from typing import NoReturn, TextIO
+
+EXIT_OK, EXIT_REFUSED, EXIT_USAGE, EXIT_CONNECT = 0, 1, 2, 3
+
+
+class LogfmtFormatter(logging.Formatter):
+    """``level=info logger=rigd.cycle msg="..."`` lines; journald adds the time stamps."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        msg = record.getMessage().replace("\\", "\\\\").replace('"', '\\"')
+        out = f'level={record.levelname.lower()} logger={record.name} msg="{msg}"'
+        if record.exc_info:
+            out += " exc=" + json.dumps(self.formatException(record.exc_info))
+        return out
+
+
+#: Loggers of the libraries under the drivers. Their lines (pymodbus's "request ask for id=1
+#: but got id=9, Skipping" and ">>>>> send: …" frame dumps on a resync or a silent unit) are
+#: debug detail: the driver says what happened, once, in rigd's words.
+LIBRARY_LOGGERS = ("pymodbus", "canopen", "can", "serial", "dynamixel_sdk")
+
+
+class LibraryToDebug(logging.Filter):
+    """Shows a library's record of any level as a debug line, naming its level and logger."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        """Demote the record if a library logged it; never drops anything."""
+        if record.name.partition(".")[0] in LIBRARY_LOGGERS and record.levelno > logging.DEBUG:
+            record.msg = f"[{record.levelname.lower()} from {record.name}] {record.msg}"
+            record.levelno, record.levelname = logging.DEBUG, "DEBUG"
+        return True
+
+
+def setup_logging(level: str) -> None:
+    """Structured logs to stderr, at ``level``. Library loggers (:data:`LIBRARY_LOGGERS`) are
+    silent unless ``level`` is debug, and then show as debug lines."""
+    h = logging.StreamHandler(sys.stderr)
+    h.setFormatter(LogfmtFormatter())
+    h.addFilter(LibraryToDebug())
+    root = logging.getLogger()
+    root.handlers[:] = [h]
+    root.setLevel(level.upper())
+    verbose = root.level <= logging.DEBUG
+    for name in LIBRARY_LOGGERS:
+        # above CRITICAL: pymodbus then does not even format its frame dumps
+        logging.getLogger(name).setLevel(logging.NOTSET if verbose else logging.CRITICAL + 1)
+
+
+# -- sub-command parsing -----------------------------------------------------------------
+class UsageError(Exception):
+    """argparse found bad usage (the message is formatted: usage line, then the error)."""
+
+
+class SubParser(argparse.ArgumentParser):
+    """An argparse parser that raises :class:`UsageError` instead of exiting, for sub-commands
+    that report on streams of their own (``rigd localise``, ``rigd calibrate``)."""
+
+    def error(self, message: str) -> NoReturn:
+        """Raise UsageError with argparse's text."""
+        raise UsageError(f"{self.format_usage()}{self.prog}: error: {message}\n")
+
+
+def parse_sub_args(parser: argparse.ArgumentParser, argv: Sequence[str],
+                   err: TextIO) -> argparse.Namespace | int:
+    """``parser.parse_args(argv)``, or the exit status the command returns instead: 2 for bad
+    usage (the message written to ``err``), 0 after ``--help``. Raises nothing."""
+    try:
+        return parser.parse_args(argv)
+    except UsageError as exc:
+        err.write(str(exc))
+        return EXIT_USAGE
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0) if isinstance(exc.code, int | None) else EXIT_USAGE
