@@ -46,7 +46,7 @@ from scipy.spatial.transform import Rotation
 
 from rigd.devices import CameraIntrinsics
 from rigd.errors import CalibrationError
-from rigd.geometry import invert, rotation_angle
+from rigd.geometry import invert, is_rigid, rotation_angle
 
 __all__ = [
     "DETECTORS",
@@ -612,9 +612,7 @@ def _rigid(T: np.ndarray, what: str) -> np.ndarray:
     if M.shape != (4, 4) or not np.all(np.isfinite(M)):
         raise CalibrationError(f"{what}: expected a 4×4 array of finite numbers, got shape "
                                f"{M.shape}")
-    R = M[:3, :3]
-    if not np.allclose(M[3], [0, 0, 0, 1]) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) \
-            or np.linalg.det(R) < 0:
+    if not is_rigid(M):
         raise CalibrationError(f"{what}: not a rigid transform (rotation must be orthonormal "
                                "with determinant +1, last row [0, 0, 0, 1])")
     return M

@@ -61,6 +61,7 @@ from rigd.calibration.hand_eye import save_hand_eye
 from rigd.cli_common import SubParser, parse_sub_args
 from rigd.devices import CameraIntrinsics
 from rigd.errors import CalibrationError, ConfigError
+from rigd.geometry import is_rigid
 from rigd.settings import read_text
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
@@ -337,9 +338,7 @@ def read_poses(path: str | Path, arm_file: str | Path | None = None) -> list[Pos
             if T.shape != (4, 4) or not np.all(np.isfinite(T)):
                 raise ConfigError(f"{where}: 'T_base_tool' must be a 4×4 array of finite "
                                   f"numbers (m), got shape {T.shape}")
-            R = T[:3, :3]
-            if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(
-                    R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            if not is_rigid(T):
                 raise ConfigError(f"{where}: 'T_base_tool' is not a rigid transform (rotation "
                                   "orthonormal with determinant +1, last row [0, 0, 0, 1])")
         img = Path(image)

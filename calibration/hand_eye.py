@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from rigd.errors import ConfigError
+from rigd.geometry import RIGID_TOL, is_rigid
 from rigd.settings import dump_toml, read_text
 
 
@@ -45,10 +46,9 @@ def parse_hand_eye(doc: object, where: str = "<hand_eye>") -> np.ndarray:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ConfigError(f"{where}: [hand_eye] T_arm_base_camera: expected a 4×4 array of "
                           f"finite numbers, got shape {T.shape}")
-    if not np.allclose(T[3], [0, 0, 0, 1]):
+    if not np.allclose(T[3], [0, 0, 0, 1], rtol=0, atol=RIGID_TOL):
         raise ConfigError(f"{where}: [hand_eye] T_arm_base_camera: last row must be [0, 0, 0, 1]")
-    R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+    if not is_rigid(T):
         raise ConfigError(f"{where}: [hand_eye] T_arm_base_camera: the rotation is not a proper "
                           "rotation (orthonormal, determinant +1)")
     return T

@@ -22,15 +22,19 @@ from scipy.spatial.transform import Rotation, Slerp
 FloatArray = NDArray[np.float64]
 
 __all__ = [
+    "RIGID_TOL",
     "FloatArray",
     "T_from_quat",
     "T_from_rotvec",
     "T_from_xyz_rpy",
+    "backed_off",
     "compose",
     "identity",
     "interpolate",
     "invert",
+    "is_rigid",
     "make_T",
+    "pose_distance",
     "pose_error",
     "quat_from_T",
     "rotation_angle",
@@ -214,6 +218,39 @@ def pose_error(T_a: ArrayLike, T_b: ArrayLike) -> tuple[FloatArray | float, Floa
     dt = np.linalg.norm(Ta[..., :3, 3] - Tb[..., :3, 3], axis=-1)
     ang = rotation_angle(Ta[..., :3, :3], Tb[..., :3, :3])
     return (float(dt) if np.ndim(dt) == 0 else np.asarray(dt)), ang
+
+
+def pose_distance(T_a: ArrayLike, T_b: ArrayLike) -> tuple[float, float]:
+    """:func:`pose_error` of one pair of 4×4 poses, as floats: translation distance (m) and
+    rotation angle (rad)."""
+    dt, ang = pose_error(T_a, T_b)
+    return float(dt), float(ang)
+
+
+def backed_off(T: ArrayLike, distance_m: float) -> FloatArray:
+    """``T`` moved ``distance_m`` (m) back along its own −z (the approach axis); one 4×4."""
+    out = np.array(T, dtype=np.float64)
+    out[:3, 3] -= out[:3, 2] * distance_m
+    return out
+
+
+#: How far from a rigid transform a 4×4 may be and still count as one (absolute, on every
+#: element of ``R @ R.T − I`` and of the last row): a matrix typed with five or six decimals
+#: passes; anything further off is not a rotation. The one tolerance of every
+#: "is this a rigid transform" check (files, config tables, calibration input).
+RIGID_TOL = 1e-4
+
+
+def is_rigid(T: ArrayLike, tol: float = RIGID_TOL) -> bool:
+    """``T`` is a 4×4 rigid transform: finite, rotation orthonormal with determinant +1 and
+    last row ``[0, 0, 0, 1]``, each within ``tol``. One transform, not a stack."""
+    M = np.asarray(T, dtype=np.float64)
+    if M.shape != (4, 4) or not np.all(np.isfinite(M)):
+        return False
+    R = M[:3, :3]
+    return bool(np.allclose(R @ R.T, np.eye(3), rtol=0, atol=tol)
+                and np.allclose(M[3], [0, 0, 0, 1], rtol=0, atol=tol)
+                and np.linalg.det(R) > 0)
 
 
 def interpolate(

@@ -24,10 +24,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from rigd import kinematics as kin
 from rigd.errors import ConfigError, CycleError
+
+# The pose helpers live in rigd.geometry; these names stay importable from here for the
+# modules that import them so (the cycle and its profiles, the simulated world).
+from rigd.geometry import T_from_xyz_rpy as pose  # noqa: F401
+from rigd.geometry import backed_off
+from rigd.geometry import pose_distance as pose_error  # noqa: F401
 
 
 def resolve_file(value: str, config_path: str, package: str, key: str) -> Path:
@@ -52,30 +57,6 @@ def resolve_file(value: str, config_path: str, package: str, key: str) -> Path:
         return packaged
     raise ConfigError(f"{config_path}: {key}: file {value!r} not found next to the config "
                       f"({here.parent}) nor in {package}")
-
-
-def pose(xyz: tuple[float, float, float] | np.ndarray,
-         rpy: tuple[float, float, float] | np.ndarray) -> np.ndarray:
-    """4×4 from a translation (m) and roll/pitch/yaw (rad, extrinsic xyz)."""
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()
-    T[:3, 3] = xyz
-    return T
-
-
-def backed_off(T: np.ndarray, distance_m: float) -> np.ndarray:
-    """``T`` moved ``distance_m`` back along its own −z (the approach axis)."""
-    out = T.copy()
-    out[:3, 3] -= T[:3, 2] * distance_m
-    return out
-
-
-def pose_error(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
-    """Translation (m) and rotation angle (rad) between two poses."""
-    dt = float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
-    dr = float((Rotation.from_matrix(A[:3, :3]).inv() * Rotation.from_matrix(B[:3, :3]))
-               .magnitude())
-    return dt, dr
 
 
 def load_arm_for(config: Any, arm_file: str, key: str) -> kin.ArmModel:

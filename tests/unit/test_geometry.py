@@ -112,3 +112,33 @@ def test_rpy_at_gimbal_lock_still_reproduces_rotation() -> None:
     T = g.T_from_xyz_rpy([0, 0, 0], [0.3, math.pi / 2, -0.2])
     _, rpy = g.xyz_rpy_from_T(T)
     np.testing.assert_allclose(g.T_from_xyz_rpy([0, 0, 0], rpy), T, atol=1e-12)
+
+
+def test_is_rigid_one_tolerance_for_every_check() -> None:
+    """One rigid-transform check (hand–eye file, calibration poses, ugv config), RIGID_TOL."""
+    T = g.T_from_xyz_rpy([0.1, -0.2, 0.3], [0.4, -0.5, 0.6])
+    assert g.is_rigid(T)
+    assert g.is_rigid(np.round(T, 6))  # typed from a report with six decimals
+    off = T.copy()
+    off[0, 0] += 0.3 * g.RIGID_TOL
+    assert g.is_rigid(off)
+    off[0, 0] += 3 * g.RIGID_TOL
+    assert not g.is_rigid(off)
+    mirror = T.copy()
+    mirror[:3, 0] *= -1  # orthonormal, determinant −1
+    assert not g.is_rigid(mirror)
+    row = T.copy()
+    row[3, 0] = 0.01
+    assert not g.is_rigid(row)
+    nan = T.copy()
+    nan[0, 3] = np.nan
+    assert not g.is_rigid(nan) and not g.is_rigid(np.eye(3))
+
+
+def test_pose_distance_and_backed_off() -> None:
+    T = g.T_from_xyz_rpy([0.0, 0.0, 1.0], [0.0, 0.0, 0.0])
+    B = g.backed_off(T, 0.25)
+    np.testing.assert_allclose(g.translation_of(B), [0.0, 0.0, 0.75])
+    dt, dr = g.pose_distance(T, g.compose(T, g.T_from_xyz_rpy([0, 0, 0], [0, 0, 0.1])))
+    assert isinstance(dt, float) and isinstance(dr, float)
+    assert dt == pytest.approx(0.0, abs=1e-12) and dr == pytest.approx(0.1)
