@@ -167,10 +167,9 @@ _POSITION_MODES = {"position": OperatingMode.POSITION,
                    "current_based_position": OperatingMode.CURRENT_BASED_POSITION}
 
 
-class DynamixelArmSettings(DynamixelSettings):
-    """An arm of position-controlled servos, one per joint."""
+class DynamixelArmSettings(DynamixelSettings, dev.ArmSettings):
+    """An arm of position-controlled servos, one per joint (joints and limits: the family's)."""
 
-    joints: tuple[str, ...] = Field(min_length=1)
     ids: tuple[int, ...]
     #: One model for every joint, or ``models`` per joint.
     model: str = "XM430-W350"
@@ -178,9 +177,6 @@ class DynamixelArmSettings(DynamixelSettings):
     #: joint angle = direction × servo angle + offset (servo angle 0 at tick 2048).
     offsets_rad: tuple[float, ...] = ()
     directions: tuple[int, ...] = ()
-    lower_rad: tuple[float, ...]
-    upper_rad: tuple[float, ...]
-    max_velocity_rad_s: tuple[float, ...]
     operating_mode: Literal["position", "extended_position", "current_based_position"] = (
         "position")
     #: Write the joint limits into Min/Max Position Limit (EEPROM, only when they differ).

@@ -181,14 +181,10 @@ class MockDevice:
 
 
 # ---------------------------------------------------------------------------------------
-class MockArmSettings(MockSettings):
-    """A joint-space arm in the simulated world."""
+class MockArmSettings(MockSettings, dev.ArmSettings):
+    """A joint-space arm in the simulated world (joints and limits: the family's)."""
 
-    joints: tuple[str, ...] = Field(min_length=1)
     home_rad: tuple[float, ...]
-    lower_rad: tuple[float, ...]
-    upper_rad: tuple[float, ...]
-    max_velocity_rad_s: tuple[float, ...]
 
     @model_validator(mode="after")
     def _lengths(self) -> MockArmSettings:

@@ -335,7 +335,7 @@ def _cross_check(cfg: Config) -> None:
         if joints and len(cfg.plan.home_joints_rad) != len(joints):
             raise ConfigError(f"{path}: [plan] home_joints_rad: expected {len(joints)} values, "
                               "one per arm joint")
-    uses_mock = any(getattr(s.settings, "driver", "") == "mock" for s in cfg.devices.values())
+    uses_mock = any(s.settings.driver == "mock" for s in cfg.devices.values())
     if uses_mock and cfg.sim is None:
         raise ConfigError(f"{path}: [sim]: missing table (driver = \"mock\" devices act on the "
                           "simulated world, which [sim] describes)")

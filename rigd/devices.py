@@ -54,6 +54,17 @@ class DeviceSettings(Settings):
     max_age_s: float = Field(default=0.5, gt=0, le=60)
 
 
+class ArmSettings(DeviceSettings):
+    """Keys every arm backend has (``[arm]``): the joints, in the order of every joint vector,
+    and their limits, one value per joint; the planner cuts the arm model's limits to these.
+    Each backend checks the lengths with its own keys."""
+
+    joints: tuple[str, ...] = Field(min_length=1)
+    lower_rad: tuple[float, ...]
+    upper_rad: tuple[float, ...]
+    max_velocity_rad_s: tuple[float, ...]
+
+
 @dataclass(frozen=True, slots=True)
 class Stamped:
     """Base of every reading: ``t`` is the ``time.monotonic()`` second it was taken."""

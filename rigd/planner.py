@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from rigd import devices as dev
 from rigd import kinematics as kin
 from rigd.errors import ConfigError, CycleError
 
@@ -68,14 +69,14 @@ def load_arm_for(config: Any, arm_file: str, key: str) -> kin.ArmModel:
     arm = config.devices.get("arm")
     if arm is None:
         return model
-    names = tuple(getattr(arm.settings, "joints", ()) or ())
+    s = arm.settings
+    if not isinstance(s, dev.ArmSettings):
+        return model
     want = tuple(j.name for j in model.joints)
-    if names and names != want:
+    if s.joints != want:
         raise ConfigError(f"{config.path}: [arm] joints: expected the arm model's joints "
-                          f"{list(want)} in that order, got {list(names)}")
-    return Planner.limited(model, getattr(arm.settings, "lower_rad", None),
-                           getattr(arm.settings, "upper_rad", None),
-                           getattr(arm.settings, "max_velocity_rad_s", None))
+                          f"{list(want)} in that order, got {list(s.joints)}")
+    return Planner.limited(model, s.lower_rad, s.upper_rad, s.max_velocity_rad_s)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -228,3 +228,13 @@ def test_check_config_bad_exits_2_with_the_message(tmp_path: Path, tools: Any) -
     assert "[linear_axis] max_speed_m_s" in r.stderr
     assert "number" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_every_arm_backend_takes_the_family_settings_base() -> None:
+    """The planner reads joints and limits from ``dev.ArmSettings``, never by getattr."""
+    from rigd import devices as dev
+
+    arms = [d for f, d in dev.REGISTRY if f == "arm"]
+    assert arms
+    for driver in arms:
+        assert issubclass(dev.backend_class("arm", driver).Settings, dev.ArmSettings), driver
