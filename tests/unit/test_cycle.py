@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from inproc import ME, DaemonHandle, running
 
 from rigd import config as cfgmod
 from rigd import cycle as cy
@@ -22,6 +21,7 @@ from rigd.daemon import Daemon
 from rigd.errors import CommandError, LocaliseError
 from rigd.mocks.devices import MockDevice
 from rigd.mocks.sim import with_mock_devices
+from tests.helpers.inproc import ME, DaemonHandle, running
 
 FORWARD = [cy.ACQUIRE, cy.LOCALISE, cy.PLAN, cy.APPROACH, cy.PLACE, cy.RELEASE, cy.RETRACT,
            cy.INSERT, cy.CHARGING, cy.WITHDRAW, cy.RETRIEVE, cy.STOW]

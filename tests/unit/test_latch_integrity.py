@@ -12,12 +12,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from inproc import running
 from test_cycle import Rig, fast_config, fast_data
 
 from rigd import config as cfgmod
 from rigd import cycle as cy
 from rigd.errors import CommandError, DeviceTimeout
+from tests.helpers.inproc import running
 
 
 @pytest.fixture

@@ -13,13 +13,13 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from inproc import DaemonHandle, running
 
 from rigd import config as cfgmod
 from rigd import cycle as cy
 from rigd.mocks.devices import MockDevice
 from rigd.mocks.modbus_emu import ALARM_COMM_LOSS, ModbusEmulator
 from rigd.mocks.sim import with_mock_devices
+from tests.helpers.inproc import DaemonHandle, running
 
 MODBUS_DEVICES = {"servo_drives.feed", "displacement"}
 LINK = {"latency_s": 0.005, "jitter_s": 0.005, "loss": 0.001, "seed": 7}

@@ -12,7 +12,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from inproc import ME, DaemonHandle, running
 
 from rigd import config as cfgmod
 from rigd import cycle as cy
@@ -24,6 +23,7 @@ from rigd.mocks import ugv_sim
 from rigd.mocks.devices import MockBase
 from rigd.mocks.rgbd import UgvBody, UgvScene
 from rigd.mocks.sim import with_mock_devices
+from tests.helpers.inproc import ME, DaemonHandle, running
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "sim-ugv.toml"
 
