@@ -45,26 +45,34 @@ DISCONNECT_MARKERS = ("X_LINK", "XLINK", "Communication exception", "device was 
 class ImgFrameLike(Protocol):
     """The part of ``dai.ImgFrame`` the adapter uses."""
 
-    def getCvFrame(self) -> np.ndarray: ...
+    def getCvFrame(self) -> np.ndarray:
+        """The frame as an OpenCV image (BGR for colour)."""
 
-    def getFrame(self) -> np.ndarray: ...
+    def getFrame(self) -> np.ndarray:
+        """The raw frame data (the depth map: uint16 millimetres)."""
 
-    def getTimestamp(self) -> datetime.timedelta: ...
+    def getTimestamp(self) -> datetime.timedelta:
+        """Capture time on the host's steady clock (time since its epoch)."""
 
-    def getSequenceNum(self) -> int: ...
+    def getSequenceNum(self) -> int:
+        """The frame's sequence number on its stream."""
 
-    def getWidth(self) -> int: ...
+    def getWidth(self) -> int:
+        """Width (px)."""
 
-    def getHeight(self) -> int: ...
+    def getHeight(self) -> int:
+        """Height (px)."""
 
 
 class CalibrationLike(Protocol):
     """The part of ``dai.CalibrationHandler`` the adapter uses."""
 
     def getCameraIntrinsics(self, cameraId: Any, resizeWidth: int = -1,
-                            resizeHeight: int = -1) -> Sequence[Sequence[float]]: ...
+                            resizeHeight: int = -1) -> Sequence[Sequence[float]]:
+        """The 3×3 camera matrix (px) of a camera socket, at the given output size."""
 
-    def getDistortionCoefficients(self, cameraId: Any) -> Sequence[float]: ...
+    def getDistortionCoefficients(self, cameraId: Any) -> Sequence[float]:
+        """The distortion coefficients of a camera socket (OpenCV order)."""
 
 
 def dai_module() -> Any:

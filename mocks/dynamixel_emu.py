@@ -980,7 +980,9 @@ def _sleep_until(t: float) -> None:
 
 
 def _hold(axis: Axis) -> None:
-    """Stop an axis where it is. (``Axis.hold()`` re-reads the position a moment later and so
+    """Stop an axis where it is.
+
+    (``Axis.hold()`` re-reads the position a moment later and so
     leaves a tiny residual distance that keeps ``moving()`` true forever; pinning the axis at
     its present position has no such residue.)"""
     axis.set_position(axis.position())

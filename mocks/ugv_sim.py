@@ -1,7 +1,8 @@
-"""The simulated UGV station (paper 001): a lighter RGB-D camera, and a charger that knows
-whether the arm's plug really sits in the UGV's port. (The UGV starts where ``[sim]
-base_start_xy_m``/``base_start_theta_rad`` puts the world's base; its wheels are Dynamixel
-servos on the emulator, or ``[base] driver = "mock"``.)
+"""The simulated UGV station (paper 001): a lighter RGB-D camera, and a charger.
+
+The charger knows whether the arm's plug really sits in the UGV's port. (The UGV starts
+where ``[sim] base_start_xy_m``/``base_start_theta_rad`` puts the world's base; its wheels
+are Dynamixel servos on the emulator, or ``[base] driver = "mock"``.)
 
 * :class:`UgvRgbdCamera` (``[camera] driver = "mock_ugv_rgbd"``): :class:`MockRgbdCamera`
   with its intrinsics scaled by ``scale`` (0.5: 320×240), so light test and benchmark runs

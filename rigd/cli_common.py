@@ -21,6 +21,7 @@ class LogfmtFormatter(logging.Formatter):
     """``level=info logger=rigd.cycle msg="..."`` lines; journald adds the time stamps."""
 
     def format(self, record: logging.LogRecord) -> str:
+        """One logfmt line of ``record`` (quotes and backslashes in the message escaped)."""
         msg = record.getMessage().replace("\\", "\\\\").replace('"', '\\"')
         out = f'level={record.levelname.lower()} logger={record.name} msg="{msg}"'
         if record.exc_info:

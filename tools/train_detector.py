@@ -1,4 +1,4 @@
-"""Train rigd's coarse target detector on the CPU and export it as an ultralytics-layout ONNX.
+r"""Train rigd's coarse target detector on the CPU and export it as an ultralytics-layout ONNX.
 
 The model ("TargetNet") is a compact anchor-free detector written here in PyTorch, trained from
 scratch (no pretrained weights exist offline): a small CNN of dense 3×3 convolutions down to
@@ -15,7 +15,7 @@ input pixels and the sigmoid class score, the layout of an ultralytics detection
 ultralytics' metadata (``names`` = "{0: 'target'}", ``imgsz``, ``stride``, ``task``, …), so
 :class:`rigd.vision.detect.OnnxDetector` loads it unchanged.
 
-    python -m tools.train_detector --data /tmp/rigd_det/ds --out calibration/models \\
+    python -m tools.train_detector --data /tmp/rigd_det/ds --out calibration/models \
         --iters 2400 --batch 12 --crop 256 --lr 4e-3 --val-every 800 --seed 0 --threads 1
 
 Needs the ``train`` extra (torch); the daemon and its tests never import this file.
