@@ -7,6 +7,7 @@ across the seams; a deliberate type error at a seam must be reported. No script 
 
 from __future__ import annotations
 
+import ast
 import re
 import subprocess
 import sys
@@ -77,3 +78,22 @@ def test_import_contracts_hold() -> None:
     assert out.returncode == 0, out.stdout + out.stderr
     kept = re.search(r"Contracts: (\d+) kept, 0 broken", out.stdout)
     assert kept is not None and int(kept.group(1)) >= 4, out.stdout
+
+
+def test_no_private_name_imported_from_another_module() -> None:
+    """``from rigd.x import _name`` outside ``rigd.x`` (ruff's SLF001 sees only ``obj._name``)."""
+    found = []
+    for top in ("rigd", "drivers", "mocks", "calibration", "tools"):
+        for p in sorted((REPO / top).rglob("*.py")):
+            if p.is_relative_to(REPO / "rigd") and any(
+                    p.is_relative_to(REPO / "rigd" / link) for link in HOMES):
+                continue  # the same files again, through the links
+            here = ".".join(p.relative_to(REPO).with_suffix("").parts)
+            for node in ast.walk(ast.parse(p.read_text(), str(p))):
+                if not isinstance(node, ast.ImportFrom) or not node.module or node.level:
+                    continue
+                own = node.module in (here, f"rigd.{here}")
+                found += [f"{p.relative_to(REPO)}:{node.lineno}: {node.module}.{a.name}"
+                          for a in node.names
+                          if a.name.startswith("_") and not a.name.startswith("__") and not own]
+    assert found == []
