@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from rigd.errors import ConfigError
-from rigd.settings import read_text
+from rigd.geometry import RIGID_TOL, is_rigid
+from rigd.settings import dump_toml, read_text
 
 
 def parse_hand_eye(doc: object, where: str = "<hand_eye>") -> np.ndarray:
@@ -45,10 +46,9 @@ def parse_hand_eye(doc: object, where: str = "<hand_eye>") -> np.ndarray:
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ConfigError(f"{where}: [hand_eye] T_arm_base_camera: expected a 4×4 array of "
                           f"finite numbers, got shape {T.shape}")
-    if not np.allclose(T[3], [0, 0, 0, 1]):
+    if not np.allclose(T[3], [0, 0, 0, 1], rtol=0, atol=RIGID_TOL):
         raise ConfigError(f"{where}: [hand_eye] T_arm_base_camera: last row must be [0, 0, 0, 1]")
-    R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+    if not is_rigid(T):
         raise ConfigError(f"{where}: [hand_eye] T_arm_base_camera: the rotation is not a proper "
                           "rotation (orthonormal, determinant +1)")
     return T
@@ -75,8 +75,6 @@ def hand_eye_toml(T_arm_base_camera: np.ndarray, *, method: str | None = None,
     Raises ConfigError if the transform is not one :func:`parse_hand_eye` accepts (so a file
     the daemon would refuse is never written) or a value cannot be written as TOML.
     """
-    from rigd.config import dump_toml  # rigd.config loads this module lazily, never at import
-
     T = np.asarray(T_arm_base_camera, dtype=np.float64)
     table: dict[str, Any] = {"T_arm_base_camera": [[float(x) for x in row] for row in T]}
     if method is not None:

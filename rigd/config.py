@@ -19,9 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.resources
-import json
-import math
-import re
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,7 +29,8 @@ from pydantic import BaseModel, Field, ValidationError, field_validator
 from rigd import devices as dev
 from rigd.cycle import CycleSettings, Profile
 from rigd.errors import BackendUnavailable, ConfigError
-from rigd.settings import Settings, read_text
+from rigd.server import ServerSettings
+from rigd.settings import Settings, dump_toml, read_text  # noqa: F401 (dump_toml: API)
 
 if TYPE_CHECKING:  # the type only: [sim] is validated by the simulator, imported then
     from rigd.mocks.world import SimSettings
@@ -85,19 +83,6 @@ class DaemonSettings(_Model):
         return v
 
 
-class ServerSettings(_Model):
-    """``[server]``: who may start cycles and reset latches (SO_PEERCRED), and client limits."""
-
-    allow_uids: tuple[int, ...] = ()
-    allow_gids: tuple[int, ...] = ()
-    #: Also allow the uid the daemon runs as (simulation and private test daemons).
-    allow_daemon_user: bool = False
-    max_clients: int = Field(default=64, ge=1, le=4096)
-    #: A connection beyond max_clients has this long to send its first line; only an
-    #: ``estop`` is served then (so no number of idle connections can refuse an e-stop).
-    overflow_line_timeout_s: float = Field(default=1.0, gt=0, le=30)
-    #: A client whose unread replies exceed this is dropped.
-    max_send_buffer_bytes: int = Field(default=1 << 20, ge=65536)
 
 
 @dataclass(frozen=True)
@@ -176,10 +161,22 @@ def _validate(model: type[BaseModel], data: Any, path: str, section: str) -> Any
         raise ConfigError("\n".join(lines)) from None
 
 
-def validate_table(model: type[BaseModel], data: Any, path: str, section: str) -> Any:
-    """Validate one config table with its settings model; ConfigError names the key (the
-    optional services validate their tables with it: rigd.services)."""
-    return _validate(model, data, path, section)
+def _services(data: dict[str, Any], path: str) -> dict[str, Settings]:
+    """Every optional service's table present, validated by its service's settings model
+    (rigd.services; imported only when its table is present)."""
+    from rigd.services import SERVICES, service_class
+
+    out: dict[str, Settings] = {}
+    for section in SERVICES:
+        if section not in data:
+            continue
+        try:
+            model = service_class(section).settings_model
+        except ImportError as exc:
+            raise ConfigError(f"{path}: [{section}]: the {section} service is not available "
+                              f"({exc})") from None
+        out[section] = _validate(model, data[section], path, section)
+    return out
 
 
 def _device(path: str, section: str, family: str, table: Any) -> DeviceSpec:
@@ -200,7 +197,7 @@ def _device(path: str, section: str, family: str, table: Any) -> DeviceSpec:
 def parse(data: dict[str, Any], path: str = "<config>") -> Config:
     """Validate a decoded TOML document. Raises ConfigError naming the key."""
     from rigd.profiles import DEFAULT
-    from rigd.services import SERVICES, validate_sections
+    from rigd.services import SERVICES
 
     table = data.get("cycle", {})
     if isinstance(table, dict):
@@ -243,7 +240,7 @@ def parse(data: dict[str, Any], path: str = "<config>") -> Config:
         devices=devices,
         raw=data,
         tables=tables,
-        services=validate_sections(data, path),
+        services=_services(data, path),
     )
     _cross_check(cfg, profile)
     return cfg
@@ -283,7 +280,7 @@ def _cross_check(cfg: Config, profile: Profile[Any]) -> None:
                               "needs it)")
     if profile.check is not None:
         profile.check(cfg)
-    uses_mock = any(getattr(s.settings, "driver", "") == "mock" for s in cfg.devices.values())
+    uses_mock = any(s.settings.driver == "mock" for s in cfg.devices.values())
     if uses_mock and cfg.sim is None:
         raise ConfigError(f"{path}: [sim]: missing table (driver = \"mock\" devices act on the "
                           "simulated world, which [sim] describes)")
@@ -304,49 +301,3 @@ def embedded_path(name: str = "sim.toml") -> Path:
     """Path of a config file shipped inside the package (``rigd.configs``)."""
     res = importlib.resources.files("rigd.configs").joinpath(name)
     return Path(str(res))
-
-
-def _toml_key(key: str) -> str:
-    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else json.dumps(key)
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # JSON string escapes are valid TOML basic-string escapes
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise ConfigError(f"cannot write {type(v).__name__} as TOML")
-
-
-def dump_toml(data: dict[str, Any]) -> str:
-    """Write a config document as TOML (tables as ``[a.b]`` headers, scalars and arrays
-    inline); ``tomllib.loads(dump_toml(d)) == d``. Used by tools and tests that derive a config
-    from another. Raises ConfigError for a value TOML cannot hold."""
-    out: list[str] = []
-
-    def table(prefix: list[str], tbl: dict[str, Any]) -> None:
-        scalars = {k: v for k, v in tbl.items() if not isinstance(v, dict)}
-        subs = {k: v for k, v in tbl.items() if isinstance(v, dict)}
-        if prefix and (scalars or not subs):
-            out.append("[" + ".".join(_toml_key(p) for p in prefix) + "]")
-        for k, v in scalars.items():
-            out.append(f"{_toml_key(k)} = {_toml_value(v)}")
-        if scalars:
-            out.append("")
-        for k, v in subs.items():
-            table([*prefix, k], v)
-
-    table([], data)
-    return "\n".join(out) + "\n"

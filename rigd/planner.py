@@ -24,10 +24,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
+from rigd import devices as dev
 from rigd import kinematics as kin
 from rigd.errors import ConfigError, CycleError
+
+# The pose helpers live in rigd.geometry; these names stay importable from here for the
+# modules that import them so (the cycle and its profiles, the simulated world).
+from rigd.geometry import T_from_xyz_rpy as pose  # noqa: F401
+from rigd.geometry import backed_off
+from rigd.geometry import pose_distance as pose_error  # noqa: F401
 
 
 def resolve_file(value: str, config_path: str, package: str, key: str) -> Path:
@@ -54,30 +60,6 @@ def resolve_file(value: str, config_path: str, package: str, key: str) -> Path:
                       f"({here.parent}) nor in {package}")
 
 
-def pose(xyz: tuple[float, float, float] | np.ndarray,
-         rpy: tuple[float, float, float] | np.ndarray) -> np.ndarray:
-    """4×4 from a translation (m) and roll/pitch/yaw (rad, extrinsic xyz)."""
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_euler("xyz", rpy).as_matrix()
-    T[:3, 3] = xyz
-    return T
-
-
-def backed_off(T: np.ndarray, distance_m: float) -> np.ndarray:
-    """``T`` moved ``distance_m`` back along its own −z (the approach axis)."""
-    out = T.copy()
-    out[:3, 3] -= T[:3, 2] * distance_m
-    return out
-
-
-def pose_error(A: np.ndarray, B: np.ndarray) -> tuple[float, float]:
-    """Translation (m) and rotation angle (rad) between two poses."""
-    dt = float(np.linalg.norm(A[:3, 3] - B[:3, 3]))
-    dr = float((Rotation.from_matrix(A[:3, :3]).inv() * Rotation.from_matrix(B[:3, :3]))
-               .magnitude())
-    return dt, dr
-
-
 def load_arm_for(config: Any, arm_file: str, key: str) -> kin.ArmModel:
     """The arm chain named by ``arm_file`` (``key`` names it in errors), checked against the
     ``[arm]`` device (same joints, same order) and with its limits cut to the device's.
@@ -87,14 +69,14 @@ def load_arm_for(config: Any, arm_file: str, key: str) -> kin.ArmModel:
     arm = config.devices.get("arm")
     if arm is None:
         return model
-    names = tuple(getattr(arm.settings, "joints", ()) or ())
+    s = arm.settings
+    if not isinstance(s, dev.ArmSettings):
+        return model
     want = tuple(j.name for j in model.joints)
-    if names and names != want:
+    if s.joints != want:
         raise ConfigError(f"{config.path}: [arm] joints: expected the arm model's joints "
-                          f"{list(want)} in that order, got {list(names)}")
-    return Planner.limited(model, getattr(arm.settings, "lower_rad", None),
-                           getattr(arm.settings, "upper_rad", None),
-                           getattr(arm.settings, "max_velocity_rad_s", None))
+                          f"{list(want)} in that order, got {list(s.joints)}")
+    return Planner.limited(model, s.lower_rad, s.upper_rad, s.max_velocity_rad_s)
 
 
 @dataclasses.dataclass(frozen=True)

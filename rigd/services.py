@@ -28,7 +28,6 @@ import importlib
 import logging
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
-from rigd.errors import ConfigError
 from rigd.settings import Settings
 
 if TYPE_CHECKING:
@@ -84,23 +83,6 @@ def service_class(section: str) -> type[Service]:
     if not (isinstance(obj, type) and issubclass(obj, Service)):
         raise TypeError(f"{SERVICES[section]} is not a rigd.services.Service")
     return obj
-
-
-def validate_sections(data: dict[str, Any], path: str) -> dict[str, Settings]:
-    """Validate every service table present in a decoded config document."""
-    from rigd.config import validate_table
-
-    out: dict[str, Settings] = {}
-    for section in SERVICES:
-        if section not in data:
-            continue
-        try:
-            model = service_class(section).settings_model
-        except ImportError as exc:
-            raise ConfigError(f"{path}: [{section}]: the {section} service is not available "
-                              f"({exc})") from None
-        out[section] = validate_table(model, data[section], path, section)
-    return out
 
 
 async def supervise(service: Service, max_backoff_s: float = 30.0,

@@ -202,7 +202,7 @@ def check(config: Any) -> None:
                               f"got {', '.join(sorted(names)) or 'none'}")
     if plan is not None and "arm" in config.devices:
         arm = config.devices["arm"].settings
-        joints = tuple(getattr(arm, "joints", ()) or ())
+        joints = arm.joints if isinstance(arm, dev.ArmSettings) else ()
         if joints and len(plan.home_joints_rad) != len(joints):
             raise ConfigError(f"{path}: [plan] home_joints_rad: expected {len(joints)} values, "
                               "one per arm joint")

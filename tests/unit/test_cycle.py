@@ -14,7 +14,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from inproc import ME, DaemonHandle, running
 
 from rigd import config as cfgmod
 from rigd import cycle as cy
@@ -23,6 +22,7 @@ from rigd.errors import CommandError, LocaliseError
 from rigd.mocks.devices import MockDevice
 from rigd.mocks.sim import with_mock_devices
 from rigd.profiles import ship
+from tests.helpers.inproc import ME, DaemonHandle, running
 
 FORWARD = [ship.ACQUIRE, ship.LOCALISE, ship.PLAN, ship.APPROACH, ship.PLACE, ship.RELEASE,
            ship.RETRACT, ship.INSERT, ship.CHARGING, ship.WITHDRAW, ship.RETRIEVE, ship.STOW]

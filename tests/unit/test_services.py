@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import ClassVar
 
 import pytest
-from inproc import DaemonHandle, running
 from pydantic import Field
 from test_cycle import fast_data
 
@@ -20,6 +19,7 @@ from rigd import config as cfgmod
 from rigd import services
 from rigd.errors import CommandError, ConfigError
 from rigd.settings import Settings
+from tests.helpers.inproc import DaemonHandle, running
 
 
 class ToySettings(Settings):
