@@ -28,6 +28,7 @@ from pydantic import Field
 
 from rigd import devices as dev
 from rigd.errors import DeviceFault
+from rigd.geometry import T_from_xyz_rpy as pose
 from rigd.mocks.devices import MockDevice, MockSettings
 from rigd.mocks.rgbd import (
     D435_COLOR_640x480,
@@ -39,7 +40,7 @@ from rigd.mocks.rgbd import (
 )
 from rigd.mocks.truth import DockTruth
 from rigd.mocks.world import BasePose
-from rigd.planner import pose, resolve_file
+from rigd.planner import resolve_file
 from rigd.profiles.ugv import PlanarPose
 
 

@@ -322,7 +322,7 @@ class World:
     def placement_error(self, t: float | None = None) -> tuple[float, float] | None:
         """How far the tool (plug tip) is from the true plug seat at ``t`` (default now):
         (m, rad). None when the world has no arm model."""
-        from rigd.planner import pose_error
+        from rigd.geometry import pose_distance as pose_error
 
         t = self.clock() if t is None else t
         tool = self.tool_pose(t)

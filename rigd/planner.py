@@ -28,12 +28,7 @@ import numpy as np
 from rigd import devices as dev
 from rigd import kinematics as kin
 from rigd.errors import ConfigError, CycleError
-
-# The pose helpers live in rigd.geometry; these names stay importable from here for the
-# modules that import them so (the cycle and its profiles, the simulated world).
-from rigd.geometry import T_from_xyz_rpy as pose  # noqa: F401
 from rigd.geometry import backed_off
-from rigd.geometry import pose_distance as pose_error  # noqa: F401
 
 
 def resolve_file(value: str, config_path: str, package: str, key: str) -> Path:

@@ -20,7 +20,8 @@ import numpy as np
 from rigd import devices as dev
 from rigd.cycle import Cycle
 from rigd.errors import CycleError, DeviceFault, LocaliseError
-from rigd.planner import Planner, backed_off
+from rigd.geometry import backed_off
+from rigd.planner import Planner
 
 log = logging.getLogger("rigd.steps")
 

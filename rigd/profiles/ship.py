@@ -31,7 +31,9 @@ from rigd import devices as dev
 from rigd import steps
 from rigd.cycle import IDLE, Cycle, Handler, Profile
 from rigd.errors import ConfigError, CycleError, DeviceFault, LocaliseError
-from rigd.planner import Planner, load_arm_for, pose, pose_error, resolve_file
+from rigd.geometry import T_from_xyz_rpy as pose
+from rigd.geometry import pose_distance as pose_error
+from rigd.planner import Planner, load_arm_for, resolve_file
 from rigd.settings import Settings
 
 ACQUIRE, LOCALISE, PLAN, APPROACH, PLACE, RELEASE, RETRACT = (

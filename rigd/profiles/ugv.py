@@ -62,7 +62,10 @@ from rigd import devices as dev
 from rigd import steps
 from rigd.cycle import IDLE, Cycle, Handler, Profile
 from rigd.errors import ConfigError, CycleError, DeviceError, DeviceFault, LocaliseError
-from rigd.planner import Planner, backed_off, load_arm_for, pose, resolve_file
+from rigd.geometry import T_from_xyz_rpy as pose
+from rigd.geometry import backed_off, is_rigid
+from rigd.geometry import pose_distance as pose_error
+from rigd.planner import Planner, load_arm_for, resolve_file
 from rigd.settings import Settings
 from rigd.vision.rgbd import RgbdLocaliser, RgbdPose, RgbdSettings, make_port_detector
 
@@ -98,9 +101,7 @@ def _matrix(v: Any) -> np.ndarray:
     m = np.asarray(v, dtype=np.float64)
     if m.shape != (4, 4) or not np.all(np.isfinite(m)):
         raise ValueError("expected a 4×4 matrix of finite numbers (rows)")
-    R = m[:3, :3]
-    if (not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or abs(np.linalg.det(R) - 1) > 1e-4
-            or not np.allclose(m[3], [0, 0, 0, 1])):
+    if not is_rigid(m):
         raise ValueError("expected a rigid transform (orthonormal rotation, last row 0 0 0 1)")
     return m
 
@@ -651,8 +652,6 @@ def _mean_pose(poses: list[np.ndarray]) -> np.ndarray:
 async def _pose(c: Ugv) -> None:
     """WPCA pose over ``pose_frames`` steady frames. Raises CycleError (target lost for more
     than ``max_lost_frames`` frames in a row, stale frame) and DeviceError."""
-    from rigd.planner import pose_error
-
     ctx = c.context
     s = ctx.settings
     t0 = time.monotonic()
