@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import math
+import re
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -42,6 +43,7 @@ from rigd.vision.pose import (
     check_plausible,
     match_targets,
     pose_uncertainty,
+    project_ideal,
     refine_lm,
     refine_on_edges,
     reprojection_rms,
@@ -58,7 +60,15 @@ from rigd.vision.subpixel import (
     refine_target,
     undistort_px,
 )
-from rigd.vision.window import check_in_windows, predict_windows, recentre, window_margin_px
+from rigd.vision.window import (
+    Window,
+    check_in_windows,
+    poses_from_three,
+    predict_windows,
+    recentre,
+    washed_out,
+    window_margin_px,
+)
 
 
 @dataclass(frozen=True)
@@ -188,10 +198,14 @@ class Pipeline:
         t1 = time.perf_counter()
         n = self.plate.n_targets
         if len(dets) < n:
-            raise LocaliseError(f"saw {len(dets)} of {n} targets")
+            return self._three_targets(image, intrinsics, dets, f"saw {len(dets)} of {n} "
+                                       "targets")
         rough = undistort_px(np.array([d.centre for d in dets]), K, D)
-        match = match_targets(rough, [d.diameter_px for d in dets], self.plate, K,
-                              max_tilt_rad=self.limits.max_tilt_rad)
+        try:
+            match = match_targets(rough, [d.diameter_px for d in dets], self.plate, K,
+                                  max_tilt_rad=self.limits.max_tilt_rad)
+        except LocaliseError as exc:
+            return self._three_targets(image, intrinsics, dets, str(exc))
         t2 = time.perf_counter()
         threaded = self.fine_workers > 1
 
@@ -231,8 +245,33 @@ class Pipeline:
                        "fine": (t3 - t2) * 1e3, "pose": (t4 - t3) * 1e3,
                        "total": (t4 - t0) * 1e3})
 
+    def _three_targets(self, image: np.ndarray, intrinsics: CameraIntrinsics,
+                       dets: list[Detection], reason: str) -> LocaliseResult:
+        """When the detections hold no full plate (a target washed out by glare, say): the
+        rough poses three of them give (:func:`~rigd.vision.window.poses_from_three`), each
+        tried as the prior of the windowed pass, which must then find all the targets and
+        pass every check. Raises LocaliseError with ``reason`` when none does."""
+        n = self.plate.n_targets
+        if len(dets) < n - 1:
+            raise LocaliseError(reason)
+        K = np.asarray(intrinsics.K, np.float64)
+        D = np.asarray(intrinsics.D, np.float64)
+        rough = undistort_px(np.array([d.centre for d in dets]), K, D)
+        dia = np.array([d.diameter_px for d in dets])
+        last = ""
+        for T in poses_from_three(rough, dia, self.plate, K):
+            margin = max(8.0, 0.5 * float(np.median(dia)))
+            try:
+                res = self.track(image, intrinsics, T, margin, iterations=6)
+            except LocaliseError as exc:
+                last = str(exc)
+                continue
+            return replace(res, path="full", detections=dets)
+        last = last or "no three fit the layout"
+        raise LocaliseError(f"{reason} (nor did three of them and the plate: {last})")
+
     def track(self, image: np.ndarray, intrinsics: CameraIntrinsics, T_prior: np.ndarray,
-              margin_px: float) -> LocaliseResult:
+              margin_px: float, *, iterations: int | None = None) -> LocaliseResult:
         """The fine stage only, in windows predicted from ``T_prior`` (4×4) and ``margin_px``
         wider than each predicted outline (:mod:`rigd.vision.window`); path ``"windowed"``.
 
@@ -246,25 +285,15 @@ class Pipeline:
         windows = predict_windows(K, D, T_prior, self.plate, margin_px, shape)
         grey = window_grey(image, [w.box for w in windows])
         t1 = time.perf_counter()
-        conics = []
-        for i, win in enumerate(windows):
-            try:
-                conics.append(recentre(grey, win, K, D))
-            except LocaliseError as exc:
-                raise LocaliseError(f"target {i}: {exc}") from exc
-        pfs = fit_photometric_many(grey, conics, K, D, iterations=self.track_iterations,
-                                   tukey_from=max(self.track_iterations // 2, 1))
-        fits = [TargetFit(centre_px=pf.centre_px, ellipse=pf.ellipse,
-                          first_ellipse=((0.0, 0.0), (0.0, 0.0), 0.0),
-                          edges_px=np.zeros((0, 2)), fit_rms_px=pf.noise_grey,
-                          cov_px2=pf.cov_px2,
-                          box=(float(w.box[0]), float(w.box[1]), float(w.box[2] - 1),
-                               float(w.box[3] - 1)))
-                for pf, w in zip(pfs, windows, strict=True)]
+        its = self.track_iterations if iterations is None else iterations
+        fits, missing = self._window_fits(grey, windows, K, D, its)
         t2 = time.perf_counter()
         measured = np.array([f.centre_px for f in fits])
-        sol = refine_lm(self.plate.points_m, measured, K, T_prior)
-        T, centres, rms, fits, unc = self._pose(sol, measured, fits, K, edges=False)
+        if missing is None:
+            sol = refine_lm(self.plate.points_m, measured, K, T_prior)
+            T, centres, rms, fits, unc = self._pose(sol, measured, fits, K, edges=False)
+        else:
+            T, centres, rms, fits, unc = self._pose_three(T_prior, fits, missing, K)
         check_in_windows(K, T, self.plate, windows, margin_px)
         t3 = time.perf_counter()
         return LocaliseResult(
@@ -273,6 +302,86 @@ class Pipeline:
             uncertainty=unc,
             timing_ms={"window": (t1 - t0) * 1e3, "fine": (t2 - t1) * 1e3,
                        "pose": (t3 - t2) * 1e3, "total": (t3 - t0) * 1e3})
+
+    def _window_fits(self, grey: np.ndarray, windows: list[Window], K: np.ndarray,
+                     D: np.ndarray, iterations: int) -> tuple[list[TargetFit], int | None]:
+        """The photometric fit in each window (plate order) → (fits, the index of a target
+        left out or None). One target may be left out when glare washed it out (its window
+        saturated: :func:`~rigd.vision.window.washed_out`); the fit for it is then the
+        prior's prediction, never used as a measurement. Raises LocaliseError otherwise."""
+        conics: list[np.ndarray | None] = []
+        missing: int | None = None
+        for i, win in enumerate(windows):
+            try:
+                conics.append(recentre(grey, win, K, D))
+            except LocaliseError as exc:
+                if missing is not None or not washed_out(grey, win):
+                    raise LocaliseError(f"target {i}: {exc}") from exc
+                missing = i
+                conics.append(None)
+        while True:
+            idx = [i for i, c in enumerate(conics) if c is not None]
+            try:
+                pfs = fit_photometric_many(grey, [c for c in conics if c is not None], K, D,
+                                           iterations=iterations,
+                                           tukey_from=max(iterations // 2, 1))
+                break
+            except LocaliseError as exc:
+                m = re.match(r"target (\d+): (.*)", str(exc), re.S)
+                if m is None:
+                    raise
+                bad = idx[int(m.group(1))]
+                if missing is not None or not washed_out(grey, windows[bad]):
+                    raise LocaliseError(f"target {bad}: {m.group(2)}") from exc
+                missing, conics[bad] = bad, None
+        by_index = dict(zip(idx, pfs, strict=True))
+        fits = []
+        for i, w in enumerate(windows):
+            box = (float(w.box[0]), float(w.box[1]), float(w.box[2] - 1), float(w.box[3] - 1))
+            pf = by_index.get(i)
+            if pf is None:
+                fits.append(TargetFit(centre_px=(float(w.centre_ideal[0]),
+                                                 float(w.centre_ideal[1])),
+                                      ellipse=_Ellipse(w.conic), edges_px=np.zeros((0, 2)),
+                                      first_ellipse=((0.0, 0.0), (0.0, 0.0), 0.0),
+                                      fit_rms_px=math.nan, box=box))
+                continue
+            fits.append(TargetFit(centre_px=pf.centre_px, ellipse=pf.ellipse,
+                                  first_ellipse=((0.0, 0.0), (0.0, 0.0), 0.0),
+                                  edges_px=np.zeros((0, 2)), fit_rms_px=pf.noise_grey,
+                                  cov_px2=pf.cov_px2, box=box))
+        return fits, missing
+
+    def _pose_three(self, T0: np.ndarray, fits: list[TargetFit], missing: int,
+                    K: np.ndarray,
+                    ) -> tuple[np.ndarray, np.ndarray, float, list[TargetFit], PoseUncertainty]:
+        """:meth:`_pose` on the three targets other than ``missing`` (plate order): exactly
+        determined by their centres, so only the pose's uncertainty, its plausibility and
+        the ellipses' sizes check it. The missing target's centre is reported where the
+        pose puts it. Raises LocaliseError."""
+        keep = [i for i in range(self.plate.n_targets) if i != missing]
+        obj = self.plate.points_m[keep]
+        measured = np.array([fits[i].centre_px for i in keep])
+        sol = refine_lm(obj, measured, K, T0)
+        centres3 = measured
+        for _ in range(max(self.bias_iterations, 1)):
+            centres3 = measured - centre_bias_px(K, sol.T, obj[:, :2], self.plate.radius_m)
+            sol = refine_lm(obj, centres3, K, sol.T)
+        unc = pose_uncertainty(obj, sol.T, K, centres3, [fits[i].cov_px2 for i in keep])
+        centres = project_ideal(K, sol.T, self.plate.points_m)
+        centres[keep] = centres3
+        C, _ = imaged_circle(K, sol.T, self.plate.targets_m[missing], self.plate.radius_m)
+        fits = list(fits)
+        fits[missing] = replace(fits[missing], ellipse=_Ellipse(C / np.linalg.norm(C)),
+                                centre_px=(float(centres[missing, 0]),
+                                           float(centres[missing, 1])))
+        T, perm = canonical_symmetry(sol.T, self.plate, K)
+        centres = centres[perm]
+        fits = [fits[k] for k in perm]
+        check_plausible(T, sol.rms_px, self.plate, self.limits)
+        self._check_sizes(T, fits, K)
+        check_certain(unc, self.limits)
+        return T, centres, sol.rms_px, fits, unc
 
     def follow(self, image: np.ndarray, intrinsics: CameraIntrinsics,
                T_prior: np.ndarray | None, margin_px: float) -> LocaliseResult:

@@ -30,7 +30,13 @@ import numpy as np
 from rigd.calibration.plate import Plate
 from rigd.errors import LocaliseError
 from rigd.vision.pose import project_ideal
-from rigd.vision.subpixel import Ellipse, distort_px, imaged_circle, undistort_px
+from rigd.vision.subpixel import (
+    SATURATED_GREY,
+    Ellipse,
+    distort_px,
+    imaged_circle,
+    undistort_px,
+)
 
 #: Blob area / predicted area outside this range means the window holds something else.
 AREA_RANGE = (0.6, 1.6)
@@ -90,6 +96,12 @@ def recentre(grey: np.ndarray, win: Window, K: np.ndarray, D: np.ndarray) -> np.
     Raises LocaliseError when no blob of the predicted size lies inside the window."""
     x0, y0, x1, y1 = win.box
     roi = grey[y0:y1, x0:x1]
+    hot = roi >= SATURATED_GREY
+    lo_area = AREA_RANGE[0]
+    if hot.any():  # glare: threshold what is not saturated; the blob may have lost a bite
+        roi = roi.copy()
+        roi[hot] = np.uint8(np.percentile(roi[~hot], 75)) if (~hot).any() else 0
+        lo_area = 0.35
     _, binary = cv2.threshold(roi, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
     n, labels, stats, cents = cv2.connectedComponentsWithStats(binary, connectivity=8)
     del labels
@@ -99,7 +111,7 @@ def recentre(grey: np.ndarray, win: Window, K: np.ndarray, D: np.ndarray) -> np.
     for k in range(1, n):
         bx, by, bw, bh, area = (int(v) for v in stats[k])
         ratio = area / max(win.area_px2, 1e-9)
-        if not AREA_RANGE[0] <= ratio <= AREA_RANGE[1]:
+        if not lo_area <= ratio <= AREA_RANGE[1]:
             continue
         if bx == 0 or by == 0 or bx + bw >= rw or by + bh >= rh:
             continue  # cut by the window's edge: not wholly the target
@@ -125,3 +137,79 @@ def check_in_windows(K: np.ndarray, T: np.ndarray, plate: Plate, windows: list[W
         if d > margin_px:
             raise LocaliseError(f"target {i} moved {d:.1f} px from the prior's prediction "
                                 f"(window margin {margin_px:.1f} px)")
+
+
+def poses_from_three(centres_px: np.ndarray, diameters_px: np.ndarray, plate: Plate,
+                     K: np.ndarray, *, max_candidates: int = 4) -> list[np.ndarray]:
+    """Rough plate poses (4×4, best first) from detections of which only some are targets
+    (ideal-pixel centres M×2, best first, and major axes in px): every three whose sizes and
+    spacing fit the layout, each back-projected to the depth its size gives (the major axis
+    is foreshortening-free) and fitted rigidly (Kabsch) to every assignment of three plate
+    targets in the image's angular order. For when one target is washed out: the fourth is
+    then looked for where these poses put it (:func:`predict_windows`)."""
+    m = min(len(centres_px), 10)
+    if m < 3:
+        return []
+    f = float(K[0, 0])
+    Ki = np.linalg.inv(K)
+    pts = np.asarray(plate.points_m, np.float64)
+    dia = np.maximum(np.asarray(diameters_px[:m], np.float64), 1e-6)
+    z = f * plate.target_diameter_m / dia
+    rays = np.hstack([np.asarray(centres_px[:m], np.float64), np.ones((m, 1))]) @ Ki.T
+    X = rays * z[:, None]
+    spacing = np.linalg.norm(pts[:, None, :2] - pts[None, :, :2], axis=2)
+    lo, hi = float(spacing[spacing > 0].min()), float(spacing.max())
+    found: list[tuple[float, np.ndarray]] = []
+    n = plate.n_targets
+    order = np.argsort(np.arctan2(pts[:, 1], pts[:, 0]))
+    for i in range(m):
+        for j in range(i + 1, m):
+            for k in range(j + 1, m):
+                idx = np.array([i, j, k])
+                if dia[idx].max() / dia[idx].min() > 1.6:
+                    continue
+                d3 = np.linalg.norm(X[idx][:, None] - X[idx][None], axis=2)
+                if d3[d3 > 0].min() < 0.5 * lo or d3.max() > 1.5 * hi:
+                    continue
+                c = rays[idx, :2] / rays[idx, 2:3]
+                img_order = idx[np.argsort(np.arctan2(c[:, 1] - c[:, 1].mean(),
+                                                      c[:, 0] - c[:, 0].mean()))]
+                for miss in range(n):
+                    model = [int(t) for t in order if t != miss]
+                    for shift in range(3):
+                        dets = [img_order[(q + shift) % 3] for q in range(3)]
+                        T, res = _kabsch(pts[model], X[dets])
+                        found.append((res / float(np.mean(z[dets])), T))
+    found.sort(key=lambda rt: rt[0])
+    return [T for _, T in found[:max_candidates]]
+
+
+def _kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, float]:
+    """Rigid T (4×4) taking points P (N×3) onto Q (N×3), least squares, and its RMS (m)."""
+    pc, qc = P.mean(axis=0), Q.mean(axis=0)
+    U, _, Vt = np.linalg.svd((P - pc).T @ (Q - qc))
+    S = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T)))])
+    R = Vt.T @ S @ U.T
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = qc - R @ pc
+    rms = float(np.sqrt(np.mean(np.sum((P @ R.T + T[:3, 3] - Q) ** 2, axis=1))))
+    return T, rms
+
+
+#: Share of a window's predicted target (and its rim) that must be saturated for the target
+#: to count as washed out by glare, and so be left out rather than fail the pass.
+WASHED_OUT_FRAC = 0.15
+
+
+def washed_out(grey: np.ndarray, win: Window) -> bool:
+    """Whether glare saturates the target the window predicts (at least WASHED_OUT_FRAC of
+    the pixels within 1.3× its predicted outline)."""
+    x0, y0, x1, y1 = win.box
+    roi = grey[y0:y1, x0:x1]
+    a, b, ang = Ellipse(win.conic).axes()
+    mask = np.zeros(roi.shape, np.uint8)
+    cu, cv_ = win.centre_px[0] - x0, win.centre_px[1] - y0
+    cv2.ellipse(mask, ((float(cu), float(cv_)), (2.6 * a, 2.6 * b), math.degrees(ang)), 255, -1)
+    inside = mask > 0
+    return bool(inside.any()) and float((roi[inside] >= SATURATED_GREY).mean()) >= WASHED_OUT_FRAC

@@ -178,3 +178,26 @@ def test_a_plate_clipped_all_round_still_fits() -> None:
     truth = np.asarray(subpixel.Ellipse(C).centre)
     fit = fit_photometric(grey, C, K, D)
     assert float(np.hypot(*(np.asarray(fit.centre_px) - truth))) < 0.1
+
+
+def test_three_good_targets_when_glare_washes_one_out() -> None:
+    grey, _, _ = _glared(14.0, 600.0)  # target 1 mostly saturated: no detection fits it
+    image = np.dstack([grey] * 3)
+    for res in (Pipeline(PLATE).run(image, INTR),  # from three detections
+                Pipeline(PLATE).track(image, INTR, T, 8.0)):  # from the prior, tracking
+        dt = float(np.linalg.norm(res.T_camera_plate[:3, 3] - T[:3, 3]))
+        assert dt < 1e-3 and res.uncertainty is not None
+        assert res.uncertainty.sigma_t_m < PoseLimits().max_sigma_t_m
+
+
+def test_a_target_gone_without_glare_is_not_guessed() -> None:
+    """Three targets and the plate are used only where glare explains the fourth."""
+    img = render_scene(INTR, PLATE, replace(PLAIN, noise_grey=1.0)).image.copy()
+    c = PLATE.targets_m[1]
+    uv = project_points(INTR, T, np.array([[c[0], c[1], 0.0]]))[0]
+    plate_grey = img[round(uv[1]), round(uv[0] + 25)].tolist()
+    import cv2
+
+    cv2.circle(img, (round(uv[0]), round(uv[1])), 16, plate_grey, -1)
+    with pytest.raises(LocaliseError, match="nor did three of them and the plate"):
+        Pipeline(PLATE).run(img, INTR)
