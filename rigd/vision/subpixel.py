@@ -34,6 +34,8 @@ from rigd.errors import LocaliseError
 #: target's edge band that may be so before the target is left out.
 SATURATED_GREY = 250
 MAX_SATURATED_FRAC = 0.35
+#: Parameters of the photometric model (see _photometric_solve).
+NPARAM = 12
 #: Zernike mask size (pixels); the unit disc of the moments has radius ZERNIKE_N / 2 pixels.
 ZERNIKE_N = 7
 #: Undistortion is iterated to this precision (normalised units) — far below the edge noise.
@@ -438,8 +440,8 @@ def centre_bias_px(K: np.ndarray, T_camera_plate: np.ndarray, centres_m: np.ndar
 class PhotometricFit:
     """Result of :func:`fit_photometric`: ellipse centre (ideal px), its conic, the 2×2
     covariance of the centre (px²), the fitted dark and light grey levels, the edge blur
-    (Gaussian σ, px), the residual noise (grey), the number of pixels used and the fraction
-    of the edge band left out as saturated."""
+    (Gaussian σ, px), the residual noise (grey), the number of pixels used, the fraction
+    of the edge band left out as saturated and the blur's anisotropy."""
 
     centre_px: tuple[float, float]
     ellipse: Ellipse
@@ -450,6 +452,10 @@ class PhotometricFit:
     noise_grey: float
     n_pixels: int
     saturated_frac: float = 0.0
+    #: The blur's anisotropy (c₁, c₂), px²: its variance along an edge normal at angle θ
+    #: from +u is blur_px² + c₁ cos 2θ + c₂ sin 2θ (a motion of L px along φ: (L²/24)
+    #: (cos 2φ, sin 2φ)).
+    blur_aniso_px2: tuple[float, float] = (0.0, 0.0)
 
 
 def _conic_to_centre_form(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -474,7 +480,8 @@ def fit_photometric(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.ndarr
     ``I = (a + (b − a) Φ(d / s)) (1 + gᵀ(x − x̄))``, with ``d`` the Sampson distance of the
     pixel's ideal position to the ellipse, dark and light levels ``a``, ``b``, blur ``s``
     (Gaussian σ including the pixel's area) and relative gradient ``g``; Gauss–Newton on all
-    of them (10 parameters), robustly weighted against
+    of them (10 parameters; 12 with the blur's anisotropy, which a linear motion blur during
+    the exposure makes: see _photometric_solve), robustly weighted against
     flakes, streaks and speckle (Huber, then from iteration ``tukey_from`` (counted from 0)
     Tukey's biweight, both at ``robust`` × the residuals' robust σ; ``robust = 0`` turns the
     weighting off). Started close (the windowed pass), fewer iterations do as well.
@@ -512,7 +519,7 @@ class _Band:
     """One target's pixels set up for the photometric fit: the initial centre ``c`` (ideal
     px), the length unit ``R0`` (px), the pixels' ideal coordinates ``X`` about ``c`` in R0
     units, their grey values, and the initial parameters (centre offset 2, A 3, a, b, log s,
-    gradient 2)."""
+    gradient 2, blur anisotropy 2)."""
 
     c: np.ndarray
     R0: float
@@ -600,7 +607,8 @@ def _photometric_band(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.nda
     a = _median(vals[inner]) if inner.sum() >= 5 else float(vals.min())
     b = _median(vals[outer]) if outer.sum() >= 5 else float(vals.max())
     ls = math.log(max(blur0_px, 0.3) / R0)
-    params = np.array([0.0, 0.0, An[0, 0], An[0, 1], An[1, 1], a, b, ls, 0.0, 0.0])
+    params = np.array([0.0, 0.0, An[0, 0], An[0, 1], An[1, 1], a, b, ls, 0.0, 0.0,
+                       0.0, 0.0])
     return _Band(c=c, R0=R0, X=X, vals=vals, params=params, saturated_frac=sat_frac)
 
 
@@ -620,9 +628,10 @@ def _photometric_solve(bands: list[_Band], iterations: int, robust: float, tukey
     vals = np.concatenate([b.vals for b in bands])
     censored = vals >= SATURATED_GREY
     Xc = X - np.concatenate([np.broadcast_to(b.X.mean(axis=0), b.X.shape) for b in bands])
-    P = np.stack([b.params for b in bands])  # per band: cx cy A11 A12 A22 a b log s g0 g1
+    # per band: cx cy A11 A12 A22 a b log s g0 g1 c1 c2 (c: the blur's anisotropy)
+    P = np.stack([b.params for b in bands])
     active = np.ones(n, bool)
-    Hs = [np.eye(10) for _ in range(n)]
+    Hs = [np.eye(NPARAM) for _ in range(n)]
     sigmas = np.ones(n)
     wts = np.ones(len(vals))
     for it in range(iterations):
@@ -634,7 +643,15 @@ def _photometric_solve(bands: list[_Band], iterations: int, robust: float, tukey
         F = z[:, 0] * qx + z[:, 1] * qy - 1.0
         qn = np.maximum(_norm2(qx, qy), 1e-12)
         d = F / (2.0 * qn)
-        s = np.exp(pp[:, 7])
+        # the edge's blur σ along its normal (angle θ): s² + c₁ cos 2θ + c₂ sin 2θ, which is
+        # exactly what a linear motion blur adds to an isotropic blur (its variance along the
+        # normal is L²/12 cos²(θ − φ)); c = 0 is isotropic
+        s2 = np.exp(2.0 * pp[:, 7])
+        qn2 = qn * qn
+        cos2 = (qx * qx - qy * qy) / qn2
+        sin2 = 2.0 * qx * qy / qn2
+        V = np.maximum(s2 + pp[:, 10] * cos2 + pp[:, 11] * sin2, 0.25 * s2)
+        s = np.sqrt(V)
         t = d / s
         Phi = _ndtr(t)
         phi = np.exp(-0.5 * t * t) * (1.0 / math.sqrt(2.0 * math.pi))
@@ -652,7 +669,7 @@ def _photometric_solve(bands: list[_Band], iterations: int, robust: float, tukey
         wq = F * u * u * u * 0.5
         aqx = p2 * qx + p3 * qy
         aqy = p3 * qx + p4 * qy
-        J = np.empty((10, len(vals)))
+        J = np.empty((NPARAM, len(vals)))
         dm = (b - a) * phi / s * light_f
         z0, z1 = z[:, 0], z[:, 1]
         hu = 0.5 * u
@@ -663,7 +680,9 @@ def _photometric_solve(bands: list[_Band], iterations: int, robust: float, tukey
         J[4] = (z1 * (z1 * hu - wq * qy)) * dm
         J[5] = (1.0 - Phi) * light_f
         J[6] = Phi * light_f
-        J[7] = -dm * d
+        J[7] = -dm * d * s2 / V
+        J[10] = -0.5 * dm * d * cos2 / V
+        J[11] = -0.5 * dm * d * sin2 / V
         J[8] = base * Xc[:, 0]
         J[9] = base * Xc[:, 1]
         if censored.any():
@@ -721,7 +740,8 @@ def _photometric_result(label: str, band: _Band, p: np.ndarray, H: np.ndarray,
                           ellipse=Ellipse(Cm / np.linalg.norm(Cm)), cov_px2=cov,
                           dark_grey=a, light_grey=b, blur_px=math.exp(float(p[7])) * R0,
                           noise_grey=sigma, n_pixels=len(band.vals),
-                          saturated_frac=band.saturated_frac)
+                          saturated_frac=band.saturated_frac,
+                          blur_aniso_px2=(float(p[10]) * R0 * R0, float(p[11]) * R0 * R0))
 
 
 def _norm2(x: np.ndarray, y: np.ndarray) -> np.ndarray:

@@ -201,3 +201,20 @@ def test_a_target_gone_without_glare_is_not_guessed() -> None:
     cv2.circle(img, (round(uv[0]), round(uv[1])), 16, plate_grey, -1)
     with pytest.raises(LocaliseError, match="nor did three of them and the plate"):
         Pipeline(PLATE).run(img, INTR)
+
+
+@pytest.mark.parametrize("angle", [0.0, math.pi / 2, math.pi / 4])
+def test_photometric_fit_models_motion_blur(angle: float) -> None:
+    """A 7 px motion along φ adds about (L²/24)(cos 2φ, sin 2φ) px² to the edge variance
+    (a Gaussian fitted to the box a motion makes is wider than the box's variance says)."""
+    spec = replace(PLAIN, T_camera_plate=plate_pose(0.8), noise_grey=1.0, motion_blur_px=7.0,
+                   motion_blur_rad=angle)
+    grey = render_scene(INTR, PLATE, spec).image[:, :, 1].copy()
+    C, _ = imaged_circle(K, spec.T_camera_plate, PLATE.targets_m[0], PLATE.radius_m)
+    fit = fit_photometric(grey, C, K, D)
+    c1, c2 = fit.blur_aniso_px2
+    assert 49 / 24 <= math.hypot(c1, c2) <= 2 * 49 / 24
+    gap = (math.atan2(c2, c1) - 2 * angle + math.pi) % (2 * math.pi) - math.pi
+    assert abs(gap) < math.radians(10)  # the motion's direction
+    truth = np.asarray(subpixel.Ellipse(C).centre)
+    assert float(np.hypot(*(np.asarray(fit.centre_px) - truth))) < 0.1
