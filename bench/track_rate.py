@@ -10,6 +10,8 @@ over 6 s, sway ±15 mm over 9 s, surge ±10 mm over 11 s, roll ±1° over 7 s, p
 * windowed: :meth:`Pipeline.follow` from the previous windowed result (the first frame of a
   sequence, and any frame after a miss, runs the full pipeline).
 
+Each frame carries the motion blur the plate's image motion makes during ``--exposure-ms``.
+
 It prints the median time per frame (wall clock and CPU time of this process, ms) and the
 frames/s they make, the ratio of the two paths, how often each path ran, and the pose error
 of both against the truth (translation of the plate origin mm, rotation degrees: median, p95,
@@ -38,8 +40,14 @@ import numpy as np  # noqa: E402
 
 from rigd.calibration.camera import SIM_CAMERA_FILE, load_camera_info  # noqa: E402
 from rigd.calibration.plate import SIM_PLATE_FILE, load_plate  # noqa: E402
+from rigd.devices import CameraIntrinsics  # noqa: E402
 from rigd.errors import LocaliseError  # noqa: E402
-from rigd.mocks.render import random_scene, render_scene, rotation  # noqa: E402
+from rigd.mocks.render import (  # noqa: E402
+    project_points,
+    random_scene,
+    render_scene,
+    rotation,
+)
 from rigd.vision.localiser import LocaliseResult, Pipeline  # noqa: E402
 
 #: (axis in the camera frame, amplitude m or rad, period s) of each motion component.
@@ -61,6 +69,17 @@ def moving_pose(T0: np.ndarray, t_s: float, phase: float) -> np.ndarray:
         R = rotation(axis, amp * math.sin(2 * math.pi * t_s / period + phase * (k + 2))) @ R
     T[:3, :3] = T0[:3, :3] @ R
     return T
+
+
+def exposure_blur(intr: CameraIntrinsics, T0: np.ndarray, t_s: float, phase: float,
+                  exposure_s: float) -> tuple[float, float]:
+    """The motion blur (length px, direction rad) the plate origin's image motion makes over
+    an exposure centred on ``t_s``."""
+    origin = np.zeros((1, 3))
+    a = project_points(intr, moving_pose(T0, t_s - exposure_s / 2, phase), origin)[0]
+    b = project_points(intr, moving_pose(T0, t_s + exposure_s / 2, phase), origin)[0]
+    d = b - a
+    return float(np.hypot(*d)), float(math.atan2(d[1], d[0]))
 
 
 def pose_errors(T: np.ndarray, G: np.ndarray) -> tuple[float, float]:
@@ -121,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=60, help="frames per sequence")
     ap.add_argument("--fps", type=float, default=30.0, help="camera frame rate")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--exposure-ms", type=float, default=8.0,
+                    help="exposure: the plate's image motion during it blurs the frame")
     args = ap.parse_args(argv)
     if args.sequences < 1 or args.frames < 2 or args.fps <= 0:
         ap.error("need --sequences >= 1, --frames >= 2, --fps > 0")
@@ -133,6 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(args.seed)
     full, win = PathStats(), PathStats()
     paths: dict[str, int] = {}
+    blurs: list[float] = []
     t_start = time.perf_counter()
     for _ in range(args.sequences):
         base = random_scene(rng, intr, plate, weather="clear", fresh_noise=False)
@@ -140,8 +162,13 @@ def main(argv: list[str] | None = None) -> int:
         prior: np.ndarray | None = None
         for k in range(args.frames):
             T = moving_pose(base.T_camera_plate, k / args.fps, phase)
+            blur_px, blur_rad = exposure_blur(intr, base.T_camera_plate, k / args.fps, phase,
+                                              args.exposure_ms * 1e-3)
+            blurs.append(blur_px)
             view = render_scene(intr, plate, replace(base, T_camera_plate=T,
-                                                     seed=int(rng.integers(2**31))))
+                                                     seed=int(rng.integers(2**31)),
+                                                     motion_blur_px=blur_px,
+                                                     motion_blur_rad=blur_rad))
             if k == 0:
                 pipe.run(view.image, intr)  # warm the caches (undistortion map, imports)
             res_f = full.time(pipe.run, view.image, intr)
@@ -155,6 +182,8 @@ def main(argv: list[str] | None = None) -> int:
     n = args.sequences * args.frames
     print(f"rigd tracking benchmark: {args.sequences} sequences × {args.frames} frames at "
           f"{args.fps:g} frames/s, 1280×720, one thread, {elapsed:.0f} s")
+    print(f"exposure {args.exposure_ms:g} ms: motion blur median {np.median(blurs):.2f} px, "
+          f"max {max(blurs):.2f} px")
     print("times: median per frame; errors: translation mm, rotation deg (median p95 max)\n")
     hdr = (f"{'path':9} {'wall ms':>8} {'fps':>7} {'cpu ms':>8} {'fps':>7} {'misses':>6} | "
            f"{'trans mm':>20} | {'rot deg':>20}")

@@ -171,19 +171,29 @@ class Pipeline:
         return self.detector.detect(image)
 
     def count_targets(self, image: np.ndarray, intrinsics: CameraIntrinsics) -> int:
-        """Targets seen: the plate's count if some detections fit the layout, else at most
-        one fewer (so that a full count always means the plate was found)."""
+        """Targets seen: the plate's count if some detections fit the layout (or three do and
+        the fourth, washed out by glare, is found where they put it), else at most one fewer
+        (so that a full count always means the plate was found)."""
         dets = self.coarse(image, intrinsics)
         n = self.plate.n_targets
-        if len(dets) < n:
+        if len(dets) < n - 1:
             return len(dets)
+        if len(dets) < n:
+            try:
+                self._three_targets(image, intrinsics, dets, "")
+            except LocaliseError:
+                return len(dets)
+            return n
         K, D = np.asarray(intrinsics.K, np.float64), np.asarray(intrinsics.D, np.float64)
         centres = undistort_px(np.array([d.centre for d in dets]), K, D)
         try:
             match_targets(centres, [d.diameter_px for d in dets], self.plate, K,
                           max_tilt_rad=self.limits.max_tilt_rad)
         except LocaliseError:
-            return n - 1
+            try:  # one washed out by glare: three and the plate find it (fine stage)
+                self._three_targets(image, intrinsics, dets, "")
+            except LocaliseError:
+                return n - 1
         return n
 
     def run(self, image: np.ndarray, intrinsics: CameraIntrinsics) -> LocaliseResult:

@@ -188,6 +188,7 @@ def test_three_good_targets_when_glare_washes_one_out() -> None:
         dt = float(np.linalg.norm(res.T_camera_plate[:3, 3] - T[:3, 3]))
         assert dt < 1e-3 and res.uncertainty is not None
         assert res.uncertainty.sigma_t_m < PoseLimits().max_sigma_t_m
+    assert Pipeline(PLATE).count_targets(image, INTR) == 4  # ACQUIRE sees the plate
 
 
 def test_a_target_gone_without_glare_is_not_guessed() -> None:
@@ -201,6 +202,7 @@ def test_a_target_gone_without_glare_is_not_guessed() -> None:
     cv2.circle(img, (round(uv[0]), round(uv[1])), 16, plate_grey, -1)
     with pytest.raises(LocaliseError, match="nor did three of them and the plate"):
         Pipeline(PLATE).run(img, INTR)
+    assert Pipeline(PLATE).count_targets(img, INTR) == 3
 
 
 @pytest.mark.parametrize("angle", [0.0, math.pi / 2, math.pi / 4])
