@@ -359,7 +359,8 @@ class Pipeline:
             fits.append(TargetFit(centre_px=pf.centre_px, ellipse=pf.ellipse,
                                   first_ellipse=((0.0, 0.0), (0.0, 0.0), 0.0),
                                   edges_px=np.zeros((0, 2)), fit_rms_px=pf.noise_grey,
-                                  cov_px2=pf.cov_px2, box=box))
+                                  cov_px2=pf.cov_px2, box=box,
+                                  saturated_frac=pf.saturated_frac))
         return fits, missing
 
     def _pose_three(self, T0: np.ndarray, fits: list[TargetFit], missing: int,
@@ -370,6 +371,9 @@ class Pipeline:
         the ellipses' sizes check it. The missing target's centre is reported where the
         pose puts it. Raises LocaliseError."""
         keep = [i for i in range(self.plate.n_targets) if i != missing]
+        if any(fits[i].saturated_frac > 0 for i in keep):
+            raise LocaliseError(f"target {missing} is washed out and glare touches another: "
+                                "three clean targets are needed")
         obj = self.plate.points_m[keep]
         measured = np.array([fits[i].centre_px for i in keep])
         sol = refine_lm(obj, measured, K, T0)
@@ -390,8 +394,25 @@ class Pipeline:
         fits = [fits[k] for k in perm]
         check_plausible(T, sol.rms_px, self.plate, self.limits)
         self._check_sizes(T, fits, K)
-        check_certain(unc, self.limits)
+        self._check_shapes(T, [fits[k] for k in range(len(fits)) if perm[k] != missing], K,
+                           [k for k in range(len(fits)) if perm[k] != missing])
+        # exactly determined: nothing shows a biased centre, so twice as strict
+        check_certain(unc, replace(self.limits, max_sigma_t_m=self.limits.max_sigma_t_m / 2,
+                                   max_sigma_r_rad=self.limits.max_sigma_r_rad / 2))
         return T, centres, sol.rms_px, fits, unc
+
+    def _check_shapes(self, T: np.ndarray, fits: list[TargetFit], K: np.ndarray,
+                      which: list[int]) -> None:
+        """Each fitted ellipse (of plate targets ``which``) must have the axes the pose
+        predicts within 5 % (what three targets alone leave to check). Raises
+        LocaliseError."""
+        for i, f in zip(which, fits, strict=True):
+            C, _ = imaged_circle(K, T, self.plate.targets_m[i], self.plate.radius_m)
+            a_p, b_p, _ = _Ellipse(C).axes()
+            a, b, _ = f.ellipse.axes()
+            if abs(a / a_p - 1) > 0.05 or abs(b / b_p - 1) > 0.05:
+                raise LocaliseError(f"target {i}: its ellipse ({a:.1f} × {b:.1f} px) is not "
+                                    f"the pose's ({a_p:.1f} × {b_p:.1f} px)")
 
     def follow(self, image: np.ndarray, intrinsics: CameraIntrinsics,
                T_prior: np.ndarray | None, margin_px: float) -> LocaliseResult:

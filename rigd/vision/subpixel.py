@@ -81,7 +81,8 @@ class TargetFit:
     ``first_ellipse`` is the Canny-based fit in the distorted image (cv2.fitEllipse form:
     ((u, v), (width, height), angle_deg)). ``edges_px`` are the accepted undistorted sub-pixel
     edge points; ``fit_rms_px`` their RMS distance to the ellipse; ``cov_px2`` the 2×2
-    covariance of the centre (px², from the photometric fit) where known.
+    covariance of the centre (px², from the photometric fit) where known; ``saturated_frac``
+    as in :class:`PhotometricFit`.
     """
 
     centre_px: tuple[float, float]
@@ -91,6 +92,7 @@ class TargetFit:
     fit_rms_px: float
     box: tuple[float, float, float, float]
     cov_px2: np.ndarray | None = None
+    saturated_frac: float = 0.0
 
 
 def conic_centre(C: np.ndarray) -> tuple[float, float]:

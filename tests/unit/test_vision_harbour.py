@@ -220,3 +220,16 @@ def test_photometric_fit_models_motion_blur(angle: float) -> None:
     assert abs(gap) < math.radians(10)  # the motion's direction
     truth = np.asarray(subpixel.Ellipse(C).centre)
     assert float(np.hypot(*(np.asarray(fit.centre_px) - truth))) < 0.1
+
+
+def test_three_targets_only_when_the_three_are_clean() -> None:
+    """One target washed out, glare on the edge of another too: three targets exactly fix
+    a pose, so nothing could show that second target's centre biased; refused."""
+    grey, _, _ = _glared(14.0, 600.0)  # target 1 washed out
+    c0 = PLATE.targets_m[0]
+    edge = project_points(INTR, T, np.array([[c0[0], c0[1] - PLATE.radius_m, 0.0]]))[0]
+    v, u = np.mgrid[0:grey.shape[0], 0:grey.shape[1]]
+    spot = 300.0 * np.exp(-((u - edge[0]) ** 2 + (v - edge[1]) ** 2) / (2 * 2.5**2))
+    grey = np.clip(grey + spot, 0, 255).astype(np.uint8)
+    with pytest.raises(LocaliseError, match="three clean targets are needed"):
+        Pipeline(PLATE).track(np.dstack([grey] * 3), INTR, T, 8.0)
