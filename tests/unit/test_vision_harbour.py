@@ -178,3 +178,58 @@ def test_a_plate_clipped_all_round_still_fits() -> None:
     truth = np.asarray(subpixel.Ellipse(C).centre)
     fit = fit_photometric(grey, C, K, D)
     assert float(np.hypot(*(np.asarray(fit.centre_px) - truth))) < 0.1
+
+
+def test_three_good_targets_when_glare_washes_one_out() -> None:
+    grey, _, _ = _glared(14.0, 600.0)  # target 1 mostly saturated: no detection fits it
+    image = np.dstack([grey] * 3)
+    for res in (Pipeline(PLATE).run(image, INTR),  # from three detections
+                Pipeline(PLATE).track(image, INTR, T, 8.0)):  # from the prior, tracking
+        dt = float(np.linalg.norm(res.T_camera_plate[:3, 3] - T[:3, 3]))
+        assert dt < 1e-3 and res.uncertainty is not None
+        assert res.uncertainty.sigma_t_m < PoseLimits().max_sigma_t_m
+    assert Pipeline(PLATE).count_targets(image, INTR) == 4  # ACQUIRE sees the plate
+
+
+def test_a_target_gone_without_glare_is_not_guessed() -> None:
+    """Three targets and the plate are used only where glare explains the fourth."""
+    img = render_scene(INTR, PLATE, replace(PLAIN, noise_grey=1.0)).image.copy()
+    c = PLATE.targets_m[1]
+    uv = project_points(INTR, T, np.array([[c[0], c[1], 0.0]]))[0]
+    plate_grey = img[round(uv[1]), round(uv[0] + 25)].tolist()
+    import cv2
+
+    cv2.circle(img, (round(uv[0]), round(uv[1])), 16, plate_grey, -1)
+    with pytest.raises(LocaliseError, match="nor did three of them and the plate"):
+        Pipeline(PLATE).run(img, INTR)
+    assert Pipeline(PLATE).count_targets(img, INTR) == 3
+
+
+@pytest.mark.parametrize("angle", [0.0, math.pi / 2, math.pi / 4])
+def test_photometric_fit_models_motion_blur(angle: float) -> None:
+    """A 7 px motion along φ adds about (L²/24)(cos 2φ, sin 2φ) px² to the edge variance
+    (a Gaussian fitted to the box a motion makes is wider than the box's variance says)."""
+    spec = replace(PLAIN, T_camera_plate=plate_pose(0.8), noise_grey=1.0, motion_blur_px=7.0,
+                   motion_blur_rad=angle)
+    grey = render_scene(INTR, PLATE, spec).image[:, :, 1].copy()
+    C, _ = imaged_circle(K, spec.T_camera_plate, PLATE.targets_m[0], PLATE.radius_m)
+    fit = fit_photometric(grey, C, K, D)
+    c1, c2 = fit.blur_aniso_px2
+    assert 49 / 24 <= math.hypot(c1, c2) <= 2 * 49 / 24
+    gap = (math.atan2(c2, c1) - 2 * angle + math.pi) % (2 * math.pi) - math.pi
+    assert abs(gap) < math.radians(10)  # the motion's direction
+    truth = np.asarray(subpixel.Ellipse(C).centre)
+    assert float(np.hypot(*(np.asarray(fit.centre_px) - truth))) < 0.1
+
+
+def test_three_targets_only_when_the_three_are_clean() -> None:
+    """One target washed out, glare on the edge of another too: three targets exactly fix
+    a pose, so nothing could show that second target's centre biased; refused."""
+    grey, _, _ = _glared(14.0, 600.0)  # target 1 washed out
+    c0 = PLATE.targets_m[0]
+    edge = project_points(INTR, T, np.array([[c0[0], c0[1] - PLATE.radius_m, 0.0]]))[0]
+    v, u = np.mgrid[0:grey.shape[0], 0:grey.shape[1]]
+    spot = 300.0 * np.exp(-((u - edge[0]) ** 2 + (v - edge[1]) ** 2) / (2 * 2.5**2))
+    grey = np.clip(grey + spot, 0, 255).astype(np.uint8)
+    with pytest.raises(LocaliseError, match="three clean targets are needed"):
+        Pipeline(PLATE).track(np.dstack([grey] * 3), INTR, T, 8.0)
