@@ -140,6 +140,11 @@ class Line:
         """True on the line's worker thread (a job may call the line's blocking helpers)."""
         return threading.current_thread() is self._thread
 
+    @property
+    def busy(self) -> bool:
+        """True while a turn holds the line."""
+        return self._holder is not None
+
     def queued(self) -> tuple[int, int]:
         """(urgent, normal) turns waiting now."""
         with self._mu:
@@ -344,12 +349,17 @@ class Line:
     # -- the asyncio face --
     @contextlib.asynccontextmanager
     async def hold(self, device: str, what: str, timeout_s: float,
-                   urgent: bool = False) -> AsyncIterator[None]:
+                   urgent: bool = False, *, deadline: float | None = None,
+                   again: bool = False) -> AsyncIterator[None]:
         """Hold the line for async work on the caller's loop (``async with line.hold(...)``).
 
-        ``timeout_s`` bounds the wait for the line and the body together. Raises DeviceTimeout
-        when it runs out (the body is cancelled), Disconnected when the line is closed, and
-        whatever the body raises."""
+        ``timeout_s`` bounds the wait for the line and the body together; with ``deadline``
+        (time.monotonic()) the turn ends then instead — one attempt of several that share a
+        budget of ``timeout_s`` (the figure the timeout message names). ``again``: the next
+        attempt of a transaction that just left the line, queued ahead of the other normal
+        turns (the urgent ones still go first). Raises DeviceTimeout when the time runs out
+        (the body is cancelled), Disconnected when the line is closed, and whatever the body
+        raises."""
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[None] = loop.create_future()
 
@@ -363,11 +373,12 @@ class Line:
             loop.call_soon_threadsafe(set_)
 
         turn = _Turn(device, what, urgent, grant=wake, fail=wake)
-        cm = asyncio.timeout(timeout_s)
+        cm = asyncio.timeout(timeout_s) if deadline is None else asyncio.timeout_at(
+            loop.time() + (deadline - time.monotonic()))
         try:
             async with cm:
                 try:
-                    self._ask(turn)
+                    self._ask(turn, front=0 if again and not urgent else None)
                     if turn.state is not _State.ON_LINE:  # a free line is ours at once
                         await fut
                 except BaseException:

@@ -689,9 +689,7 @@ class ModbusDevice(dev.Device):
             raise DeviceTimeout(self.name, f"{what}: unit {s.unit_id} did not answer recently "
                                 f"(retrying after {s.offline_backoff_s} s)")
         try:
-            async with line.line.hold(self.name, f"{what} (unit {s.unit_id})", s.timeout_s,
-                                      urgent=force):
-                reply = await self._exchange(line, what, fn, args, kwargs, check)
+            reply = await self._exchange(line, what, fn, args, kwargs, check, force)
         except DeviceTimeout:
             self._silent_until = time.monotonic() + s.offline_backoff_s
             self._out_of_step()
@@ -729,39 +727,54 @@ class ModbusDevice(dev.Device):
             self._fail_t = time.monotonic()
 
     async def _exchange(self, line: SharedLine, what: str, fn: str, args: tuple[Any, ...],
-                        kwargs: dict[str, Any], check: Callable[[Any], str | None] | None
-                        ) -> Any:
-        """The attempts of one request, with the line held. Raises ModbusIOException when
-        no attempt got its reply, ProtocolError when the last got another request's."""
+                        kwargs: dict[str, Any], check: Callable[[Any], str | None] | None,
+                        urgent: bool = False) -> Any:
+        """The attempts of one request, together bounded by ``timeout_s``, each a turn of its
+        own on the line: between two attempts a stop (of any unit on the line) goes first,
+        and the repeat goes ahead of the queued polls. Raises DeviceTimeout when the time is
+        up, ModbusIOException when no attempt got its reply, ProtocolError when the last got
+        another request's."""
         s = self.ms
-        call = getattr(line.client, fn)
+        deadline = time.monotonic() + s.timeout_s
         wrong: str | None = None
-        for _ in range(s.retries + 1):
-            await self._connect(line, what)  # pymodbus drops a TCP link after 3 silences
-            # A single-register write (a stop) does not wait for the resync: its reply echoes
-            # address and value, so even a late echo of an identical earlier write proves the
-            # register holds the value. The unit stays out of step for the next request.
-            if self._unsynced and fn != "write_register" and not await self._resync(line):
-                continue  # the unit stays silent: that was this attempt
-            self.sent_t = time.monotonic()
-            try:
-                reply = await call(*args, device_id=s.unit_id, **kwargs)
-            except ModbusIOException:
-                wrong = None
-                self._out_of_step()
-                continue
-            line.transactions += 1
-            wrong = self._mismatch(fn, reply, check)
-            if wrong is None:
+        for attempt in range(s.retries + 1):
+            async with line.line.hold(self.name, f"{what} (unit {s.unit_id})", s.timeout_s,
+                                      urgent=urgent, deadline=deadline, again=attempt > 0):
+                reply, wrong = await self._attempt(line, what, fn, args, kwargs, check)
+            if reply is not None:
                 return reply
-            line.resyncs += 1
-            log.warning("%s: %s: %s; resynchronising the line", self.name, what, wrong)
-            self._out_of_step()
-            if s.transport == "tcp":
+            if wrong is not None and s.transport == "tcp":
                 await asyncio.sleep(s.response_timeout_s)  # let a stray reply land unasked
         if wrong is not None:
             raise ProtocolError(self.name, f"{what}: {wrong} (every attempt)")
         raise ModbusIOException(f"no reply from unit {s.unit_id}")
+
+    async def _attempt(self, line: SharedLine, what: str, fn: str, args: tuple[Any, ...],
+                       kwargs: dict[str, Any], check: Callable[[Any], str | None] | None
+                       ) -> tuple[Any, str | None]:
+        """One attempt, the line held: (the reply, None), (None, why the reply was not this
+        request's) or (None, None) when none came."""
+        s = self.ms
+        await self._connect(line, what)  # pymodbus drops a TCP link after 3 silences
+        # A single-register write (a stop) does not wait for the resync: its reply echoes
+        # address and value, so even a late echo of an identical earlier write proves the
+        # register holds the value. The unit stays out of step for the next request.
+        if self._unsynced and fn != "write_register" and not await self._resync(line):
+            return None, None  # the unit stays silent: that was this attempt
+        self.sent_t = time.monotonic()
+        try:
+            reply = await getattr(line.client, fn)(*args, device_id=s.unit_id, **kwargs)
+        except ModbusIOException:
+            self._out_of_step()
+            return None, None
+        line.transactions += 1
+        wrong = self._mismatch(fn, reply, check)
+        if wrong is None:
+            return reply, None
+        line.resyncs += 1
+        log.warning("%s: %s: %s; resynchronising the line", self.name, what, wrong)
+        self._out_of_step()
+        return None, wrong
 
     async def _resync(self, line: SharedLine) -> bool:
         """Bring the unit back in step (``resync``); True when it is.

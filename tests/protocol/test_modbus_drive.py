@@ -344,6 +344,39 @@ async def test_a_stop_goes_ahead_of_the_polls_queued_on_its_line(
         await assert_stopped(world.drives["feed_x"])
 
 
+@pytest.mark.parametrize("transport", ["tcp", "rtu"])
+async def test_a_stop_goes_between_the_attempts_of_an_unanswered_request(transport: str) -> None:
+    """A request that goes unanswered is repeated, each attempt a turn of its own on the
+    line: a stop queued meanwhile (another unit's, on a link with latency) goes when the
+    attempt on the wire has ended, not after every attempt of that request."""
+    world = World()
+    link = {"latency_s": 0.005, "jitter_s": 0.002, "seed": 1}
+    e = await start_modbus_emulator(world, {"transport": transport, "units": UNITS, "link": link})
+    try:
+        kw = {"response_timeout_s": 0.3, "retries": 2, "timeout_s": 5.0}
+        d1 = ModbusServoDrive("feed_x", drive_settings(e, 1, **kw))
+        d2 = ModbusServoDrive("feed_y", drive_settings(e, 2, **kw))
+        async with d1, d2:
+            assert d1._line is not None and d1._line is d2._line
+            line = d1._line.line
+            await d1.move_to(0.15, 0.02)
+            e.drive(2).inject("no_answer")
+            poll = asyncio.create_task(d2._transact("poll", "read_holding_registers", 16,
+                                                    count=1))
+            async with asyncio.timeout(5):  # hang guard
+                while not line.busy:
+                    await asyncio.sleep(0.001)
+            await d1.stop(dev.StopCategory.CONTROLLED_HOLD)
+            # 3 attempts of 0.3 s: the stop went after the first, the poll is still trying
+            assert not poll.done()
+            with pytest.raises(DeviceTimeout, match="no reply from unit 2 after 3 attempt"):
+                await poll
+            await assert_stopped(world.drives["feed_x"])
+            e.drive(2).clear()  # so that closing can stop it
+    finally:
+        await e.stop()
+
+
 async def test_late_replies_never_answer_another_request(
         emu: tuple[World, ModbusEmulator]) -> None:
     """A reply that comes after the response timeout meets the client's next request (RTU
