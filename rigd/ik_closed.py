@@ -121,6 +121,27 @@ def _rot(w: Vec, theta: float) -> Mat:
     )
 
 
+def _rotv(w: Vec, theta: float, v: Vec) -> Vec:
+    """Vector ``v`` turned by ``theta`` about unit axis ``w`` (Rodrigues, without the matrix)."""
+    s, c = math.sin(theta), math.cos(theta)
+    wx, wy, wz = w
+    x, y, z = v
+    k = (wx * x + wy * y + wz * z) * (1.0 - c)
+    return (x * c + (wy * z - wz * y) * s + wx * k,
+            y * c + (wz * x - wx * z) * s + wy * k,
+            z * c + (wx * y - wy * x) * s + wz * k)
+
+
+def _turn_point(w: Vec, c: Vec, theta: float, x: Vec) -> Vec:
+    """Point ``x`` turned by ``theta`` about the line through ``c`` along ``w``."""
+    r = _rotv(w, theta, (x[0] - c[0], x[1] - c[1], x[2] - c[2]))
+    return (r[0] + c[0], r[1] + c[1], r[2] + c[2])
+
+
+def _apply(m: Motion, x: Vec) -> Vec:
+    return _add(_mv(m[0], x), m[1])
+
+
 def _motion(w: Vec, c: Vec, theta: float) -> Motion:
     """Rotation ``theta`` about the line through ``c`` along ``w``."""
     R = _rot(w, theta)
@@ -195,24 +216,27 @@ def sp3(w: Vec, c: Vec, p: Vec, q: Vec, delta: float) -> list[float]:
 # ---- shared: the planar three-joint part ---------------------------------------------------
 
 
+def _across(w: Vec) -> Vec:
+    """A vector across axis ``w``, to read a joint's angle off what it turns."""
+    e = _perp(w, (1.0, 0.0, 0.0))
+    return e if _dot(e, e) >= 0.25 else _perp(w, (0.0, 1.0, 0.0))
+
+
 def _planar(
-    w: list[Vec], c: list[Vec], i: int, R_sum: Mat, t: Vec, ref: list[float]
+    w: list[Vec], c: list[Vec], i: int, e: Vec, Re: Vec, t: Vec, ref: list[float]
 ) -> list[tuple[float, float, float]]:
     """Joints ``i``, ``i+1``, ``i+2`` (parallel axes) that take the point on axis ``i+2`` to
-    ``t`` with the three together turning by ``R_sum``: the two elbow branches."""
+    ``t`` with the three together turning ``e`` (across axis ``i+2``, see :func:`_across`)
+    to ``Re``: the two elbow branches."""
     j, k = i + 1, i + 2
     d = _sub(t, c[i])
     out = []
-    # A vector across axis k, to read joint k's angle off its rotation.
-    e = _perp(w[k], (1.0, 0.0, 0.0))
-    if _dot(e, e) < 0.25:
-        e = _perp(w[k], (0.0, 1.0, 0.0))
+    ck_cj = _sub(c[k], c[j])
     for th_j in sp3(w[j], c[j], c[k], c[i], math.sqrt(_dot(d, d))):
-        Rj = _rot(w[j], th_j)
-        p = _add(c[j], _mv(Rj, _sub(c[k], c[j])))
+        p = _add(c[j], _rotv(w[j], th_j, ck_cj))
         th_i = sp1(w[i], _sub(p, c[i]), d, ref[i])
-        R_k = _mm(_tr(Rj), _mm(_tr(_rot(w[i], th_i)), R_sum))
-        th_k = sp1(w[k], e, _mv(R_k, e), ref[k])
+        # joint k turns e to R_jᵀ R_iᵀ (R_sum e)
+        th_k = sp1(w[k], e, _rotv(w[j], -th_j, _rotv(w[i], -th_i, Re)), ref[k])
         out.append((th_i, th_j, th_k))
     return out
 
@@ -272,6 +296,8 @@ class ClosedForm:
         RM = _mat(s.M[:3, :3])
         self.RM_t = _tr(RM)
         self.M_inv: Motion = (self.RM_t, _mv(self.RM_t, _vec(-s.M[:3, 3])))
+        #: Across each axis, for :func:`_planar` (joint 4 of either family).
+        self.e = [_across(x) for x in self.w]
 
     @classmethod
     def mismatch(cls, s: Screws) -> str | None:
@@ -329,13 +355,11 @@ class URClosedForm(ClosedForm):
             Xt_w2 = _mv(_tr(TM[0]), _mv(R1, w[1]))
             G1 = _compose(_motion(w[0], c[0], -th1), TM)
             for th5 in sp_dot(w[4], w[1], w[5], rhs, r[4]):
-                R5 = _rot(w[4], th5)
-                th6 = sp1(w[5], Xt_w2, _mv(_tr(R5), w[1]), r[5])
-                G = _compose(
-                    _compose(G1, _motion(w[5], c[5], -th6)), _motion(w[4], c[4], -th5)
-                )  # = E2 E3 E4
-                t = _add(_mv(G[0], c[3]), G[1])
-                for th2, th3, th4 in _planar(w, c, 1, G[0], t, r):
+                th6 = sp1(w[5], Xt_w2, _rotv(w[4], -th5, w[1]), r[5])
+                # G = G1 E6(-θ6) E5(-θ5) = E2 E3 E4: where it takes axis 4's point, and e4
+                t = _apply(G1, _turn_point(w[5], c[5], -th6, _turn_point(w[4], c[4], -th5, c[3])))
+                Re = _mv(G1[0], _rotv(w[5], -th6, _rotv(w[4], -th5, self.e[3])))
+                for th2, th3, th4 in _planar(w, c, 1, self.e[3], Re, t, r):
                     out.append(np.array([th1, th2, th3, th4, th5, th6]))
         return out
 
@@ -379,9 +403,10 @@ class OMXClosedForm(ClosedForm):
         for th1 in th1s:
             R1t = _tr(_rot(w[0], th1))
             Pp = _add(_mv(R1t, _sub(P, c[0])), c[0])
-            R_sum = _rot(w[1], sp1(w[1], self.z0, _mv(R1t, z), sum_ref))
-            t = _sub(Pp, _mv(R_sum, self.arm4))
-            for th2, th3, th4 in _planar(w, c, 1, R_sum, t, r):
+            th_sum = sp1(w[1], self.z0, _mv(R1t, z), sum_ref)
+            t = _sub(Pp, _rotv(w[1], th_sum, self.arm4))
+            Re = _rotv(w[1], th_sum, self.e[3])
+            for th2, th3, th4 in _planar(w, c, 1, self.e[3], Re, t, r):
                 out.append(np.array([th1, th2, th3, th4]))
         return out
 

@@ -190,6 +190,7 @@ class ArmModel:
         c["lower"] = np.array([j.lower for j in self.joints])
         c["upper"] = np.array([j.upper for j in self.joints])
         c["vmax"] = np.array([j.max_velocity for j in self.joints])
+        c["lists"] = (c["lower"].tolist(), c["upper"].tolist(), rev.tolist())
         if self.solver not in SOLVER_NAMES:
             raise ConfigError(
                 f"{self.name}: solver {self.solver!r} is not one of {list(SOLVER_NAMES)}"
@@ -1134,6 +1135,7 @@ class _Branch:
 
 
 _TURNS = TWO_PI * np.array([0.0, -1.0, 1.0, -2.0, 2.0])
+_TURN_LIST: list[float] = _TURNS.tolist()
 
 
 def _equivalent(
@@ -1226,6 +1228,76 @@ def _closed_branches(
     return out, len(idx)
 
 
+def _shift_row(
+    q: list[float], ref: list[float], lo: list[float], hi: list[float], rev: list[bool]
+) -> tuple[list[float], bool]:
+    """:func:`_equivalent` of one row without margins, on floats, with the same picks (a row
+    of eight numbers costs numpy more in calls than in arithmetic): the shift nearest ``ref``
+    is at most π from it, so when it is within the limits no other shift beats it."""
+    out = []
+    inside_all = True
+    for x, r, a, b, is_rev in zip(q, ref, lo, hi, rev, strict=True):
+        a_t, b_t = a - 1e-9, b + 1e-9
+        best = x - TWO_PI * round((x - r) / TWO_PI) if is_rev else x
+        if not a_t <= best <= b_t:
+            near, score = best, math.inf
+            for turn in _TURN_LIST[1:] if is_rev else ():
+                cand = near + turn
+                if a_t <= cand <= b_t and abs(cand - r) < score:
+                    best, score = cand, abs(cand - r)
+            inside_all = inside_all and score < math.inf
+        out.append(min(max(best, a), b))
+    return out, inside_all
+
+
+def _closed_nearest(
+    model: ArmModel,
+    cf: ik_closed.ClosedForm,
+    Tt: FloatArray,
+    task: Task,
+    ref: FloatArray,
+    opts: IKOptions,
+) -> _Branch | None:
+    """:func:`solve_ik`'s closed-form answer: the branch :func:`_closed_branches` would list
+    nearest ``ref``, without building the others. None when that needs the general path (no
+    branch confirmed within the limits, or a near miss to polish)."""
+    raw = cf.solve(Tt, ref)
+    if not raw:
+        return None
+    Q = np.array(raw)
+    tools, J_all = model._fk_jac(Q)
+    perr, oerr = _batch_errors(tools, Tt, task)
+    ptol, otol = opts.position_tol_m, opts.orientation_tol_rad
+    pl, ol = perr.tolist(), oerr.tolist()
+    c = model._cache
+    lims = c["lists"]
+    refl = ref.tolist()
+    seen: list[list[float]] = []  # the shifted rows FK confirmed so far
+    best: tuple[float, int, list[float]] | None = None
+    for i, (row, p, o) in enumerate(zip(Q.tolist(), pl, ol, strict=True)):
+        if p > ptol or o > otol:
+            if p <= 1e-3 and o <= 1e-2:
+                return None  # a near miss: _closed_branches polishes it
+            continue
+        qe, inside = _shift_row(row, refl, *lims)
+        seen.append(qe)
+        if not inside:
+            continue
+        d = 0.0
+        for x, r in zip(qe, refl, strict=True):
+            d += (x - r) ** 2
+        # A singular pose lets two branches fall together: the first of each group counts
+        # (a later one only matters if it would be the nearest).
+        if (best is None or d < best[0]) and not any(
+            max(abs(x - y) for x, y in zip(qe, s_, strict=True)) < 1e-9 for s_ in seen[:-1]
+        ):
+            best = (d, i, qe)
+    if best is None:
+        return None
+    _, i, qe = best
+    return _Branch(np.array(qe), tools[i], J_all[i], pl[i], ol[i], i, "closed_form")
+
+
 def _numeric_branches(
     model: ArmModel,
     Tt: FloatArray,
@@ -1265,14 +1337,13 @@ def _result(
 ) -> IKResult:
     # Whole-turn shifts leave the pose unchanged, so b.T and b.J still hold.
     J = b.J if b.J is not None else model.fk_and_jacobian(b.q)[1]
-    _, Jt, _, _ = _task_error(b.T, J, Tt, task)
     return IKResult(
         q=b.q,
         success=success,
         position_error_m=b.perr,
         orientation_error_rad=b.oerr,
         full_rotation_error_rad=_angle_between(b.T[:3, :3], Tt[:3, :3]),
-        manipulability=manipulability(Jt),
+        manipulability=manipulability(_task_jacobian(b.T, J, task)),
         iterations=b.iterations,
         seed_index=b.index,
         seed_kind=b.kind,
@@ -1283,13 +1354,20 @@ def _result(
     )
 
 
+def _task_jacobian(T: FloatArray, J: FloatArray, task: Task) -> FloatArray:
+    """The task Jacobian of :func:`_task_error` alone (no residual)."""
+    if task is Task.POSE:
+        return J
+    if task is Task.POSITION:
+        return J[:3]
+    return np.vstack([J[:3], T[:3, :2].T @ J[3:]])
+
+
 def _angle_between(Ra: FloatArray, Rb: FloatArray) -> float:
     """Angle of the rotation between two rotation matrices (rad), accurate near 0 and π."""
-    R = Rb @ Ra.T
-    s = 0.5 * math.sqrt(
-        (R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2
-    )
-    return math.atan2(s, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0))
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = (Rb @ Ra.T).tolist()
+    s = 0.5 * math.sqrt((r21 - r12) ** 2 + (r02 - r20) ** 2 + (r10 - r01) ** 2)
+    return math.atan2(s, 0.5 * (r00 + r11 + r22 - 1.0))
 
 
 def _closed_for(model: ArmModel, task: Task) -> ik_closed.ClosedForm | None:
@@ -1405,6 +1483,9 @@ def solve_ik(
     """
     opts = options or IKOptions()
     Tt, qc, tk, ref = _prepare(model, T_target, q_current, task)
+    cf = _closed_for(model, tk)
+    if cf is not None and (b := _closed_nearest(model, cf, Tt, tk, ref, opts)) is not None:
+        return _result(model, Tt, tk, b)
     branches, failure, _ = _all_branches(model, Tt, qc, tk, ref, opts, None, opts.solutions_wanted)
     if failure is not None:
         return failure

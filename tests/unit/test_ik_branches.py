@@ -160,6 +160,33 @@ def test_closed_form_agrees_with_the_numeric_solver(
         assert np.linalg.norm(a.q - warm) <= np.linalg.norm(b.q - warm) + 1e-5
 
 
+@pytest.mark.parametrize("arm", ["ur", "omx"])
+def test_solve_ik_answers_the_nearest_of_every_branch(
+    arm: str, request: pytest.FixtureRequest
+) -> None:
+    """solve_ik's own closed-form path (it builds only the answer) gives what ik_branches
+    lists first: the same joints, branch and figures, from seeds near and far, from none,
+    and at a singular pose where branches fall together."""
+    model: ArmModel = request.getfixturevalue(arm)
+    rng = np.random.default_rng(21)
+    singular = np.zeros(model.dof)  # joint 3 straight: the elbow branches coincide
+    targets = [*model.random_q(rng, 60), singular]
+    for q in targets:
+        T = model.fk(q)
+        for seed in (model.clip(q + rng.normal(scale=0.1, size=model.dof)),
+                     model.random_q(rng), None):
+            first = ik_branches(model, T, seed)[0]
+            r = solve_ik(model, T, seed)
+            assert r.success and r.seed_kind == first.seed_kind == "closed_form"
+            assert r.seed_index == first.seed_index
+            np.testing.assert_allclose(r.q, first.q, atol=1e-12)
+            np.testing.assert_allclose(r.T_reached, first.T_reached, atol=1e-12)
+            assert r.manipulability == pytest.approx(first.manipulability, rel=1e-9, abs=1e-15)
+            assert r.position_error_m == first.position_error_m
+            assert r.full_rotation_error_rad == pytest.approx(first.full_rotation_error_rad,
+                                                              abs=1e-12)
+
+
 def test_closed_form_follows_the_chain_not_a_catalogue(ur: ArmModel) -> None:
     # The same arm mounted tilted and shifted, with another tool: still the closed form, exact.
     joints = list(ur.joints)
