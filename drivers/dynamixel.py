@@ -324,6 +324,49 @@ def _stop_lead(velocity: int, acceleration: int, latency_s: float) -> int:
     return round(lead / T.RAD_PER_TICK)
 
 
+_GOAL = struct.Struct("<4I")
+
+
+def _crc_table() -> tuple[int, ...]:
+    """CRC-16 of Protocol 2.0 (polynomial 0x8005, MSB first, initial 0), per byte value."""
+    table = []
+    for byte in range(256):
+        crc = byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x8005 if crc & 0x8000 else crc << 1) & 0xFFFF
+        table.append(crc)
+    return tuple(table)
+
+
+_CRC_TABLE = _crc_table()
+
+
+def crc16(data: bytes) -> int:
+    """Protocol 2.0 packet CRC of ``data`` (header to the last parameter)."""
+    crc = 0
+    table = _CRC_TABLE
+    for b in data:
+        crc = ((crc << 8) & 0xFFFF) ^ table[(crc >> 8) ^ b]
+    return crc
+
+
+def sync_write_packet(address: int, size: int, data: dict[int, bytes]) -> bytes:
+    """The Sync Write (0x83) instruction packet of ``size`` bytes at ``address`` to each id
+    of ``data`` (its ``size`` bytes), byte-stuffed (FF FF FD → FF FF FD FD) and checksummed,
+    as Protocol 2.0 specifies (and dynamixel-sdk builds it)."""
+    body = bytearray((T.Instruction.SYNC_WRITE, address & 0xFF, address >> 8, size & 0xFF,
+                      size >> 8))
+    for i, raw in data.items():
+        body.append(i)
+        body += raw
+    body = body.replace(b"\xff\xff\xfd", b"\xff\xff\xfd\xfd")
+    n = len(body) + 2  # the length field counts the instruction, parameters and CRC
+    head = bytes((0xFF, 0xFF, 0xFD, 0x00, T.BROADCAST_ID, n & 0xFF, n >> 8))
+    packet = head + body
+    crc = crc16(packet)
+    return packet + bytes((crc & 0xFF, crc >> 8))
+
+
 @dataclass(slots=True)
 class GoalBlock:
     """Raw values of the goal block (104..119)."""
@@ -332,6 +375,11 @@ class GoalBlock:
     acceleration: int = 0
     profile_velocity: int = 0
     position: int = 0
+
+    def raw(self) -> bytes:
+        """The block's 16 bytes as the servo stores them (little-endian)."""
+        return _GOAL.pack(*(T.to_unsigned(v, 4) for v in (
+            self.velocity, self.acceleration, self.profile_velocity, self.position)))
 
     def encode(self) -> list[int]:
         """Little-endian bytes for GroupSyncWrite."""
@@ -458,6 +506,12 @@ class _StopRequest:
     uncontrolled: bool
     torque_off: bool
     done: concurrent.futures.Future[None] = field(default_factory=concurrent.futures.Future)
+
+
+def _quiet(fut: asyncio.Future[Any]) -> None:
+    """Retrieve a finished background turn's outcome (nobody waits on it)."""
+    if not fut.cancelled() and (exc := fut.exception()) is not None:
+        LOG.debug("a stop turn that found its stop done ended with %r", exc)
 
 
 def _for_device(exc: BaseException, device: str, port: str) -> BaseException:
@@ -619,12 +673,23 @@ class DynamixelBus:
             if self._stop_turn is None:  # else the queued turn takes this one too
                 turn = self._stop_turn = object()
         if turn is not None:
+            # The tick may take the stop between its read and its write (before this turn
+            # comes): the stop is done when req.done is, whichever ran it.
+            job = asyncio.ensure_future(
+                self.call(self._run_stops, req.device, timeout_s, urgent=True, what="stop"))
             try:
-                await self.call(self._run_stops, req.device, timeout_s, urgent=True, what="stop")
-            except BaseException as exc:
-                self._fail_stops(turn, exc)  # if it never ran, nobody waiting on it is served
+                await asyncio.wait((job, asyncio.wrap_future(req.done)),
+                                   return_when=asyncio.FIRST_COMPLETED)
+            except BaseException as exc:  # cancelled: the turn is given up, as its stops
+                job.cancel()
+                self._fail_stops(turn, exc)
+                raise
+            if not job.done():
+                job.add_done_callback(_quiet)  # an empty turn now; its failure serves nobody
+            elif (err := job.exception()) is not None:
+                self._fail_stops(turn, err)  # if it never ran, nobody waiting on it is served
                 if not req.done.done():
-                    raise
+                    raise err
         cm = asyncio.timeout(timeout_s)
         try:
             async with cm:
@@ -651,14 +716,14 @@ class DynamixelBus:
             if not r.done.done():
                 r.done.set_exception(_for_device(exc, r.device, self.port_name))
 
-    def _run_stops(self) -> None:
+    def _run_stops(self, fresh_t: float | None = None) -> None:
         with self._lock:
             batch, self._stops = self._stops, []
-            self._stop_turn = None
+            self._stop_turn = None  # a queued turn that finds no batch does nothing
         if not batch:
             return
         try:
-            self._stop_batch(batch)
+            self._stop_batch(batch, fresh_t)
         except BaseException as exc:
             for r in batch:
                 if not r.done.done():
@@ -668,9 +733,35 @@ class DynamixelBus:
             if not r.done.done():
                 r.done.set_result(None)
 
-    def _stop_batch(self, batch: list[_StopRequest]) -> None:
-        """Bus thread: torque off at once (category 0), one read of every id's motion, one
-        hold-goal write, torque off (categories 0, 1 or ``torque_off_on_stop``)."""
+    def _stops_in_tick(self, t_sent: float) -> None:
+        """Bus thread, between the tick's read and its write: the stops waiting by now, on
+        the positions and velocities that read (sent at ``t_sent``) just brought."""
+        try:
+            self._run_stops(t_sent)
+        except DeviceError as exc:  # handed to the stops' callers; the tick goes on
+            LOG.error("%s: stop in the tick: %s", self.port_name, exc)
+
+    def _present(self, ids: list[int], fresh_t: float | None) -> tuple[
+            dict[int, tuple[int, int]], float]:
+        """(velocity, position) of ``ids`` and when they were read: from the tick's read sent
+        at ``fresh_t`` where it has them, else by a read now."""
+        present: dict[int, tuple[int, int]] = {}
+        if fresh_t is not None:
+            with self._lock:
+                for i in ids:
+                    last = self._slots[i].last
+                    if last is not None and last.t >= fresh_t:
+                        present[i] = (last.velocity, last.position)
+        missing = [i for i in ids if i not in present]
+        t_read = fresh_t if fresh_t is not None and not missing else time.monotonic()
+        if missing:
+            present.update(self.read_present_motion(missing))
+        return present, t_read
+
+    def _stop_batch(self, batch: list[_StopRequest], fresh_t: float | None = None) -> None:
+        """Bus thread: torque off at once (category 0), every id's motion (from the tick's
+        read sent at ``fresh_t``, else one read now), one hold-goal write, torque off
+        (categories 0, 1 or ``torque_off_on_stop``)."""
         with self._lock:
             ids = [[i for i in r.accel if (sl := self._slots.get(i)) is not None
                     and not sl.excluded] for r in batch]
@@ -681,8 +772,7 @@ class DynamixelBus:
                    for i in part}
         if off_now:
             self.sync_write(64, 1, off_now)
-        t_read = time.monotonic()
-        present = self.read_present_motion(every)
+        present, t_read = self._present(every, fresh_t)
         goals: dict[int, GoalBlock] = {}
         for r, part in zip(batch, ids, strict=True):
             for i in part:
@@ -798,12 +888,26 @@ class DynamixelBus:
                 w.set_exception(Disconnected("bus", f"{self.port_name}: {cause}"))
 
     def _tick(self) -> None:
+        """One sync read and one goal write. The wire is idle from the read's status packet
+        until the write is sent, so a clean read (every id answered, no error bit) sends the
+        staged goals first and decodes after; a read with something to handle (a new fault
+        stops its servo's siblings in this write) or a stop waiting (it goes between the read
+        and the write, on this read) decodes first."""
         t0 = time.perf_counter()
         with self._lock:
             ids = tuple(i for i, sl in self._slots.items() if not sl.excluded)
         if ids:
-            self._sync_read(ids)
-            self._sync_write_goals()
+            t_sent = time.monotonic()
+            gsr, result = self._transfer(ids)
+            blocks = self._blocks(gsr, ids) if result == sdk.COMM_SUCCESS else None
+            if blocks is not None and not self._stops and _clean(blocks):
+                self._sync_write_goals()
+                self._take(ids, result, blocks)
+            else:
+                self._take(ids, result, blocks)
+                if self._stops:
+                    self._stops_in_tick(t_sent)
+                self._sync_write_goals()
         self.stats.ticks += 1
         self.stats.tick_times_s.append(time.perf_counter() - t0)
         if len(self.stats.tick_times_s) > 10000:
@@ -834,6 +938,14 @@ class DynamixelBus:
         LOG.warning("%s: %s", self.port_name, self.fast_refused)
 
     def _sync_read(self, ids: tuple[int, ...]) -> None:
+        """One sync read of ``ids``, decoded into their slots (faults latched)."""
+        gsr, result = self._transfer(ids)
+        blocks = self._blocks(gsr, ids) if result == sdk.COMM_SUCCESS else None
+        self._take(ids, result, blocks)
+
+    def _transfer(self, ids: tuple[int, ...]) -> tuple[_BlockReader, int]:
+        """The read of the tick with its retries (a failed fast read repeated as a plain
+        one): the reader and the SDK's result."""
         gsr = self._group_read(ids)
         result = sdk.COMM_TX_FAIL
         for attempt in range(self.retries + 1):
@@ -856,8 +968,19 @@ class DynamixelBus:
                 self._count(r2)
         elif result == sdk.COMM_SUCCESS and gsr.fast:
             self._fast_misses = 0
+        return gsr, result
+
+    @staticmethod
+    def _blocks(gsr: _BlockReader, ids: tuple[int, ...]) -> dict[int, bytes | None]:
+        """Each id's block of the last transfer (None: missing)."""
+        return {i: gsr.block(i) for i in ids}
+
+    def _take(self, ids: tuple[int, ...], result: int, blocks: dict[int, bytes | None] | None
+              ) -> None:
+        """Decode a transfer into the slots; latch new faults (and stop their siblings); a
+        failed transfer is diagnosed."""
         t = time.monotonic()
-        if result != sdk.COMM_SUCCESS:
+        if result != sdk.COMM_SUCCESS or blocks is None:
             if result in (sdk.COMM_TX_FAIL, sdk.COMM_TX_ERROR):
                 raise serial.SerialException(f"sync read: {_COMM_TEXT.get(result, result)}")
             self._diagnose(ids, result)
@@ -868,7 +991,7 @@ class DynamixelBus:
                 sl = self._slots.get(i)
                 if sl is None:  # detached during the transfer
                     continue
-                raw = gsr.block(i)
+                raw = blocks[i]
                 if raw is None:
                     f = ServoFault("no_answer", i, "missing from the sync read")
                     sl.fault, sl.excluded = f, True
@@ -963,13 +1086,17 @@ class DynamixelBus:
 
     # -- blocking primitives (bus thread only) ----------------------------------------------------
     def sync_write_goals(self, goals: dict[int, GoalBlock]) -> None:
-        """One GroupSyncWrite of the goal block (no status packets). Bus thread only."""
-        gsw = sdk.GroupSyncWrite(self.port, self.ph, GOAL_BLOCK_ADDRESS, GOAL_BLOCK_SIZE)
-        for i, g in goals.items():
-            gsw.addParam(i, g.encode())
-        r = gsw.txPacket()
-        if r != sdk.COMM_SUCCESS:
-            raise serial.SerialException(f"sync write: {_COMM_TEXT.get(r, r)}")
+        """One Sync Write of the goal block (no status packets). Bus thread only.
+
+        The packet the SDK's GroupSyncWrite would send, built here: it is the one packet of
+        the tick sent after a status packet, so its building is wire time lost (the SDK
+        stuffs and checksums it byte by byte in lists)."""
+        packet = sync_write_packet(GOAL_BLOCK_ADDRESS, GOAL_BLOCK_SIZE,
+                                   {i: g.raw() for i, g in goals.items()})
+        if self.port.is_using:
+            raise serial.SerialException(f"sync write: {_COMM_TEXT[sdk.COMM_PORT_BUSY]}")
+        if self.port.writePort(packet) != len(packet):
+            raise serial.SerialException(f"sync write: {_COMM_TEXT[sdk.COMM_TX_FAIL]}")
 
     def sync_write(self, address: int, size: int, values: dict[int, int]) -> None:
         """One GroupSyncWrite of one item. Bus thread only."""
@@ -1089,6 +1216,27 @@ _BLOCK_FORMAT = "<" + "".join({(1, False): "B", (2, False): "H", (4, False): "I"
                               for _, _, size, signed in READ_BLOCK)
 _BLOCK = struct.Struct(_BLOCK_FORMAT)
 _BLOCK_NAMES = tuple(name for name, _, _, _ in READ_BLOCK)
+
+
+def _offset(name: str) -> int:
+    """Where ``name`` sits in READ_BLOCK (bytes)."""
+    at = 0
+    for item, _, size, _ in READ_BLOCK:
+        if item == name:
+            return at
+        at += size
+    raise KeyError(name)
+
+
+_AT_ERROR = _offset("hardware_error_status")
+_AT_WATCHDOG = _offset("bus_watchdog")
+
+
+def _clean(blocks: dict[int, bytes | None]) -> bool:
+    """True when decoding these blocks can latch no fault: every id answered, no hardware
+    error, no expired bus watchdog (what :meth:`DynamixelBus._take` latches)."""
+    return all(raw is not None and not raw[_AT_ERROR] and raw[_AT_WATCHDOG] != T.WATCHDOG_ERROR
+               for raw in blocks.values())
 
 
 def _decode(raw: bytes, t: float) -> ServoReading:

@@ -385,6 +385,48 @@ async def test_stops_of_devices_on_one_port_share_one_turn(emu: DynamixelEmulato
         await g.close()
 
 
+async def test_a_stop_goes_between_the_read_and_the_write_of_a_tick(
+        emu: DynamixelEmulator, world: World) -> None:
+    """A stop that comes while a tick's read is on the wire goes between that read and the
+    tick's goal write, on the positions the read brought: the goal staged for that tick never
+    reaches a servo (and the stop waits for no more than that read)."""
+    written: dict[int, list[int]] = {1: [], 2: [], 3: []}
+    for i, seen in written.items():
+        servo = emu.servos[i]
+
+        def spy(address: int, data: bytes, orig: Any = servo.write, seen: list[int] = seen
+                ) -> None:
+            if address <= 116 and address + len(data) >= 120:  # Goal Position in the write
+                seen.append(int.from_bytes(data[116 - address:120 - address], "little",
+                                           signed=True))
+            orig(address, data)
+
+        servo.write = spy  # type: ignore[method-assign]
+    # a receive timeout of 82 ms: a status packet 50 ms late is a long read, not a failure
+    arm = dxl.DynamixelArm("arm", arm_settings(emu.port_path, latency_timer_ms=40), world)
+    await arm.open()
+    try:
+        bus = arm.bus
+        emu.inject(1, "delay", delay_s=0.05)  # every tick's read is long on the wire
+        await bus.next_tick("arm", 2.0)
+        ticks = bus.line.stats.periodic
+        async with asyncio.timeout(5):  # hang guard
+            while bus.line.stats.periodic == ticks:  # a new tick has the line: its read is
+                await asyncio.sleep(0.0005)  # on the wire for 50 ms
+        move = asyncio.create_task(arm.move_joints((1.4, 1.4, 1.4)))
+        await asyncio.sleep(0)  # staged for the tick in flight
+        staged = {i: bus.slot(i).goal.position for i in written}
+        await arm.stop(dev.StopCategory.CONTROLLED_HOLD)
+        await move
+        await bus.next_tick("arm", 2.0)
+        for i, seen in written.items():
+            assert staged[i] not in seen, (i, staged[i], seen)
+            assert seen, f"id {i}: no hold goal written"
+        emu.clear(1)
+    finally:
+        await arm.close()
+
+
 # -- base ------------------------------------------------------------------------------------------
 @pytest.fixture
 async def base(base_emu: DynamixelEmulator, world: World) -> AsyncIterator[dxl.DynamixelBase]:
