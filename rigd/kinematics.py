@@ -190,7 +190,9 @@ class ArmModel:
         c["lower"] = np.array([j.lower for j in self.joints])
         c["upper"] = np.array([j.upper for j in self.joints])
         c["vmax"] = np.array([j.max_velocity for j in self.joints])
-        c["lists"] = (c["lower"].tolist(), c["upper"].tolist(), rev.tolist())
+        # The limits as floats, plain and widened by _equivalent's 1e-9 (for _shift_row).
+        c["lists"] = (c["lower"].tolist(), c["upper"].tolist(), rev.tolist(),
+                      (c["lower"] - 1e-9).tolist(), (c["upper"] + 1e-9).tolist())
         if self.solver not in SOLVER_NAMES:
             raise ConfigError(
                 f"{self.name}: solver {self.solver!r} is not one of {list(SOLVER_NAMES)}"
@@ -1228,16 +1230,15 @@ def _closed_branches(
     return out, len(idx)
 
 
-def _shift_row(
-    q: list[float], ref: list[float], lo: list[float], hi: list[float], rev: list[bool]
-) -> tuple[list[float], bool]:
+def _shift_row(q: list[float], ref: list[float], lims: tuple[list[Any], ...]
+               ) -> tuple[list[float], bool]:
     """:func:`_equivalent` of one row without margins, on floats, with the same picks (a row
     of eight numbers costs numpy more in calls than in arithmetic): the shift nearest ``ref``
     is at most π from it, so when it is within the limits no other shift beats it."""
+    lo, hi, rev, lo_t, hi_t = lims
     out = []
     inside_all = True
-    for x, r, a, b, is_rev in zip(q, ref, lo, hi, rev, strict=True):
-        a_t, b_t = a - 1e-9, b + 1e-9
+    for x, r, a, b, is_rev, a_t, b_t in zip(q, ref, lo, hi, rev, lo_t, hi_t, strict=True):
         best = x - TWO_PI * round((x - r) / TWO_PI) if is_rev else x
         if not a_t <= best <= b_t:
             near, score = best, math.inf
@@ -1246,7 +1247,7 @@ def _shift_row(
                 if a_t <= cand <= b_t and abs(cand - r) < score:
                     best, score = cand, abs(cand - r)
             inside_all = inside_all and score < math.inf
-        out.append(min(max(best, a), b))
+        out.append(b if best > b else a if best < a else best)
     return out, inside_all
 
 
@@ -1279,7 +1280,7 @@ def _closed_nearest(
             if p <= 1e-3 and o <= 1e-2:
                 return None  # a near miss: _closed_branches polishes it
             continue
-        qe, inside = _shift_row(row, refl, *lims)
+        qe, inside = _shift_row(row, refl, lims)
         seen.append(qe)
         if not inside:
             continue
