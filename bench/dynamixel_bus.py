@@ -19,6 +19,10 @@ packet, give the wire time of one tick; its inverse is the most ticks per second
 layout allows. ``of limit`` is the achieved rate over it. The layout line gives the same figure
 from the packet sizes (``dynamixel_tables``).
 
+The process runs with the daemon's thread switch interval (``[daemon] gil_switch_interval_s``,
+0.5 ms by default; Python's own is 5 ms), as the driver runs in ``rigd run``: the bus thread and
+the event loop take turns on the GIL as they do there.
+
 Run: ``python bench/dynamixel_bus.py [--seconds 3] [--rounds 3] [--no-fast] [--no-naive]``: the
 loops alternate for ``--rounds`` rounds and the table gives each loop's median round. A fault
 (timeout, CRC) is counted, never waited on; SIGINT/SIGTERM end it after the current loop.
@@ -32,6 +36,7 @@ import multiprocessing as mp
 import os
 import signal
 import statistics
+import sys
 import threading
 import time
 from multiprocessing.connection import Connection
@@ -39,6 +44,7 @@ from typing import Any
 
 import dynamixel_sdk as sdk
 
+from rigd.config import DaemonSettings
 from rigd.drivers import dynamixel as dxl
 from rigd.drivers import dynamixel_tables as T
 from rigd.errors import DeviceError
@@ -218,6 +224,7 @@ def main() -> None:
     a = ap.parse_args()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: STOP.set())
+    sys.setswitchinterval(DaemonSettings.model_fields["gil_switch_interval_s"].default)
     loops: dict[str, Any] = {}
     if not a.no_fast:
         loops["driver, fast sync read"] = lambda: asyncio.run(bench_driver(a.seconds, True))
@@ -232,7 +239,8 @@ def main() -> None:
                 runs[name].append(fn())
     rows = [(name, _median_row(rs)) for name, rs in runs.items() if rs]
     print(f"six XM430-W350 on the emulator, {BAUD} baud wire, Return Delay Time "
-          f"{RETURN_DELAY * 2} us; medians of {a.rounds} × {a.seconds:.0f} s; load average "
+          f"{RETURN_DELAY * 2} us; medians of {a.rounds} × {a.seconds:.0f} s; GIL switch "
+          f"interval {1e3 * sys.getswitchinterval():g} ms; load average "
           f"{load0:.1f} → {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs"
           f"{' (interrupted)' if STOP.is_set() else ''}")
     print(f"{'loop':30} {'ticks/s':>8} {'limit/s':>8} {'of limit':>8} {'bytes/tick':>10} "

@@ -324,7 +324,8 @@ def _stop_lead(velocity: int, acceleration: int, latency_s: float) -> int:
     return round(lead / T.RAD_PER_TICK)
 
 
-_GOAL = struct.Struct("<4I")
+_GOAL = struct.Struct("<4i")
+_GOAL_U = struct.Struct("<4I")
 
 
 def _crc_table() -> tuple[int, ...]:
@@ -350,21 +351,29 @@ def crc16(data: bytes) -> int:
     return crc
 
 
+#: How a Fast Sync Read's status packet starts: header, reserved, broadcast id.
+_FAST_STATUS_HEAD = bytes((0xFF, 0xFF, 0xFD, 0x00, 0xFE))
+
+
+def _instruction(instruction: int, params: bytes) -> bytes:
+    """A broadcast instruction packet: header, id 0xFE, length, the byte-stuffed instruction
+    and parameters (FF FF FD → FF FF FD FD), CRC (Protocol 2.0)."""
+    body = (bytes((instruction,)) + params).replace(b"\xff\xff\xfd", b"\xff\xff\xfd\xfd")
+    n = len(body) + 2  # the length field counts the instruction, parameters and CRC
+    packet = bytes((0xFF, 0xFF, 0xFD, 0x00, T.BROADCAST_ID, n & 0xFF, n >> 8)) + body
+    crc = crc16(packet)
+    return packet + bytes((crc & 0xFF, crc >> 8))
+
+
 def sync_write_packet(address: int, size: int, data: dict[int, bytes]) -> bytes:
     """The Sync Write (0x83) instruction packet of ``size`` bytes at ``address`` to each id
     of ``data`` (its ``size`` bytes), byte-stuffed (FF FF FD → FF FF FD FD) and checksummed,
     as Protocol 2.0 specifies (and dynamixel-sdk builds it)."""
-    body = bytearray((T.Instruction.SYNC_WRITE, address & 0xFF, address >> 8, size & 0xFF,
-                      size >> 8))
+    params = bytearray((address & 0xFF, address >> 8, size & 0xFF, size >> 8))
     for i, raw in data.items():
-        body.append(i)
-        body += raw
-    body = body.replace(b"\xff\xff\xfd", b"\xff\xff\xfd\xfd")
-    n = len(body) + 2  # the length field counts the instruction, parameters and CRC
-    head = bytes((0xFF, 0xFF, 0xFD, 0x00, T.BROADCAST_ID, n & 0xFF, n >> 8))
-    packet = head + body
-    crc = crc16(packet)
-    return packet + bytes((crc & 0xFF, crc >> 8))
+        params.append(i)
+        params += raw
+    return _instruction(T.Instruction.SYNC_WRITE, bytes(params))
 
 
 @dataclass(slots=True)
@@ -377,9 +386,12 @@ class GoalBlock:
     position: int = 0
 
     def raw(self) -> bytes:
-        """The block's 16 bytes as the servo stores them (little-endian)."""
-        return _GOAL.pack(*(T.to_unsigned(v, 4) for v in (
-            self.velocity, self.acceleration, self.profile_velocity, self.position)))
+        """The block's 16 bytes as the servo stores them (little-endian, two's complement)."""
+        values = (self.velocity, self.acceleration, self.profile_velocity, self.position)
+        try:
+            return _GOAL.pack(*values)
+        except struct.error:  # beyond int32: the register's unsigned reading
+            return _GOAL_U.pack(*(T.to_unsigned(v, 4) for v in values))
 
     def encode(self) -> list[int]:
         """Little-endian bytes for GroupSyncWrite."""
@@ -460,9 +472,13 @@ class _BlockReader:
     the Fast Sync/Bulk Read, one status packet for the chain."""
 
     def __init__(self, port: Any, ph: Any, starts: dict[int, int], fast: bool = False) -> None:
+        self.port = port
         self.starts = starts
         self.sync = len(set(starts.values())) == 1
         self.fast = fast
+        self._fast_inst: bytes | None = None
+        #: The blocks of the last Fast Sync Read (None: none, or the SDK read the last one).
+        self._fast_data: dict[int, bytes] | None = None
         if self.sync:
             self.start = next(iter(starts.values()))
             self.group = sdk.GroupSyncRead(port, ph, self.start, READ_BLOCK_SIZE)
@@ -480,12 +496,53 @@ class _BlockReader:
 
     def txrx(self) -> int:
         """One transfer; the SDK's communication result."""
+        self._fast_data = None
+        if self.fast and self.sync:
+            return self._fast_sync_txrx()
         if self.fast:
-            return _fast_read(self.group.fastSyncRead if self.sync else self.group.fastBulkRead)
+            return _fast_read(self.group.fastBulkRead)
         return int(self.group.txRxPacket())
+
+    def _fast_sync_txrx(self) -> int:
+        """The Fast Sync Read as the SDK sends and checks it (one instruction packet; one
+        status packet from 0xFE, its last CRC over the whole packet), read whole and checked
+        in one pass: the tick's turnaround is wire time lost. An SDK result code."""
+        port, ids = self.port, list(self.starts)
+        if self._fast_inst is None:
+            self._fast_inst = _instruction(T.Instruction.FAST_SYNC_READ, bytes(
+                (self.start & 0xFF, self.start >> 8, READ_BLOCK_SIZE & 0xFF, READ_BLOCK_SIZE >> 8,
+                 *ids)))
+        port.clearPort()
+        if port.writePort(self._fast_inst) != len(self._fast_inst):
+            return int(sdk.COMM_TX_FAIL)
+        port.setPacketTimeout((11 + READ_BLOCK_SIZE) * len(ids))  # as the SDK's syncReadTx
+        step = READ_BLOCK_SIZE + 4  # error, id, data, CRC
+        want = 8 + step * len(ids)
+        buf = bytearray()
+        while True:
+            buf += port.readPort(want - len(buf))
+            at = buf.find(_FAST_STATUS_HEAD)
+            if at != 0:  # bytes of no status of ours before it (a late reply): dropped
+                del buf[:at if at > 0 else max(0, len(buf) - len(_FAST_STATUS_HEAD) + 1)]
+            if len(buf) >= want:
+                break
+            if port.isPacketTimeout():
+                return int(sdk.COMM_RX_TIMEOUT if not buf else sdk.COMM_RX_CORRUPT)
+        if (buf[5] | buf[6] << 8) != want - 7 or buf[7] != T.Instruction.STATUS or \
+                crc16(bytes(buf[:want - 2])) != (buf[want - 2] | buf[want - 1] << 8):
+            return int(sdk.COMM_RX_CORRUPT)
+        data = {}
+        for at in range(8, want, step):
+            if buf[at + 1] not in self.starts:
+                return int(sdk.COMM_RX_CORRUPT)
+            data[buf[at + 1]] = bytes(buf[at + 2:at + 2 + READ_BLOCK_SIZE])
+        self._fast_data = data
+        return int(sdk.COMM_SUCCESS)
 
     def block(self, dxl_id: int) -> bytes | None:
         """The id's block from the last transfer, or None when it is not available."""
+        if self._fast_data is not None:
+            return self._fast_data.get(dxl_id)
         a = self.starts[dxl_id]
         if not self.group.isAvailable(dxl_id, a, READ_BLOCK_SIZE):
             return None
