@@ -56,7 +56,7 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -349,36 +349,42 @@ class Line:
     # -- the asyncio face --
     @contextlib.asynccontextmanager
     async def hold(self, device: str, what: str, timeout_s: float,
-                   urgent: bool = False, *, deadline: float | None = None,
-                   again: bool = False) -> AsyncIterator[None]:
+                   urgent: bool = False) -> AsyncIterator[Callable[[], Awaitable[None]]]:
         """Hold the line for async work on the caller's loop (``async with line.hold(...)``).
 
-        ``timeout_s`` bounds the wait for the line and the body together; with ``deadline``
-        (time.monotonic()) the turn ends then instead — one attempt of several that share a
-        budget of ``timeout_s`` (the figure the timeout message names). ``again``: the next
-        attempt of a transaction that just left the line, queued ahead of the other normal
-        turns (the urgent ones still go first). Raises DeviceTimeout when the time runs out
-        (the body is cancelled), Disconnected when the line is closed, and whatever the body
-        raises."""
+        ``timeout_s`` bounds the wait for the line and the body together. The body gets
+        ``pass_urgent``: ``await pass_urgent()`` between two steps of the body (the attempts
+        of a request) lets the urgent turns waiting by then have the line first and gives it
+        back to this holder ahead of every queued normal turn (an urgent holder: after the
+        first of them). Raises DeviceTimeout when the
+        time runs out (the body is cancelled), Disconnected when the line is closed, and
+        whatever the body raises."""
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[None] = loop.create_future()
 
-        def wake(exc: BaseException | None = None) -> None:
-            def set_() -> None:
-                if not fut.done():
-                    if exc is None:
-                        fut.set_result(None)
-                    else:
-                        fut.set_exception(exc)
-            loop.call_soon_threadsafe(set_)
+        def waker(f: asyncio.Future[None]) -> Callable[..., None]:
+            def wake(exc: BaseException | None = None) -> None:
+                def set_() -> None:
+                    if not f.done():
+                        if exc is None:
+                            f.set_result(None)
+                        else:
+                            f.set_exception(exc)
+                loop.call_soon_threadsafe(set_)
+            return wake
 
-        turn = _Turn(device, what, urgent, grant=wake, fail=wake)
-        cm = asyncio.timeout(timeout_s) if deadline is None else asyncio.timeout_at(
-            loop.time() + (deadline - time.monotonic()))
+        turn = _Turn(device, what, urgent, grant=waker(fut), fail=waker(fut))
+
+        async def pass_urgent() -> None:
+            again: asyncio.Future[None] = loop.create_future()
+            if self._requeue_behind_urgent(turn, waker(again), waker(again)):
+                await again
+
+        cm = asyncio.timeout(timeout_s)
         try:
             async with cm:
                 try:
-                    self._ask(turn, front=0 if again and not urgent else None)
+                    self._ask(turn)
                     if turn.state is not _State.ON_LINE:  # a free line is ours at once
                         await fut
                 except BaseException:
@@ -386,13 +392,35 @@ class Line:
                         self._leave(turn)
                     raise
                 try:
-                    yield
+                    yield pass_urgent
                 finally:
+                    self._give_up(turn)  # queued again by pass_urgent: out of the queue
                     self._leave(turn)
         except TimeoutError:
             if not cm.expired():
                 raise
             raise self._timeout(turn, timeout_s, turn.t_granted > 0) from None
+
+    def _requeue_behind_urgent(self, turn: _Turn, grant: Callable[..., None],
+                               fail: Callable[..., None]) -> bool:
+        """``turn`` holds the line: when urgent turns wait, give the line to the first and
+        queue ``turn`` again at the front of its lane (granted by ``grant``): an urgent one
+        right after that turn, a normal one after every waiting urgent turn and before every
+        normal one. False when no urgent turn waits (``turn`` keeps the line)."""
+        with self._mu:
+            if self._holder is not turn or not any(t.state is _State.WAITING
+                                                   for t in self._urgent):
+                return False
+            nxt = self._urgent.popleft()
+            while nxt.state is not _State.WAITING:
+                nxt = self._urgent.popleft()
+            turn.state, turn.grant, turn.fail = _State.WAITING, grant, fail
+            turn.t_asked = time.monotonic()
+            (self._urgent if turn.urgent else self._normal).appendleft(turn)
+            self._holder = None
+            self._take(nxt)
+        nxt.grant()
+        return True
 
     # -- closing --
     def close(self, reason: str = "closed") -> None:

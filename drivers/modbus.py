@@ -729,22 +729,23 @@ class ModbusDevice(dev.Device):
     async def _exchange(self, line: SharedLine, what: str, fn: str, args: tuple[Any, ...],
                         kwargs: dict[str, Any], check: Callable[[Any], str | None] | None,
                         urgent: bool = False) -> Any:
-        """The attempts of one request, together bounded by ``timeout_s``, each a turn of its
-        own on the line: between two attempts a stop (of any unit on the line) goes first,
-        and the repeat goes ahead of the queued polls. Raises DeviceTimeout when the time is
-        up, ModbusIOException when no attempt got its reply, ProtocolError when the last got
+        """The attempts of one request, the line held (the whole bounded by ``timeout_s``);
+        between two attempts the stops waiting by then (of any unit on the line) go first,
+        then the repeat, ahead of every queued poll. Raises DeviceTimeout when the time is up,
+        ModbusIOException when no attempt got its reply, ProtocolError when the last got
         another request's."""
         s = self.ms
-        deadline = time.monotonic() + s.timeout_s
         wrong: str | None = None
-        for attempt in range(s.retries + 1):
-            async with line.line.hold(self.name, f"{what} (unit {s.unit_id})", s.timeout_s,
-                                      urgent=urgent, deadline=deadline, again=attempt > 0):
+        async with line.line.hold(self.name, f"{what} (unit {s.unit_id})", s.timeout_s,
+                                  urgent=urgent) as pass_urgent:
+            for attempt in range(s.retries + 1):
+                if attempt:
+                    await pass_urgent()
                 reply, wrong = await self._attempt(line, what, fn, args, kwargs, check)
-            if reply is not None:
-                return reply
-            if wrong is not None and s.transport == "tcp":
-                await asyncio.sleep(s.response_timeout_s)  # let a stray reply land unasked
+                if reply is not None:
+                    return reply
+                if wrong is not None and s.transport == "tcp":
+                    await asyncio.sleep(s.response_timeout_s)  # let a stray reply land unasked
         if wrong is not None:
             raise ProtocolError(self.name, f"{what}: {wrong} (every attempt)")
         raise ModbusIOException(f"no reply from unit {s.unit_id}")

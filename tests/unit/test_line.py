@@ -229,3 +229,34 @@ async def test_close_fails_queued_turns_and_refuses_new_ones() -> None:
     assert await busy == "job"
     assert order == ["job"]
     assert line.closed == "port lost"
+
+
+async def test_pass_urgent_lets_only_the_stops_between_the_steps_of_a_hold(line: Line) -> None:
+    """Between the attempts of a request (``pass_urgent``) the urgent turns waiting go first;
+    the normal turns queued meanwhile wait until the holder is done."""
+    order: list[str] = []
+    step = asyncio.Event()
+
+    async def request() -> None:
+        async with line.hold("feed", "status", BOUND_S) as pass_urgent:
+            order.append("attempt 1")
+            await step.wait()
+            await pass_urgent()
+            order.append("attempt 2")
+
+    async def held(name: str, urgent: bool) -> None:
+        async with line.hold(name, name, BOUND_S, urgent=urgent):
+            order.append(name)
+
+    req = asyncio.create_task(request())
+    await until(lambda: order == ["attempt 1"])
+    poll = asyncio.create_task(held("sensor poll", urgent=False))
+    await until(lambda: line.queued() == (0, 1))
+    stop = asyncio.create_task(held("feed stop", urgent=True))
+    await until(lambda: line.queued() == (1, 1))
+    step.set()
+    await asyncio.gather(req, poll, stop)
+    assert order == ["attempt 1", "feed stop", "attempt 2", "sensor poll"]
+    async with line.hold("feed", "status", BOUND_S) as pass_urgent:
+        await pass_urgent()  # nobody waiting: the holder keeps the line
+        assert line.busy
