@@ -29,6 +29,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from rigd import devices as dev
+from rigd.camview import CameraView
 from rigd.config import Config
 from rigd.errors import (
     CommandError,
@@ -269,6 +270,8 @@ class Cycle:
         #: Simulation only: the world's true placement error (m, rad) of the plug tip now.
         self.truth_placement: Callable[[], Awaitable[tuple[float, float] | None]] | None = None
         self.pose: dev.PoseEstimate | None = None
+        #: The last frame and pose, for the operator's view (rigd.camview).
+        self.view = CameraView()
         #: Awaited at the entry of every state, after it is journalled (a seam for tests and
         #: tools that need the rig to pause at a known state).
         self.enter_hook: Callable[[str], Awaitable[None]] | None = None
@@ -528,6 +531,7 @@ class Cycle:
         if age > self.cfg.max_frame_age_s:
             raise CycleError(self.state, f"camera frame is {age:.3f} s old "
                              f"(limit {self.cfg.max_frame_age_s} s)")
+        self.view.saw(frame, cam.intrinsics())
         return frame, cam.intrinsics()
 
     async def read_q(self) -> np.ndarray:
@@ -635,6 +639,7 @@ async def _localise(c: Cycle) -> None:
             est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
         except LocaliseError as exc:
             raise CycleError(LOCALISE, f"target lost: {exc}") from None
+        c.view.localised(est)
         if window:
             dt, _ = _pose_delta(window[-1].T_camera_plate, est.T_camera_plate)
             if dt > c.cfg.max_jump_m:
@@ -700,6 +705,7 @@ async def _place(c: Cycle) -> None:
         est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
     except LocaliseError as exc:
         raise CycleError(PLACE, f"target lost before the last stretch: {exc}") from None
+    c.view.localised(est)
     T_new = c.planner.targets(est.T_camera_plate).place
     shift, _ = _pose_delta(c.joint_plan["T_place"], T_new)
     if shift > c.config.plan.max_correction_m:

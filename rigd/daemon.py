@@ -32,7 +32,9 @@ from rigd.server import Peer, Server, _jsonable
 from rigd.services import Service, service_class, supervise
 
 if TYPE_CHECKING:
+    from rigd.camview import Snapshot
     from rigd.mocks.world import World
+    from rigd.safety import StopReport
 
 log = logging.getLogger("rigd.daemon")
 
@@ -352,6 +354,14 @@ class Daemon:
         data = json.dumps(self.status(), separators=(",", ":"), default=_jsonable).encode()
         self._status_cache = (key, now, data)
         return data
+
+    def camera_view(self) -> Snapshot | None:
+        """The cycle's last frame and pose (rigd.services.Host)."""
+        return self.cycle.view.snapshot() if self.cycle is not None else None
+
+    def last_stop(self) -> StopReport | None:
+        """The last stop fan-out and its acknowledgements (rigd.services.Host)."""
+        return self.safety.last_stop
 
     def status(self) -> dict[str, Any]:
         """The ``status`` reply."""

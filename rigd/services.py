@@ -8,7 +8,8 @@ command socket is up and runs it as a task of its own.
 
 A service reaches the rig only through :class:`Host` — the daemon's public surface: the same
 commands the socket takes, with the same checks (:meth:`Host.command`), the e-stop, the
-``status`` result, the event bus and the journal. It never sits on the e-stop path: a
+``status`` result, the event bus, the journal, the camera's last frame and the last stop's
+acknowledgements. It never sits on the e-stop path: a
 service's slowness or failure changes nothing in how fast ``estop`` stops the rig (the e-stop
 of a service is :meth:`Host.estop`, the same call the socket makes).
 
@@ -32,13 +33,17 @@ from rigd.errors import ConfigError
 from rigd.settings import Settings
 
 if TYPE_CHECKING:
+    from rigd.camview import Snapshot
     from rigd.cycle import EventBus
     from rigd.journal import Journal
+    from rigd.safety import StopReport
 
 log = logging.getLogger("rigd.services")
 
 #: Config table → ``"module:Class"`` of its :class:`Service`.
-SERVICES: dict[str, str] = {}
+SERVICES: dict[str, str] = {
+    "web": "rigd.web.service:WebService",
+}
 
 
 class Host(Protocol):
@@ -58,6 +63,14 @@ class Host(Protocol):
 
     def status(self) -> dict[str, Any]:
         """The ``status`` result."""
+        ...
+
+    def camera_view(self) -> Snapshot | None:
+        """The cycle's last frame and pose (rigd.camview), or None before the first."""
+        ...
+
+    def last_stop(self) -> StopReport | None:
+        """The last stop fan-out (e-stop or fault): when each device acknowledged."""
         ...
 
 

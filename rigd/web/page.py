@@ -1,0 +1,160 @@
+"""The operator's page: one HTML document and its script (no framework, no CDN).
+
+The script polls ``/api/status`` five times a second, the camera view as fast as it loads
+(at most five frames a second) and the history and plots every two seconds; nothing streams,
+so every connection is short (see :class:`rigd.web.service.ConnectionGuard`). The E-STOP
+button is in a bar fixed at the top, visible however the page is scrolled, and posts to
+``/api/estop`` without a login.
+"""
+
+from __future__ import annotations
+
+CSP = ("default-src 'self'; img-src 'self' data:; style-src 'self' 'unsafe-inline'; "
+       "script-src 'self'; frame-ancestors 'none'")
+
+HTML = """<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>rigd</title>
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<style>
+body{font-family:sans-serif;margin:0;background:#f4f4f4;color:#222}
+#bar{position:fixed;top:0;left:0;right:0;z-index:10;background:#222;color:#fff;
+ display:flex;align-items:center;gap:16px;padding:8px 14px}
+#estop{background:#d00;color:#fff;font-size:22px;font-weight:bold;border:3px solid #fff;
+ border-radius:8px;padding:10px 28px;cursor:pointer}
+#estop-note{font-size:12px;max-width:340px}
+#state{font-size:22px;font-weight:bold;padding:4px 10px;border-radius:4px;background:#555}
+#state.ESTOPPED,#state.FAULT{background:#d00}#state.IDLE{background:#286}
+main{margin-top:84px;padding:10px;display:grid;grid-template-columns:minmax(320px,820px) 1fr;
+ gap:12px}
+section{background:#fff;border-radius:6px;padding:10px}
+table{border-collapse:collapse;font-size:13px}td,th{padding:2px 8px;text-align:left}
+tr.bad td{color:#b00;font-weight:bold}#camera{max-width:100%;background:#333}
+#latch{color:#b00;font-weight:bold}#message{color:#b00}
+</style></head><body>
+<div id="bar">
+ <button id="estop" type="button">E-STOP</button>
+ <div id="estop-note">Software stop, not a safety function: the station's hard-wired e-stop
+ is the safety function.</div>
+ <div id="state">…</div><div id="summary"></div>
+</div>
+<main>
+ <section><h3>Camera</h3><img id="camera" alt="camera view (no frame yet)">
+  <div id="frame-info"></div></section>
+ <section><h3>Rig</h3>
+  <div>cycle <span id="cycle">–</span>, <span id="elapsed"></span></div>
+  <div>progress <span id="progress">–</span></div>
+  <div id="latch"></div><div id="held"></div><div id="motion"></div>
+  <h3>Devices</h3><table id="devices"><thead><tr><th>device</th><th>health</th>
+  <th>reading age</th><th>reason</th></tr></thead><tbody></tbody></table>
+  <h3>Control</h3>
+  <div id="login-box"><input id="password" type="password" placeholder="password">
+   <button id="login" type="button">log in</button></div>
+  <div id="controls"><button id="start" type="button" disabled>start</button>
+   <button id="abort" type="button" disabled>abort</button>
+   <button id="reset" type="button" disabled>reset</button>
+   <button id="logout" type="button" hidden>log out</button></div>
+  <div id="message"></div>
+ </section>
+ <section><h3>Cycles</h3><table id="history"><thead><tr><th>cycle</th><th>outcome</th>
+  <th>duration</th><th>placement error</th><th>reason</th></tr></thead><tbody></tbody>
+  </table></section>
+ <section><h3>Time per phase (mean)</h3><div id="plot-phases"></div>
+  <h3>Placement error over cycles</h3><div id="plot-errors"></div></section>
+</main>
+<script src="/page.js"></script>
+</body></html>
+"""
+
+JS = r"""
+'use strict';
+const $ = (id) => document.getElementById(id);
+let loggedIn = false;
+async function post(path, body) {
+  const r = await fetch(path, {method: 'POST', headers: {'Content-Type': 'application/json'},
+                               body: JSON.stringify(body || {})});
+  const data = await r.json().catch(() => ({}));
+  if (!r.ok) { throw new Error((data.error && data.error.message) || r.statusText); }
+  return data;
+}
+function text(el, value) { el.textContent = value; }
+function row(tbody, cells, bad) {
+  const tr = document.createElement('tr');
+  if (bad) tr.className = 'bad';
+  for (const c of cells) { const td = document.createElement('td'); td.textContent = c;
+    tr.appendChild(td); }
+  tbody.appendChild(tr);
+}
+function showStatus(st) {
+  const s = $('state'); text(s, st.state); s.className = st.state;
+  text($('cycle'), st.cycle === null ? '–' : st.cycle);
+  text($('elapsed'), st.elapsed_s === null ? '' : st.elapsed_s.toFixed(1) + ' s');
+  text($('progress'), Object.keys(st.progress || {}).length ? JSON.stringify(st.progress) : '–');
+  text($('summary'), st.cycle === null ? 'last cycle ' + (st.last_cycle ?? '–') : '');
+  const l = st.latched;
+  text($('latch'), l ? l.kind.toUpperCase() + ': ' + l.reason
+                        + (l.device ? ' (' + l.device + ')' : '') : '');
+  text($('held'), st.held ? 'held in ' + st.held + ': abort brings it home' : '');
+  text($('motion'), st.motion ? 'motion estimate: ' + JSON.stringify(st.motion) : '');
+  const tb = $('devices').tBodies[0]; tb.replaceChildren();
+  for (const [name, d] of Object.entries(st.devices || {})) {
+    row(tb, [name, d.ok ? 'ok' : (d.open ? 'NOT OK' : 'not open'),
+             d.age_s === undefined ? '–' : d.age_s.toFixed(2) + ' s', d.reason || ''], !d.ok);
+  }
+  loggedIn = st.login;
+  $('login-box').hidden = !st.controls || st.login;
+  $('logout').hidden = !st.login;
+  for (const b of ['start', 'abort', 'reset']) $(b).disabled = !st.login;
+  document.body.dataset.state = st.state;
+}
+async function pollStatus() {
+  try { showStatus(await (await fetch('/api/status')).json()); }
+  catch (e) { text($('state'), 'no connection'); }
+  setTimeout(pollStatus, 200);
+}
+async function pollHistory() {
+  try {
+    const h = await (await fetch('/api/history')).json();
+    const tb = $('history').tBodies[0]; tb.replaceChildren();
+    for (const c of h.cycles) {
+      const dur = Object.values(c.durations_s || {}).reduce((a, b) => a + b, 0);
+      const pe = c.placement_error_mm;
+      row(tb, [c.cycle, c.outcome, dur ? dur.toFixed(1) + ' s' : '–',
+               pe === undefined ? '–' : pe.toFixed(2) + ' mm', c.reason || ''],
+          c.outcome !== 'completed' && c.outcome !== 'running');
+    }
+    const p = await (await fetch('/api/plots')).json();
+    $('plot-phases').innerHTML = p.phases; $('plot-errors').innerHTML = p.errors;
+  } catch (e) { /* the next poll tries again */ }
+  setTimeout(pollHistory, 2000);
+}
+function pollFrame() {
+  const img = $('camera'); const t0 = Date.now();
+  const next = () => setTimeout(pollFrame, Math.max(0, 200 - (Date.now() - t0)));
+  fetch('/frame.jpg').then(async (r) => {
+    if (r.status === 200) {
+      const url = URL.createObjectURL(await r.blob());
+      const old = img.src; img.src = url; if (old.startsWith('blob:')) URL.revokeObjectURL(old);
+      text($('frame-info'), 'frame ' + r.headers.get('X-Frame-Seq'));
+    }
+  }).catch(() => {}).finally(next);
+}
+$('estop').addEventListener('click', async () => {
+  try { const r = await post('/api/estop'); text($('message'), 'ESTOPPED (' + r.stop_ms + ' ms)'); }
+  catch (e) { text($('message'), 'estop failed: ' + e.message); }
+});
+$('login').addEventListener('click', async () => {
+  try { await post('/api/login', {password: $('password').value}); $('password').value = '';
+        text($('message'), 'logged in'); }
+  catch (e) { text($('message'), 'login failed: ' + e.message); }
+});
+$('logout').addEventListener('click', async () => { await post('/api/logout');
+  text($('message'), 'logged out'); });
+for (const cmd of ['start', 'abort', 'reset']) {
+  $(cmd).addEventListener('click', async () => {
+    try { const r = await post('/api/command/' + cmd);
+          text($('message'), cmd + ': ' + JSON.stringify(r)); }
+    catch (e) { text($('message'), cmd + ' refused: ' + e.message); }
+  });
+}
+pollStatus(); pollHistory(); pollFrame();
+"""

@@ -1,0 +1,113 @@
+"""The [web] service's /metrics: the Prometheus text format after a simulated cycle.
+
+An in-process daemon on the all-mock fast config runs one whole cycle; /metrics, fetched over
+HTTP and parsed with prometheus_client's own parser, counts it (outcome, time per phase,
+placement error), shows the state and every device, and after an e-stop the latch and the
+stop's acknowledgement time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import aiohttp
+import pytest
+from inproc import DaemonHandle, running
+from prometheus_client.parser import text_string_to_metric_families
+from test_cycle import fast_data
+
+from rigd import config as cfgmod
+from rigd.web.service import WebService
+
+
+class Web(DaemonHandle):
+    """A daemon with its web service."""
+
+    @property
+    def web(self) -> WebService:
+        svc = self.d.services[0]
+        assert isinstance(svc, WebService)
+        return svc
+
+    async def serving(self) -> str:
+        await asyncio.wait_for(self.web.serving.wait(), 10)
+        return self.web.url
+
+
+def web_data(tmp_path: Path, **web: Any) -> dict[str, Any]:
+    data = fast_data(tmp_path)
+    data["web"] = {"port": 0, **web}
+    return data
+
+
+@pytest.fixture
+async def web_rig(tmp_path: Path) -> AsyncIterator[Web]:
+    async with running(cfgmod.parse(web_data(tmp_path), "web.toml"), Web, ready_s=10.0,
+                       stop_s=10.0) as h:
+        yield h
+
+
+def samples(text: str) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+    out = {}
+    for fam in text_string_to_metric_families(text):
+        for s in fam.samples:
+            out[(s.name, tuple(sorted(s.labels.items())))] = s.value
+    return out
+
+
+async def scrape(url: str) -> dict[tuple[str, tuple[tuple[str, str], ...]], float]:
+    async with aiohttp.ClientSession() as http, http.get(url + "/metrics") as r:
+        assert r.status == 200
+        assert r.headers["Content-Type"].startswith("text/plain; version=0.0.4")
+        return samples(await r.text())
+
+
+async def test_metrics_count_a_simulated_cycle(web_rig: Web) -> None:
+    url = await web_rig.serving()
+    before = await scrape(url)
+    assert before[("rigd_state", (("state", "IDLE"),))] == 1.0
+    assert ("rigd_cycles_total", (("outcome", "completed"),)) not in before
+    await web_rig.cmd("start")
+    await web_rig.until_idle()
+    await web_rig.until(lambda: web_rig.web.metrics.cycles.labels("completed")._value.get()
+                        == 1.0, 10)
+    m = await scrape(url)
+    assert m[("rigd_cycles_total", (("outcome", "completed"),))] == 1.0
+    assert m[("rigd_state", (("state", "IDLE"),))] == 1.0
+    for state in ("ACQUIRE", "LOCALISE", "PLAN", "APPROACH", "PLACE", "INSERT", "CHARGING",
+                  "STOW"):
+        assert m[("rigd_phase_seconds_count", (("state", state),))] == 1.0, state
+    assert m[("rigd_phase_seconds_sum", (("state", "CHARGING"),))] >= 0.3  # charge_time_s
+    assert ("rigd_phase_seconds_count", (("state", "IDLE"),)) not in m
+    hist = (await web_rig.cmd("history", limit=1))["cycles"][0]
+    assert m[("rigd_placement_error_mm_count", ())] == 1.0
+    assert m[("rigd_placement_error_mm_sum", ())] == pytest.approx(hist["placement_error_mm"])
+    for name in web_rig.d.config.devices:
+        assert m[("rigd_device_healthy", (("device", name), ("family",
+                  web_rig.d.config.devices[name].family)))] == 1.0
+        assert m[("rigd_device_reading_age_seconds", (("device", name),))] >= 0.0
+    assert m[("rigd_camera_frames_total", ())] >= 2.0
+    assert m[("rigd_localisations_total", ())] >= 2.0  # LOCALISE's window and PLACE's
+    assert m[("rigd_reprojection_rms_px_count", ())] == m[("rigd_localisations_total", ())]
+
+
+async def test_metrics_show_an_estop_and_its_acknowledgement(web_rig: Web) -> None:
+    url = await web_rig.serving()
+    await web_rig.start_and_pause("APPROACH")
+    web_rig.resume.set()
+    await web_rig.d.estop_from("test")
+    m = await scrape(url)
+    assert m[("rigd_state", (("state", "ESTOPPED"),))] == 1.0
+    assert m[("rigd_state", (("state", "APPROACH"),))] == 0.0
+    assert m[("rigd_latched", (("kind", "estop"),))] == 1.0
+    assert m[("rigd_latched", (("kind", "fault"),))] == 0.0
+    assert m[("rigd_stop_ack_seconds_count", (("kind", "estop"),))] == 1.0
+    assert m[("rigd_cycle", ())] == 0.0
+    await web_rig.until(lambda: web_rig.web.metrics.cycles.labels("estopped")._value.get()
+                        == 1.0, 10)
+    m = await scrape(url)
+    assert m[("rigd_cycles_total", (("outcome", "estopped"),))] == 1.0
+    assert m[("rigd_stop_ack_seconds_count", (("kind", "estop"),))] == 1.0  # counted once
