@@ -53,10 +53,18 @@ class LibraryToDebug(logging.Filter):
         return True
 
 
-def setup_logging(level: str) -> None:
-    """Structured logs to stderr, at ``level``. Library loggers (:data:`LIBRARY_LOGGERS`) are
-    silent unless ``level`` is debug, and then show as debug lines."""
-    h = logging.StreamHandler(sys.stderr)
+def setup_logging(level: str, target: str = "stderr") -> None:
+    """Structured logs at ``level``: to stderr, or to journald with rigd's fields when
+    ``target`` is "journald", or "auto" and systemd's journal is our stderr
+    (:mod:`rigd.journald`). Library loggers (:data:`LIBRARY_LOGGERS`) are silent unless
+    ``level`` is debug, and then show as debug lines."""
+    from rigd import journald
+
+    h: logging.Handler
+    if target == "journald" or (target == "auto" and journald.under_journald()):
+        h = journald.JournaldHandler()
+    else:
+        h = logging.StreamHandler(sys.stderr)
     h.setFormatter(LogfmtFormatter())
     h.addFilter(LibraryToDebug())
     root = logging.getLogger()
@@ -112,7 +120,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.check_config:
         print(f"{cfg.path}: ok ({len(cfg.devices)} devices: {', '.join(cfg.devices)})")
         return EXIT_OK
-    setup_logging(args.log_level or cfg.daemon.log_level)
+    setup_logging(args.log_level or cfg.daemon.log_level, cfg.daemon.log_target)
     from rigd.daemon import Daemon
 
     try:

@@ -67,6 +67,10 @@ class DaemonSettings(_Model):
     #: Octal mode of the socket file, as a string ("0660").
     socket_mode: str = "0660"
     log_level: Literal["debug", "info", "warning", "error"] = "info"
+    #: Where log records go: journald's native protocol with RIGD_* fields ("journald"),
+    #: plain lines on stderr ("stderr"), or journald when systemd's JOURNAL_STREAM is our
+    #: stderr ("auto"; rigd.journald).
+    log_target: Literal["auto", "journald", "stderr"] = "auto"
     #: Period of the control loop that polls device health and pings the watchdog.
     control_period_s: float = Field(default=0.05, gt=0, le=1.0)
     #: Python's thread switch interval (sys.setswitchinterval): how long the event loop may

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from rigd import __version__
+from rigd import __version__, journald
 from rigd import devices as dev
 from rigd.config import Config
 from rigd.cycle import IDLE, STATES, Cycle, EventBus
@@ -355,6 +355,14 @@ class Daemon:
         self._status_cache = (key, now, data)
         return data
 
+    def _log_context(self) -> journald.LogContext:
+        """The cycle, state and device names journald's RIGD_* fields carry."""
+        c = self.cycle
+        rec = c.record if c is not None else None
+        return journald.LogContext(rec.cycle if rec is not None else None,
+                                   c.shown_state if c is not None else None,
+                                   frozenset(self.config.devices))
+
     def camera_view(self) -> Snapshot | None:
         """The cycle's last frame and pose (rigd.services.Host)."""
         return self.cycle.view.snapshot() if self.cycle is not None else None
@@ -410,6 +418,7 @@ class Daemon:
         except JournalError:
             raise
         self.cycle = Cycle(self.config, self.devices, self.safety, self.journal, self.events)
+        journald.set_context(self._log_context)
         try:
             await self._start_sim()
             self._build_devices()
@@ -507,6 +516,7 @@ class Daemon:
         finally:
             await self.journal.close()
             log.info("stopped")
+            journald.set_context(None)
 
 
 def _no_args(cmd: str, args: dict[str, Any], allowed: set[str]) -> None:
