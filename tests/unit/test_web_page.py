@@ -1,0 +1,222 @@
+"""The [web] service over HTTP (no browser): its settings, the E-STOP without a login,
+start/abort/reset behind one (with the socket's checks), the camera view, the plots, and a
+hostile client holding connections open while an estop over the socket and over the page
+both go through."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from pathlib import Path
+
+import aiohttp
+import cv2
+import numpy as np
+import pytest
+from inproc import running
+from test_web_metrics import Web, web_data
+
+from rigd import config as cfgmod
+from rigd.client import RigClient
+from rigd.errors import ConfigError
+from rigd.web import auth, plots
+
+PASSWORD = "correct horse"
+HASH = auth.hash_password(PASSWORD, iterations=1000)
+
+
+def session() -> aiohttp.ClientSession:
+    """A client keeping cookies of an IP address host (127.0.0.1), as a browser does."""
+    return aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True))
+
+
+def test_beyond_loopback_needs_a_login_and_tls(tmp_path: Path) -> None:
+    data = web_data(tmp_path, bind="0.0.0.0")
+    with pytest.raises(ConfigError, match=r"\[web\].*beyond loopback: set password_hash"):
+        cfgmod.parse(data, "w.toml")
+    data["web"]["password_hash"] = HASH
+    with pytest.raises(ConfigError, match="tls_cert/tls_key or behind_proxy"):
+        cfgmod.parse(data, "w.toml")
+    data["web"]["behind_proxy"] = True
+    cfgmod.parse(data, "w.toml")
+    data["web"]["password_hash"] = "md5$1$2"
+    with pytest.raises(ConfigError, match="pbkdf2_sha256"):
+        cfgmod.parse(data, "w.toml")
+    for bind in ("127.0.0.1", "::1", "localhost"):
+        cfgmod.parse(web_data(tmp_path, bind=bind), "w.toml")
+
+
+def test_password_hash_checks() -> None:
+    assert auth.check_password(PASSWORD, HASH)
+    assert not auth.check_password(PASSWORD + " ", HASH)
+    s = auth.Sessions(60.0, limit=2)
+    a, b, c = s.new(), s.new(), s.new()
+    assert not s.valid(a) and s.valid(b) and s.valid(c)  # the oldest went
+    s.end(b)
+    assert not s.valid(b) and not s.valid(None)
+
+
+async def test_the_page_estop_needs_no_login(tmp_path: Path) -> None:
+    async with running(cfgmod.parse(web_data(tmp_path), "w.toml"), Web) as h:
+        url = await h.serving()
+        async with session() as http:
+            async with http.get(url + "/") as r:
+                page = await r.text()
+                assert r.status == 200 and 'id="estop"' in page
+                assert "not a safety function" in page
+            async with http.get(url + "/api/status") as r:
+                st = await r.json()
+                assert st["state"] == "IDLE" and st["login"] is False
+                assert st["controls"] is False  # no password_hash: no start/abort/reset
+            async with http.post(url + "/api/command/start") as r:
+                assert r.status == 401
+            async with http.post(url + "/api/login", json={"password": "x"}) as r:
+                assert r.status == 403 and (await r.json())["error"]["code"] == "no_login"
+            await h.start_and_pause("APPROACH")
+            h.resume.set()
+            async with http.post(url + "/api/estop") as r:
+                reply = await r.json()
+                assert r.status == 200 and reply["state"] == "ESTOPPED"
+                assert "software stop" in reply["note"]
+        assert h.d.safety.latch is not None and h.d.safety.latch.kind == "estop"
+        assert h.d.safety.latch.reason.startswith("estop from web page (127.0.0.1")
+        assert h.cycle.held == "APPROACH"
+
+
+async def test_login_gates_start_abort_reset(tmp_path: Path) -> None:
+    cfg = cfgmod.parse(web_data(tmp_path, password_hash=HASH), "w.toml")
+    async with running(cfg, Web) as h:
+        url = await h.serving()
+        async with session() as http:
+            async with http.post(url + "/api/command/start") as r:
+                assert r.status == 401 and (await r.json())["error"]["code"] == "login_required"
+            async with http.post(url + "/api/login", json={"password": "wrong"}) as r:
+                assert r.status == 403
+            async with http.post(url + "/api/login", data=b"x" * 10000) as r:
+                assert r.status == 413  # bounded request size
+            async with http.post(url + "/api/login", json={"password": PASSWORD}) as r:
+                assert r.status == 200
+                assert "httponly" in r.headers["Set-Cookie"].lower()
+            async with http.post(url + "/api/command/start",
+                                 headers={"Origin": "http://evil.example"}) as r:
+                assert r.status == 403  # another site's page cannot use the cookie
+            async with http.get(url + "/api/status") as r:
+                assert (await r.json())["login"] is True
+            h.pause_at = "PLAN"
+            async with http.post(url + "/api/command/start") as r:
+                assert r.status == 200 and isinstance((await r.json())["cycle"], int)
+            await asyncio.wait_for(h.paused.wait(), 20)
+            async with http.post(url + "/api/command/start") as r:
+                err = (await r.json())["error"]
+                assert r.status == 409 and err["code"] == "busy"  # the socket's check
+            async with http.post(url + "/api/estop") as r:
+                assert r.status == 200
+            h.resume.set()
+            async with http.post(url + "/api/command/start") as r:
+                assert r.status == 409 and (await r.json())["error"]["code"] == "latched"
+            async with http.post(url + "/api/command/reset") as r:
+                assert r.status == 200 and (await r.json())["state"] == "HELD"
+            async with http.post(url + "/api/command/abort") as r:
+                assert r.status == 200 and (await r.json())["undo_from"] == "PLAN"
+            await h.until_idle()
+            async with http.post(url + "/api/command/fly") as r:
+                assert r.status == 404
+            async with http.post(url + "/api/logout") as r:
+                assert r.status == 200
+            async with http.post(url + "/api/command/reset") as r:
+                assert r.status == 401
+
+
+async def test_the_camera_view_and_plots(tmp_path: Path) -> None:
+    async with running(cfgmod.parse(web_data(tmp_path), "w.toml"), Web) as h:
+        url = await h.serving()
+        async with session() as http:
+            async with http.get(url + "/frame.jpg") as r:
+                assert r.status == 204  # no frame before the first cycle
+            await h.cmd("start")
+            await h.until_idle()
+            await h.last_outcome()
+            async with http.get(url + "/frame.jpg") as r1, http.get(url + "/frame.jpg") as r2:
+                a, b = await r1.read(), await r2.read()
+            assert a == b and h.web.frames.encoded == 1  # one encode for both
+            img = cv2.imdecode(np.frombuffer(a, np.uint8), cv2.IMREAD_COLOR)
+            intr = h.d.devices["camera"].intrinsics()  # type: ignore[attr-defined]
+            assert img is not None and img.shape[1] == min(intr.width, 800)
+            snap = h.d.camera_view()
+            assert snap is not None and snap.estimate is not None
+            # the plate axes are drawn: red (x axis) pixels where the grey canvas had none
+            red = (img[:, :, 2] > 180) & (img[:, :, 1] < 90) & (img[:, :, 0] < 90)
+            assert red.sum() > 20
+            async with http.get(url + "/api/plots") as r:
+                p = await r.json()
+            assert p["phases"].startswith("<svg") and "LOCALISE" in p["phases"]
+            assert p["errors"].count('class="pt"') == 1
+            async with http.get(url + "/api/history") as r:
+                assert (await r.json())["cycles"][0]["outcome"] == "completed"
+
+
+def test_plots_escape_and_handle_no_data() -> None:
+    assert "no finished cycle" in plots.phase_bars([])
+    svg = plots.phase_bars([{"durations_s": {"<b>": 1.0}}])
+    assert "<b>" not in svg and "&lt;b&gt;" in svg
+    line = plots.error_line([{"cycle": 2, "placement_error_mm": 1.5},
+                             {"cycle": 1, "placement_error_mm": 0.5}])
+    assert line.count('class="pt"') == 2 and "cycle 1" in line
+
+
+async def slowloris(host: str, port: int, n: int, stop: asyncio.Event,
+                    closed: list[int]) -> None:
+    """``n`` connections each sending a request's headers a few bytes at a time."""
+    async def one(i: int) -> None:
+        try:
+            r, w = await asyncio.open_connection(host, port)
+        except OSError:
+            return
+        try:
+            w.write(b"GET / HTTP/1.1\r\nHost: x\r\n")
+            while not stop.is_set():
+                w.write(b"X-a: b\r\n")
+                await w.drain()
+                with contextlib.suppress(TimeoutError):
+                    if await asyncio.wait_for(r.read(1), 0.2) == b"":
+                        closed.append(i)
+                        return
+        except OSError:
+            closed.append(i)
+        finally:
+            w.close()
+    await asyncio.gather(*(one(i) for i in range(n)))
+
+
+async def test_a_hostile_client_cannot_keep_the_estop_out(tmp_path: Path) -> None:
+    cfg = cfgmod.parse(web_data(tmp_path, max_connections=16, connection_lifetime_s=1.0),
+                       "w.toml")
+    async with running(cfg, Web) as h:
+        url = await h.serving()
+        host, port = url.removeprefix("http://").rsplit(":", 1)
+        stop = asyncio.Event()
+        closed: list[int] = []
+        hold = asyncio.create_task(slowloris(host, int(port), 40, stop, closed))
+        try:
+            await h.until(lambda: h.web.guard is not None and h.web.guard.evicted >= 20, 20)
+            await h.start_and_pause("APPROACH")
+            h.resume.set()
+            async with RigClient(h.d.config.daemon.socket_path) as c:
+                reply = await asyncio.wait_for(c.call("estop"), 10)
+            assert reply["state"] == "ESTOPPED"
+            async with session() as http:
+                assert (await http.post(url + "/api/command/reset")).status == 401
+                await h.cmd("reset")
+                await h.cmd("abort")
+                await h.until_idle()
+                h.paused.clear()
+                h.resume.clear()
+                await h.start_and_pause("APPROACH")
+                h.resume.set()
+                async with http.post(url + "/api/estop",
+                                     timeout=aiohttp.ClientTimeout(total=10)) as r:
+                    assert r.status == 200 and (await r.json())["state"] == "ESTOPPED"
+        finally:
+            stop.set()
+            await asyncio.wait_for(hold, 10)
+        assert closed  # the server closed the slow connections, not the client
