@@ -8,6 +8,9 @@ cd "$(dirname "$0")/.."
 need=()
 # pyrealsense2 (the realsense extra, tested through its software device) needs libusb
 ldconfig -p | grep -q libusb-1.0.so.0 || need+=(libusb-1.0-0)
+# the web page's browser tests: Playwright drives Debian's chromium (executable_path; no
+# browser download, never `playwright install`)
+[[ -x /usr/bin/chromium ]] || need+=(chromium)
 
 if ((${#need[@]})); then
   echo "test-deps: apt-get install ${need[*]}"

@@ -9,7 +9,7 @@ button is in a bar fixed at the top, visible however the page is scrolled, and p
 
 from __future__ import annotations
 
-CSP = ("default-src 'self'; img-src 'self' data:; style-src 'self' 'unsafe-inline'; "
+CSP = ("default-src 'self'; img-src 'self' data: blob:; style-src 'self' 'unsafe-inline'; "
        "script-src 'self'; frame-ancestors 'none'")
 
 HTML = """<!doctype html>
@@ -29,7 +29,7 @@ main{margin-top:84px;padding:10px;display:grid;grid-template-columns:minmax(320p
 section{background:#fff;border-radius:6px;padding:10px}
 table{border-collapse:collapse;font-size:13px}td,th{padding:2px 8px;text-align:left}
 tr.bad td{color:#b00;font-weight:bold}#camera{max-width:100%;background:#333}
-#latch{color:#b00;font-weight:bold}#message{color:#b00}
+#latch{color:#b00;font-weight:bold}#message{color:#036}
 </style></head><body>
 <div id="bar">
  <button id="estop" type="button">E-STOP</button>

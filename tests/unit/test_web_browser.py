@@ -1,0 +1,135 @@
+"""The operator's page in a real browser: Playwright driving Debian's chromium
+(``/usr/bin/chromium``, installed by tools/test-deps.sh; no browser is downloaded).
+
+The page loads; a wrong password is refused and start/reset stay disabled until a login; a
+started cycle is followed live (the state shown changes through the cycle to IDLE, the
+history shows it completed); a click on E-STOP with a cycle running latches ESTOPPED; reset
+and abort after it bring the rig home. A screenshot of each state is kept as an artefact in
+the folder the test prints (``$RIGD_TEST_ARTEFACTS`` or /tmp/rigd-artefacts, then ``web/``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import tempfile
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from inproc import running
+from test_web_metrics import Web, web_data
+from test_web_page import HASH, PASSWORD
+
+from rigd import config as cfgmod
+
+playwright_api = pytest.importorskip("playwright.async_api")
+
+CHROMIUM = "/usr/bin/chromium"
+#: No sandbox (root in a container), no GPU, and nothing that reaches out to the network.
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+def artefacts() -> Path:
+    root = Path(os.environ.get("RIGD_TEST_ARTEFACTS",
+                               Path(tempfile.gettempdir()) / "rigd-artefacts"))
+    out = root / "web"
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"\nweb page screenshots: {out}")
+    return out
+
+
+@pytest.fixture
+async def browser() -> AsyncIterator[Any]:
+    assert Path(CHROMIUM).exists(), f"{CHROMIUM} missing: run tools/test-deps.sh"
+    async with playwright_api.async_playwright() as pw:
+        b = await pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            await b.close()
+
+
+async def shown(page: Any, state: str, timeout_ms: float = 15000) -> None:
+    await page.wait_for_function("s => document.body.dataset.state === s", arg=state,
+                                 timeout=timeout_ms)
+
+
+async def test_the_page_in_chromium(browser: Any, tmp_path: Path) -> None:
+    out = artefacts()
+    data = web_data(tmp_path, password_hash=HASH)
+    data["camera"]["render"] = True  # a rendered frame behind the overlay
+    async with running(cfgmod.parse(data, "w.toml"), Web) as h:
+        url = await h.serving()
+        page = await browser.new_page(viewport={"width": 1400, "height": 1000})
+        await page.goto(url + "/")
+        await shown(page, "IDLE")
+        assert await page.is_visible("#estop")
+        assert "not a safety function" in await page.inner_text("#estop-note")
+        # login gates start/reset
+        assert await page.is_disabled("#start") and await page.is_disabled("#reset")
+        await page.fill("#password", "wrong")
+        await page.click("#login")
+        await page.wait_for_function(
+            "() => document.getElementById('message').textContent.includes('login failed')")
+        assert await page.is_disabled("#start")
+        await page.screenshot(path=str(out / "idle-logged-out.png"))
+        await page.fill("#password", PASSWORD)
+        await page.click("#login")
+        await page.wait_for_function("() => !document.getElementById('start').disabled")
+
+        # follow a cycle live: record every state the page shows until it is home again
+        seen: list[str] = []
+        h.pause_at = "PLACE"
+        await page.click("#start")
+        await asyncio.wait_for(h.paused.wait(), 30)
+        await shown(page, "PLACE")
+        await page.wait_for_function(
+            "() => document.getElementById('frame-info').textContent.startsWith('frame')")
+        # the camera view is shown (an image the browser decoded, not a broken one)
+        await page.wait_for_function(
+            "() => document.getElementById('camera').naturalWidth > 100")
+        await page.screenshot(path=str(out / "place.png"), full_page=True)
+        h.resume.set()
+        async with asyncio.timeout(60):
+            while True:
+                st = await page.evaluate("document.body.dataset.state")
+                if not seen or seen[-1] != st:
+                    seen.append(st)
+                if st == "IDLE" and not h.cycle.running:
+                    break
+                await asyncio.sleep(0.02)
+        assert len(set(seen) - {"IDLE", "PLACE"}) >= 3, seen  # followed, not just jumped
+        await page.wait_for_function(
+            "() => document.querySelector('#history tbody tr td:nth-child(2)')"
+            "?.textContent === 'completed'")
+        await page.wait_for_function(
+            "() => document.querySelectorAll('#plot-errors circle.pt').length === 1")
+        await page.screenshot(path=str(out / "idle-after-cycle.png"), full_page=True)
+
+        # E-STOP with a cycle running
+        h.paused.clear()
+        h.resume.clear()
+        h.pause_at = "APPROACH"
+        await page.click("#start")
+        await asyncio.wait_for(h.paused.wait(), 30)
+        await shown(page, "APPROACH")
+        h.resume.set()
+        await page.click("#estop")
+        await shown(page, "ESTOPPED")
+        latch = h.d.safety.latch
+        assert latch is not None and latch.kind == "estop" and "web page" in latch.reason
+        assert "ESTOP" in await page.inner_text("#latch")
+        await page.screenshot(path=str(out / "estopped.png"), full_page=True)
+        await page.click("#reset")
+        await shown(page, "HELD")
+        await page.screenshot(path=str(out / "held.png"), full_page=True)
+        await page.click("#abort")
+        await shown(page, "IDLE", 60000)
+        await page.click("#logout")
+        await page.wait_for_function("() => document.getElementById('reset').disabled")
+        await page.screenshot(path=str(out / "idle-logged-out-again.png"))
+        for name in ("idle-logged-out", "place", "idle-after-cycle", "estopped", "held"):
+            assert (out / f"{name}.png").stat().st_size > 1000
