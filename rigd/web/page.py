@@ -69,6 +69,7 @@ JS = r"""
 'use strict';
 const $ = (id) => document.getElementById(id);
 let loggedIn = false;
+let frameKey = '';
 async function post(path, body) {
   const r = await fetch(path, {method: 'POST', headers: {'Content-Type': 'application/json'},
                                body: JSON.stringify(body || {})});
@@ -130,8 +131,9 @@ async function pollHistory() {
 function pollFrame() {
   const img = $('camera'); const t0 = Date.now();
   const next = () => setTimeout(pollFrame, Math.max(0, 200 - (Date.now() - t0)));
-  fetch('/frame.jpg').then(async (r) => {
+  fetch('/frame.jpg?after=' + encodeURIComponent(frameKey)).then(async (r) => {
     if (r.status === 200) {
+      frameKey = r.headers.get('X-Frame-Key') || '';
       const url = URL.createObjectURL(await r.blob());
       const old = img.src; img.src = url; if (old.startsWith('blob:')) URL.revokeObjectURL(old);
       text($('frame-info'), 'frame ' + r.headers.get('X-Frame-Seq'));
@@ -139,8 +141,13 @@ function pollFrame() {
   }).catch(() => {}).finally(next);
 }
 $('estop').addEventListener('click', async () => {
-  try { const r = await post('/api/estop'); text($('message'), 'ESTOPPED (' + r.stop_ms + ' ms)'); }
-  catch (e) { text($('message'), 'estop failed: ' + e.message); }
+  const t0 = performance.now();
+  try {
+    const r = await post('/api/estop');
+    // the click event to the reply, as this browser saw it (benches read it)
+    document.body.dataset.estopMs = (performance.now() - t0).toFixed(3);
+    text($('message'), 'ESTOPPED (devices stopped in ' + r.stop_ms + ' ms)');
+  } catch (e) { text($('message'), 'estop failed: ' + e.message); }
 });
 $('login').addEventListener('click', async () => {
   try { await post('/api/login', {password: $('password').value}); $('password').value = '';

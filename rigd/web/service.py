@@ -4,7 +4,8 @@ Served on ``bind``:``port`` (127.0.0.1:8380 by default). Endpoints:
 
 - ``GET /`` the page (and ``/page.js``); ``GET /api/status`` (``status`` plus ``login``,
   ``controls``), ``GET /api/history`` (the last 20 cycles), ``GET /api/plots`` (two inline SVGs),
-  ``GET /frame.jpg`` (the camera view, :mod:`rigd.web.view`), ``GET /metrics``;
+  ``GET /frame.jpg[?after=KEY]`` (the camera view, :mod:`rigd.web.view`; 204 when
+  the frame is still the one named by the ``X-Frame-Key`` given before), ``GET /metrics``;
 - ``POST /api/estop``: no login, the socket's e-stop path (``Host.estop_from``);
 - ``POST /api/login`` (``{"password": …}``), ``POST /api/logout``;
 - ``POST /api/command/start|abort|reset``: a live session and the page's own origin, then
@@ -241,11 +242,13 @@ class WebService(Service):
     async def frame(self, request: web.Request) -> web.Response:
         """The camera view as a JPEG (204 before the first frame)."""
         snap = self.host.camera_view()
-        if snap is None:
+        est = snap.estimate if snap is not None else None
+        key = f"{snap.frame.seq}.{est.frame_seq if est else -1}" if snap is not None else ""
+        if snap is None or request.query.get("after") == key:  # nothing new
             return web.Response(status=204, headers={"Cache-Control": "no-store"})
         data = await self.frames.jpeg(snap)
         return web.Response(body=data, content_type="image/jpeg",
-                            headers={"Cache-Control": "no-store",
+                            headers={"Cache-Control": "no-store", "X-Frame-Key": key,
                                      "X-Frame-Seq": str(snap.frame.seq)})
 
     async def metrics_text(self, request: web.Request) -> web.Response:

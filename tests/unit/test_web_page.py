@@ -138,7 +138,10 @@ async def test_the_camera_view_and_plots(tmp_path: Path) -> None:
             await h.last_outcome()
             async with http.get(url + "/frame.jpg") as r1, http.get(url + "/frame.jpg") as r2:
                 a, b = await r1.read(), await r2.read()
+                key = r1.headers["X-Frame-Key"]
             assert a == b and h.web.frames.encoded == 1  # one encode for both
+            async with http.get(url + "/frame.jpg", params={"after": key}) as r:
+                assert r.status == 204  # the browser has this frame already
             img = cv2.imdecode(np.frombuffer(a, np.uint8), cv2.IMREAD_COLOR)
             intr = h.d.devices["camera"].intrinsics()  # type: ignore[attr-defined]
             assert img is not None and img.shape[1] == min(intr.width, 800)
