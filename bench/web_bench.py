@@ -11,7 +11,9 @@ Browsers are Debian's chromium driven by Playwright (``/usr/bin/chromium``, head
    ``t_ack``; CLOCK_MONOTONIC, shared with the daemon). Then reset and abort over the socket.
 2. **Socket e-stop, 0 vs 5 browsers**: bench/estop_latency.py's rounds (line written → every
    device acked), first with no page open, then with 5 pages polling status and the camera
-   view; the ratio of the medians and p99s.
+   view; the ratio of the medians and p99s. Then the same with 5 page-like HTTP clients in
+   another process and no browser: the daemon's share of the cost apart from chromium's
+   own CPU on the same two cores.
 3. **CPU**: the daemon's user+system CPU (``/proc/PID/stat``) over ``--cpu-s`` seconds,
    idle, with 1 page open and with 5.
 
@@ -120,6 +122,37 @@ async def clicks(sock: str, page: Any, n: int
     return in_page, to_latch, to_acked, failed
 
 
+def http_pollers(url: str, n: int, stop_at: float, nice: int) -> None:
+    """``n`` page-like HTTP clients without a browser (status and the camera view five
+    times a second, history and plots every 2 s): the daemon's share of 5 browsers."""
+    import aiohttp
+
+    if nice:
+        os.nice(nice)
+
+    async def one() -> None:
+        key = ""
+        tick = 0
+        async with aiohttp.ClientSession() as http:
+            while time.monotonic() < stop_at:
+                async with http.get(url + "/api/status") as r:
+                    await r.read()
+                async with http.get(url + "/frame.jpg", params={"after": key}) as r:
+                    await r.read()
+                    key = r.headers.get("X-Frame-Key", key)
+                if tick % 10 == 0:
+                    for path in ("/api/history", "/api/plots"):
+                        async with http.get(url + path) as r:
+                            await r.read()
+                tick += 1
+                await asyncio.sleep(0.2)
+
+    async def main() -> None:
+        await asyncio.gather(*(one() for _ in range(n)), return_exceptions=True)
+
+    asyncio.run(main())
+
+
 async def open_pages(browser: Any, url: str, n: int) -> list[Any]:
     pages = []
     for _ in range(n):
@@ -146,6 +179,9 @@ async def run(args: argparse.Namespace, sock: str, url: str, pid: int) -> None:
             pages += await open_pages(browser, url, 4)
             five = await cpu_share(pid, args.cpu_s)
             loaded, _, _, _ = await rounds(sock, args.rounds)
+            for p in pages:
+                await p.close()
+            polled = await polled_rounds(sock, url, args)
         finally:
             await browser.close()
     print(f"web bench: in-process mock devices, rendered frames, {os.cpu_count()} CPUs")
@@ -154,7 +190,8 @@ async def run(args: argparse.Namespace, sock: str, url: str, pid: int) -> None:
                      ("Playwright click -> ESTOPPED latched (ms)", to_latch),
                      ("click -> every device acked (ms)", to_acked),
                      ("socket estop, 0 browsers: line -> acked (ms)", base),
-                     ("socket estop, 5 browsers streaming (ms)", loaded)]:
+                     ("socket estop, 5 browsers streaming (ms)", loaded),
+                     ("socket estop, 5 HTTP pollers, no browser (ms)", polled)]:
         print(f"{name:<52} {len(xs):4d} {statistics.median(xs):8.3f} {pct(xs, 99):8.3f} "
               f"{max(xs):8.3f}")
     ratio = statistics.median(loaded) / statistics.median(base)
@@ -165,6 +202,22 @@ async def run(args: argparse.Namespace, sock: str, url: str, pid: int) -> None:
           f"1 page {one:.1f}, 5 pages {five:.1f}")
     if failed:
         print(f"failed or refused rounds: {len(failed)} (e.g. {failed[:2]})")
+
+
+async def polled_rounds(sock: str, url: str, args: argparse.Namespace) -> list[float]:
+    """The socket's e-stop rounds while 5 page-like HTTP clients poll (another process)."""
+    import multiprocessing as mp
+
+    proc = mp.get_context("spawn").Process(
+        target=http_pollers, args=(url, 5, time.monotonic() + 3600, args.nice_browsers),
+        daemon=True)
+    proc.start()
+    try:
+        await asyncio.sleep(2.0)
+        xs, _, _, _ = await rounds(sock, args.rounds)
+        return xs
+    finally:
+        proc.terminate()
 
 
 async def wait_state_idle(sock: str) -> None:
