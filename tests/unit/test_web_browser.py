@@ -27,6 +27,9 @@ from rigd import config as cfgmod
 playwright_api = pytest.importorskip("playwright.async_api")
 
 CHROMIUM = "/usr/bin/chromium"
+#: wait_for_function polls on a timer: its default, requestAnimationFrame, can starve in a
+#: headless page on a loaded machine
+POLL_MS = 50
 #: No sandbox (root in a container), no GPU, and nothing that reaches out to the network.
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
@@ -52,9 +55,15 @@ async def browser() -> AsyncIterator[Any]:
             await b.close()
 
 
+async def until_js(page: Any, expr: str, **kw: Any) -> None:
+    """Wait until ``expr`` is truthy in the page (polled every POLL_MS)."""
+    kw.setdefault("timeout", 30000)
+    await page.wait_for_function(expr, polling=POLL_MS, **kw)
+
+
 async def shown(page: Any, state: str, timeout_ms: float = 15000) -> None:
-    await page.wait_for_function("s => document.body.dataset.state === s", arg=state,
-                                 timeout=timeout_ms)
+    await until_js(page, "s => document.body.dataset.state === s", arg=state,
+                   timeout=timeout_ms)
 
 
 async def test_the_page_in_chromium(browser: Any, tmp_path: Path) -> None:
@@ -72,13 +81,13 @@ async def test_the_page_in_chromium(browser: Any, tmp_path: Path) -> None:
         assert await page.is_disabled("#start") and await page.is_disabled("#reset")
         await page.fill("#password", "wrong")
         await page.click("#login")
-        await page.wait_for_function(
+        await until_js(page,
             "() => document.getElementById('message').textContent.includes('login failed')")
         assert await page.is_disabled("#start")
         await page.screenshot(path=str(out / "idle-logged-out.png"))
         await page.fill("#password", PASSWORD)
         await page.click("#login")
-        await page.wait_for_function("() => !document.getElementById('start').disabled")
+        await until_js(page, "() => !document.getElementById('start').disabled")
 
         # follow a cycle live: record every state the page shows until it is home again
         seen: list[str] = []
@@ -86,10 +95,10 @@ async def test_the_page_in_chromium(browser: Any, tmp_path: Path) -> None:
         await page.click("#start")
         await asyncio.wait_for(h.paused.wait(), 30)
         await shown(page, "PLACE")
-        await page.wait_for_function(
+        await until_js(page,
             "() => document.getElementById('frame-info').textContent.startsWith('frame')")
         # the camera view is shown (an image the browser decoded, not a broken one)
-        await page.wait_for_function(
+        await until_js(page,
             "() => document.getElementById('camera').naturalWidth > 100")
         await page.screenshot(path=str(out / "place.png"), full_page=True)
         h.resume.set()
@@ -102,10 +111,10 @@ async def test_the_page_in_chromium(browser: Any, tmp_path: Path) -> None:
                     break
                 await asyncio.sleep(0.02)
         assert len(set(seen) - {"IDLE", "PLACE"}) >= 3, seen  # followed, not just jumped
-        await page.wait_for_function(
+        await until_js(page,
             "() => document.querySelector('#history tbody tr td:nth-child(2)')"
             "?.textContent === 'completed'")
-        await page.wait_for_function(
+        await until_js(page,
             "() => document.querySelectorAll('#plot-errors circle.pt').length === 1")
         await page.screenshot(path=str(out / "idle-after-cycle.png"), full_page=True)
 
@@ -129,7 +138,7 @@ async def test_the_page_in_chromium(browser: Any, tmp_path: Path) -> None:
         await page.click("#abort")
         await shown(page, "IDLE", 60000)
         await page.click("#logout")
-        await page.wait_for_function("() => document.getElementById('reset').disabled")
+        await until_js(page, "() => document.getElementById('reset').disabled")
         await page.screenshot(path=str(out / "idle-logged-out-again.png"))
         for name in ("idle-logged-out", "place", "idle-after-cycle", "estopped", "held"):
             assert (out / f"{name}.png").stat().st_size > 1000
