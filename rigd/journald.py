@@ -150,7 +150,8 @@ class JournaldHandler(logging.Handler):
 
     def _fallback(self, record: logging.LogRecord, exc: OSError) -> None:
         stream = self.fallback or sys.stderr
-        with contextlib.suppress(Exception):
+        # the last resort of a log record: a stderr that fails too has nowhere left to report
+        with contextlib.suppress(OSError, ValueError):
             stream.write(f"{self.format(record)} (journald unreachable: {exc})\n")
 
     def close(self) -> None:

@@ -26,7 +26,6 @@ holding connections open keeps nobody out for long (:class:`ConnectionGuard`).
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import ipaddress
 import json
 import logging
@@ -39,7 +38,7 @@ from aiohttp.web_protocol import RequestHandler
 from pydantic import Field, model_validator
 
 from rigd.errors import CommandError
-from rigd.services import Service
+from rigd.services import Host, Service
 from rigd.settings import Settings
 from rigd.web import auth, page, plots
 from rigd.web.metrics import Metrics
@@ -146,7 +145,7 @@ class WebService(Service):
 
     settings_model: ClassVar[type[Settings]] = WebSettings
 
-    def __init__(self, name: str, settings: Settings, host: Any) -> None:
+    def __init__(self, name: str, settings: Settings, host: Host) -> None:
         super().__init__(name, settings, host)
         assert isinstance(settings, WebSettings)
         self.s = settings
@@ -186,8 +185,10 @@ class WebService(Service):
                 t.cancel()
             for proto in list(self.guard.opened):
                 self.guard._close(proto)
-            with contextlib.suppress(Exception):
+            try:
                 await asyncio.wait_for(runner.cleanup(), 2.0)
+            except (TimeoutError, OSError) as exc:
+                log.warning("web: shutdown of the HTTP server: %s", exc or "timed out")
             self.frames.close()
 
     def _tls(self) -> ssl.SSLContext | None:
