@@ -223,3 +223,35 @@ async def test_a_hostile_client_cannot_keep_the_estop_out(tmp_path: Path) -> Non
             stop.set()
             await asyncio.wait_for(hold, 10)
         assert closed  # the server closed the slow connections, not the client
+
+
+class _Transport:
+    def __init__(self) -> None:
+        self.aborted = False
+
+    def is_closing(self) -> bool:
+        return self.aborted
+
+    def abort(self) -> None:
+        self.aborted = True
+
+
+class _Proto:
+    def __init__(self) -> None:
+        self.transport = _Transport()
+
+
+def test_the_guard_closes_the_oldest_and_the_old(monkeypatch: pytest.MonkeyPatch) -> None:
+    from rigd.web import service
+
+    now = [100.0]
+    monkeypatch.setattr(service.time, "monotonic", lambda: now[0])
+    guard = service.ConnectionGuard(_Proto, limit=3, lifetime_s=10.0)  # type: ignore[arg-type]
+    a, b, c = guard(), guard(), guard()
+    now[0] += 1
+    d = guard()  # at the limit: the oldest (a) goes
+    assert a.transport.aborted and not b.transport.aborted and guard.evicted == 1
+    now[0] += 9.5  # b and c are 10.5 s old, d 9.5 s
+    guard.prune()
+    assert b.transport.aborted and c.transport.aborted and not d.transport.aborted
+    assert guard.expired == 2 and list(guard.opened) == [d]
