@@ -48,7 +48,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.check_config:
         print(f"{cfg.path}: ok ({len(cfg.devices)} devices: {', '.join(cfg.devices)})")
         return EXIT_OK
-    setup_logging(args.log_level or cfg.daemon.log_level)
+    setup_logging(args.log_level or cfg.daemon.log_level, cfg.daemon.log_target)
     from rigd.daemon import Daemon
 
     try:

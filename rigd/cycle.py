@@ -35,6 +35,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from rigd import devices as dev
+from rigd.camview import CameraView
 from rigd.errors import (
     CommandError,
     CycleError,
@@ -299,6 +300,9 @@ class Cycle(Generic[C]):
         safety.on_latch.append(self._on_latch)
         journal.on_write_error = self._journal_failed
         self._journal_faults: set[asyncio.Task[bool]] = set()
+        #: The last frame and pose, for the operator's view (rigd.camview): the shared steps
+        #: record every capture and localisation.
+        self.view = CameraView()
         #: Awaited at the entry of every state, after it is journalled (a seam for tests and
         #: tools that need the rig to pause at a known state).
         self.enter_hook: Callable[[str], Awaitable[None]] | None = None

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from rigd import __version__
+from rigd import __version__, journald
 from rigd import devices as dev
 from rigd.config import Config
 from rigd.cycle import IDLE, STATES, Cycle, EventBus, Truth
@@ -35,7 +35,9 @@ from rigd.server import Peer, Server, encode
 from rigd.services import Service, service_class, supervise
 
 if TYPE_CHECKING:
+    from rigd.camview import Snapshot
     from rigd.mocks.world import World
+    from rigd.safety import StopReport
 
 log = logging.getLogger("rigd.daemon")
 
@@ -352,6 +354,22 @@ class Daemon:
         self._status_cache = (key, now, data)
         return data
 
+    def _log_context(self) -> journald.LogContext:
+        """The cycle, state and device names journald's RIGD_* fields carry."""
+        c = self.cycle
+        rec = c.record if c is not None else None
+        return journald.LogContext(rec.cycle if rec is not None else None,
+                                   c.shown_state if c is not None else None,
+                                   frozenset(self.config.devices))
+
+    def camera_view(self) -> Snapshot | None:
+        """The cycle's last frame and pose (rigd.services.Host)."""
+        return self.cycle.view.snapshot() if self.cycle is not None else None
+
+    def last_stop(self) -> StopReport | None:
+        """The last stop fan-out and its acknowledgements (rigd.services.Host)."""
+        return self.safety.last_stop
+
     def status(self) -> dict[str, Any]:
         """The ``status`` reply."""
         assert self.cycle is not None
@@ -400,6 +418,7 @@ class Daemon:
             raise
         profile = load_profile(self.config.cycle.profile)
         new_context = profile.prepare(self.config)
+        journald.set_context(self._log_context)
         try:
             await self._start_sim()
             self._build_devices()
@@ -499,6 +518,7 @@ class Daemon:
         finally:
             await self.journal.close()
             log.info("stopped")
+            journald.set_context(None)
 
 
 def _no_args(cmd: str, args: dict[str, Any], allowed: set[str]) -> None:

@@ -38,6 +38,7 @@ async def fresh_frame(c: Runner) -> tuple[dev.Frame, dev.CameraIntrinsics]:
     if age > c.cfg.max_frame_age_s:
         raise CycleError(c.state, f"camera frame is {age:.3f} s old "
                          f"(limit {c.cfg.max_frame_age_s} s)")
+    c.view.saw(frame, cam.intrinsics())
     return frame, cam.intrinsics()
 
 
@@ -48,9 +49,11 @@ async def localise_once(c: Runner, state: str, what: str = "target lost") -> dev
     loc = c.rig.get("localiser", dev.Localiser)
     frame, intr = await fresh_frame(c)
     try:
-        return await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
+        est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
     except LocaliseError as exc:
         raise CycleError(state, f"{what}: {exc}") from None
+    c.view.localised(est)
+    return est
 
 
 async def read_q(c: Runner) -> np.ndarray:

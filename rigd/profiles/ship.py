@@ -246,6 +246,7 @@ async def _localise(c: Ship) -> None:
             est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
         except LocaliseError as exc:
             raise CycleError(LOCALISE, f"target lost: {exc}") from None
+        c.view.localised(est)
         if window:
             dt, _ = _pose_delta(window[-1].T_camera_plate, est.T_camera_plate)
             if dt > c.cfg.max_jump_m:
@@ -312,6 +313,7 @@ async def _place(c: Ship) -> None:
         est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
     except LocaliseError as exc:
         raise CycleError(PLACE, f"target lost before the last stretch: {exc}") from None
+    c.view.localised(est)
     T_new = x.planner.targets(est.T_camera_plate).place
     shift, _ = _pose_delta(x.joint_plan["T_place"], T_new)
     if shift > x.plan.max_correction_m:
