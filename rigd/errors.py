@@ -110,6 +110,19 @@ class JournalFull(JournalError):
     code = "journal_full"
 
 
+class NetworkError(RigError, ConnectionError):
+    """A peer of the charging network (the OCPP central system, the MQTT broker) refused a
+    message, answered with an error or could not be reached: the message names the peer."""
+
+    code = "network"
+
+
+class CsmsError(NetworkError):
+    """The OCPP central system answered a call with a CALLERROR (never a silent ``None``)."""
+
+    code = "csms"
+
+
 class CommandError(RigError):
     """A socket command was refused; ``code`` is sent to the client."""
 

@@ -38,7 +38,10 @@ if TYPE_CHECKING:
 log = logging.getLogger("rigd.services")
 
 #: Config table → ``"module:Class"`` of its :class:`Service`.
-SERVICES: dict[str, str] = {}
+SERVICES: dict[str, str] = {
+    "ocpp": "rigd.net.ocpp:OcppService",
+    "mqtt": "rigd.net.mqtt:MqttService",
+}
 
 
 class Host(Protocol):

@@ -8,6 +8,10 @@ cd "$(dirname "$0")/.."
 need=()
 # pyrealsense2 (the realsense extra, tested through its software device) needs libusb
 ldconfig -p | grep -q libusb-1.0.so.0 || need+=(libusb-1.0-0)
+# the MQTT tests run Debian's broker (tests/unit/netpeers.py)
+command -v mosquitto >/dev/null || [ -x /usr/sbin/mosquitto ] || need+=(mosquitto)
+# the strict OCPP 2.0.1 central system of the tests is ocpp-rpc on node (tests/peers/)
+command -v npm >/dev/null || need+=(nodejs npm)
 
 if ((${#need[@]})); then
   echo "test-deps: apt-get install ${need[*]}"

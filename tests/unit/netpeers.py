@@ -1,0 +1,211 @@
+"""Real peers of the charging-network tests, on loopback: Debian's ``mosquitto`` with a
+generated config, TLS material made here with ``cryptography``, and an MQTT watcher.
+
+``Mosquitto(folder)`` writes ``mosquitto.conf`` (a listener on a free 127.0.0.1 port, no
+persistence, optional password file and TLS) and runs the broker as a child; ``stop()`` and
+``kill()`` end it, ``start()`` brings it back on the same port.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import datetime
+import json
+import shutil
+import socket
+import subprocess
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import aiomqtt
+import pytest
+
+MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+MOSQUITTO_PASSWD = shutil.which("mosquitto_passwd") or "/usr/bin/mosquitto_passwd"
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@dataclass
+class Tls:
+    """A CA and a server certificate for 127.0.0.1/localhost signed by it (PEM files)."""
+
+    ca: Path
+    cert: Path
+    key: Path
+
+
+def make_tls(folder: Path) -> Tls:
+    """A self-signed CA and a server certificate, written to ``folder``."""
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    now = datetime.datetime.now(datetime.UTC)
+
+    def name(cn: str) -> x509.Name:
+        return x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = (x509.CertificateBuilder().subject_name(name("rigd test CA"))
+          .issuer_name(name("rigd test CA")).public_key(ca_key.public_key())
+          .serial_number(x509.random_serial_number())
+          .not_valid_before(now - datetime.timedelta(minutes=5))
+          .not_valid_after(now + datetime.timedelta(days=1))
+          .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    key = ec.generate_private_key(ec.SECP256R1())
+    import ipaddress
+    cert = (x509.CertificateBuilder().subject_name(name("localhost")).issuer_name(ca.subject)
+            .public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=1))
+            .add_extension(x509.SubjectAlternativeName([
+                x509.DNSName("localhost"),
+                x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]), critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    out = Tls(folder / "ca.pem", folder / "server.pem", folder / "server.key")
+    out.ca.write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    out.cert.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    out.key.write_bytes(key.private_bytes(serialization.Encoding.PEM,
+                                          serialization.PrivateFormat.PKCS8,
+                                          serialization.NoEncryption()))
+    return out
+
+
+class Mosquitto:
+    """A private mosquitto broker on 127.0.0.1 (see the module docstring)."""
+
+    def __init__(self, folder: Path, users: dict[str, str] | None = None,
+                 tls: Tls | None = None, persist: bool = False) -> None:
+        if not Path(MOSQUITTO).exists():
+            pytest.skip("mosquitto is not installed (tools/test-deps.sh installs it)")
+        self.folder = folder
+        self.port = free_port()
+        self.log_path = folder / "mosquitto.log"
+        lines = [f"listener {self.port} 127.0.0.1",
+                 f"persistence {'true' if persist else 'false'}",
+                 f"persistence_location {folder}/",
+                 # as root (CI) mosquitto would drop to its own user, who cannot read the
+                 # test's private folder; as anyone else the line changes nothing
+                 "user root", "log_dest stderr", "log_type error", "log_type warning"]
+        if users:
+            pw = folder / "passwd"
+            pw.write_text("")
+            for user, password in users.items():
+                subprocess.run([MOSQUITTO_PASSWD, "-b", str(pw), user, password], check=True,
+                               capture_output=True)
+            pw.chmod(0o600)
+            lines += ["allow_anonymous false", f"password_file {pw}"]
+        else:
+            lines.append("allow_anonymous true")
+        if tls is not None:
+            lines += [f"cafile {tls.ca}", f"certfile {tls.cert}", f"keyfile {tls.key}"]
+        self.conf = folder / "mosquitto.conf"
+        self.conf.write_text("\n".join(lines) + "\n")
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> Mosquitto:
+        """Run the broker and wait until its port takes connections."""
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen([MOSQUITTO, "-c", str(self.conf)],
+                                         stdin=subprocess.DEVNULL, stdout=log, stderr=log)
+        deadline = time.monotonic() + 10
+        while True:
+            assert self.proc.poll() is None, f"mosquitto exited:\n{self.log()}"
+            with contextlib.suppress(OSError), socket.create_connection(
+                    ("127.0.0.1", self.port), 0.2):
+                return self
+            assert time.monotonic() < deadline, f"mosquitto not listening:\n{self.log()}"
+            time.sleep(0.02)
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def stop(self) -> None:
+        """End the broker (SIGTERM, then SIGKILL)."""
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.terminate()
+        try:
+            self.proc.wait(5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+
+    @property
+    def url(self) -> str:
+        return f"mqtt://127.0.0.1:{self.port}"
+
+
+class Watcher:
+    """Every message under a topic filter, as (topic, payload text, retain) in arrival order.
+
+    A persistent session (``clean_session=False``, QoS 1): with a broker that keeps sessions
+    across restarts (``Mosquitto(persist=True)``), nothing sent while the watcher was
+    reconnecting is missed."""
+
+    def __init__(self, port: int, topic: str, **kw: Any) -> None:
+        self.port, self.topic, self.kw = port, topic, kw
+        self.messages: list[tuple[str, str, bool]] = []
+        self.arrived = asyncio.Event()
+        self.connected = asyncio.Event()
+        self.ident = f"watcher-{id(self)}"
+
+    def on(self, topic: str) -> list[str]:
+        return [p for t, p, _ in self.messages if t == topic]
+
+    def json_on(self, topic: str) -> list[Any]:
+        return [json.loads(p) for p in self.on(topic)]
+
+    async def until(self, pred: Any, timeout: float = 20.0) -> None:
+        try:
+            async with asyncio.timeout(timeout):
+                while not pred():
+                    self.arrived.clear()
+                    await self.arrived.wait()
+        except TimeoutError:
+            raise AssertionError(f"not within {timeout} s; messages: "
+                                 f"{self.messages[-20:]}") from None
+
+    async def run(self) -> None:
+        while True:
+            try:
+                async with aiomqtt.Client("127.0.0.1", self.port, identifier=self.ident,
+                                          clean_session=False, **self.kw) as client:
+                    await client.subscribe(self.topic, qos=1)
+                    self.connected.set()
+                    async for m in client.messages:
+                        p = m.payload
+                        text = p.decode() if isinstance(p, bytes) else str(p)
+                        self.messages.append((str(m.topic), text, bool(m.retain)))
+                        self.arrived.set()
+            except aiomqtt.MqttError:
+                self.connected.clear()
+                await asyncio.sleep(0.05)
+
+
+@contextlib.asynccontextmanager
+async def watching(port: int, topic: str, **kw: Any) -> AsyncIterator[Watcher]:
+    """Subscribe to ``topic`` on the broker at 127.0.0.1:``port`` for the block (reconnecting
+    whenever the broker goes)."""
+    w = Watcher(port, topic, **kw)
+    task = asyncio.create_task(w.run())
+    try:
+        await asyncio.wait_for(w.connected.wait(), 10)
+        yield w
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
