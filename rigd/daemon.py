@@ -116,6 +116,8 @@ class Daemon:
         #: The optional services (rigd.services) and their supervising tasks.
         self.services: list[Service] = []
         self._service_tasks: list[asyncio.Task[None]] = []
+        #: Services that refuse ``start`` (rigd.services.Host.block_start): source → reason.
+        self.start_blocks: dict[str, str] = {}
         #: Whether the last journalled rig state was read back into the cycle: only then may
         #: shutdown write the state (a start-up refused before it must leave the record of
         #: an interrupted cycle exactly as it found it).
@@ -262,6 +264,9 @@ class Daemon:
             profile = args.get("profile", self.config.cycle.profile)
             if not isinstance(profile, str):
                 raise CommandError("bad_args", "profile must be a string")
+            if self.start_blocks:
+                why = "; ".join(f"{k}: {v}" for k, v in sorted(self.start_blocks.items()))
+                raise CommandError("unavailable", f"start refused: {why}")
             cycle = await c.start(profile)
             return {"cycle": cycle, "state": c.state}
         if cmd == "abort":
@@ -294,6 +299,14 @@ class Daemon:
             return await self.estop_from(source)
         log.info("%s from %s", cmd, source)
         return await self.handle(cmd, args, SERVICE_PEER)
+
+    def block_start(self, source: str, reason: str | None) -> None:
+        """Refuse ``start`` (from the socket and every service) while ``source`` says why;
+        ``None`` lifts its block. Never stops a running cycle."""
+        if reason is None:
+            self.start_blocks.pop(source, None)
+        else:
+            self.start_blocks[source] = reason
 
     async def estop_from(self, source: str) -> dict[str, Any]:
         """The e-stop on behalf of a service: the socket's path, named by the service."""

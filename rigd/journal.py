@@ -77,6 +77,18 @@ CREATE TABLE IF NOT EXISTS rig_state (
 );
 """
 
+#: Messages a service must deliver once (OCPP's transaction events): a row is written before
+#: the message is sent and marked ``acked`` when the peer confirmed it; ``meta`` keeps the
+#: channel's own state (``outbox:CHANNEL``, JSON) written in the same transaction. Created on
+#: every open (an addition to schema 1: an older journal gets it then).
+_OUTBOX = """
+CREATE TABLE IF NOT EXISTS outbox (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    channel TEXT NOT NULL,
+    body TEXT NOT NULL,
+    t_wall REAL NOT NULL,
+    acked REAL
+)"""
 
 #: Every table of the schema and its columns (how a journal without the id is recognised).
 _TABLES = {
@@ -135,6 +147,7 @@ class Journal:
                     log.info("journal %s: marked as a rigd journal (application_id %#x)",
                              self.path, APPLICATION_ID)
             db.execute("PRAGMA synchronous=FULL")
+            db.execute(_OUTBOX)
         except (sqlite3.DatabaseError, JournalError) as exc:
             if db is not None:
                 db.close()
@@ -376,6 +389,53 @@ class Journal:
                 "running=excluded.running, t_wall=excluded.t_wall",
                 (state, cycle, json.dumps(latched) if latched else None, held, int(running),
                  time.time()))
+        await self._run(w)
+
+    async def outbox_put(self, channel: str, body: dict[str, Any],
+                         state: dict[str, Any] | None = None) -> int:
+        """Queue ``body`` on ``channel`` (and set the channel's state) in one transaction;
+        returns the row id (the order of delivery)."""
+        def w() -> int:
+            db = self._conn()
+            with db:
+                db.execute("BEGIN IMMEDIATE")
+                cur = db.execute("INSERT INTO outbox (channel, body, t_wall) VALUES (?, ?, ?)",
+                                 (channel, json.dumps(body), time.time()))
+                if state is not None:
+                    db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)",
+                               (f"outbox:{channel}", json.dumps(state)))
+            assert cur.lastrowid is not None
+            return cur.lastrowid
+        return await self._run(w)
+
+    async def outbox_ack(self, row: int) -> None:
+        """Mark a queued message delivered."""
+        def w() -> None:
+            self._conn().execute("UPDATE outbox SET acked=? WHERE id=?", (time.time(), row))
+        await self._run(w)
+
+    async def outbox_pending(self, channel: str) -> list[tuple[int, dict[str, Any]]]:
+        """The messages of ``channel`` not yet delivered, oldest first."""
+        def r() -> list[tuple[int, dict[str, Any]]]:
+            rows = self._conn().execute(
+                "SELECT id, body FROM outbox WHERE channel=? AND acked IS NULL ORDER BY id",
+                (channel,))
+            return [(i, json.loads(b)) for i, b in rows]
+        return await self._run(r)
+
+    async def outbox_state(self, channel: str) -> dict[str, Any] | None:
+        """The state last written with :meth:`outbox_put` (or :meth:`set_outbox_state`)."""
+        def r() -> dict[str, Any] | None:
+            row = self._conn().execute("SELECT value FROM meta WHERE key=?",
+                                       (f"outbox:{channel}",)).fetchone()
+            return None if row is None else dict(json.loads(row[0]))
+        return await self._run(r)
+
+    async def set_outbox_state(self, channel: str, state: dict[str, Any]) -> None:
+        """Write the channel's state alone."""
+        def w() -> None:
+            self._conn().execute("INSERT OR REPLACE INTO meta VALUES (?, ?)",
+                                 (f"outbox:{channel}", json.dumps(state)))
         await self._run(w)
 
     # -- reads ----------------------------------------------------------------------------

@@ -63,6 +63,11 @@ class Host(Protocol):
         """The ``status`` result."""
         ...
 
+    def block_start(self, source: str, reason: str | None) -> None:
+        """Make ``start`` refused (``unavailable``, naming ``source`` and ``reason``) until
+        called again with ``None``; a running cycle goes on (e.g. OCPP's Inoperative)."""
+        ...
+
 
 class Service(abc.ABC):
     """One optional service; built from its validated settings and the daemon."""

@@ -44,7 +44,8 @@ from urllib.parse import urlsplit
 import aiomqtt
 from pydantic import Field, field_validator
 
-from rigd.services import Service
+from rigd.net import first_of
+from rigd.services import Host, Service
 from rigd.settings import Settings
 
 log = logging.getLogger("rigd.net.mqtt")
@@ -105,7 +106,7 @@ class MqttService(Service):
 
     settings_model: ClassVar[type[Settings]] = MqttSettings
 
-    def __init__(self, name: str, settings: Settings, host: Any) -> None:
+    def __init__(self, name: str, settings: Settings, host: Host) -> None:
         super().__init__(name, settings, host)
         assert isinstance(settings, MqttSettings)
         self.cfg = settings
@@ -196,7 +197,7 @@ class MqttService(Service):
                 self._health = None
                 if self.cfg.commands == "estop":
                     await client.subscribe(f"{self.base}/command/estop", qos=1)
-                await _first_of(self._pump(client), self._receive(client))
+                await first_of(self._pump(client), self._receive(client))
             except asyncio.CancelledError:
                 # a clean shutdown says so at once (the will would say it only after keepalive)
                 with contextlib.suppress(aiomqtt.MqttError, OSError):
@@ -244,16 +245,3 @@ class MqttService(Service):
                 continue
             log.warning("mqtt: estop from %s", msg.topic)
             await self.host.estop_from("mqtt")
-
-
-async def _first_of(*coros: Any) -> None:
-    """Run ``coros`` until the first ends; cancel the rest; raise what it raised."""
-    tasks = [asyncio.ensure_future(c) for c in coros]
-    try:
-        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-    finally:
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-    for t in done:
-        t.result()

@@ -14,6 +14,7 @@ import datetime
 import json
 import shutil
 import socket
+import ssl
 import subprocess
 import time
 from collections.abc import AsyncIterator
@@ -209,3 +210,152 @@ async def watching(port: int, topic: str, **kw: Any) -> AsyncIterator[Watcher]:
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+# -- a CSMS on the ocpp library (its central-system side) ------------------------------------
+class Csms:
+    """An OCPP 2.0.1 central system on 127.0.0.1, built on the ``ocpp`` library.
+
+    Answers BootNotification (Accepted), Heartbeat, StatusNotification, TransactionEvent,
+    Authorize (``good_tokens`` Accepted, others Invalid), SecurityEventNotification and
+    MeterValues; records every call it receives in :attr:`received` as (monotonic time,
+    action, payload). ``password``: HTTP Basic is required (a wrong one is HTTP 401, counted in
+    :attr:`failed_logins`); ``tls``: wss. ``stall``: set, calls are recorded and never
+    answered. ``refuse``: actions answered with a CALLERROR. ``stop()`` kills it (the
+    connections drop); ``start()`` again serves on the same port with its records kept.
+    """
+
+    def __init__(self, password: str | None = None, tls: Tls | None = None,
+                 good_tokens: tuple[str, ...] = ("TAG-OK",)) -> None:
+        self.port = free_port()
+        self.password = password
+        self.tls = tls
+        self.good_tokens = good_tokens
+        self.received: list[tuple[float, str, dict[str, Any]]] = []
+        self.arrived = asyncio.Event()
+        self.failed_logins = 0
+        self.stall = asyncio.Event()
+        self.refuse: set[str] = set()
+        self.station: Any = None
+        self.server: Any = None
+
+    @property
+    def url(self) -> str:
+        return f"{'wss' if self.tls else 'ws'}://127.0.0.1:{self.port}/ocpp"
+
+    def calls(self, action: str) -> list[dict[str, Any]]:
+        return [p for _, a, p in self.received if a == action]
+
+    async def until(self, pred: Any, timeout: float = 30.0) -> None:
+        try:
+            async with asyncio.timeout(timeout):
+                while not pred():
+                    self.arrived.clear()
+                    await self.arrived.wait()
+        except TimeoutError:
+            raise AssertionError(f"not within {timeout} s; received: "
+                                 f"{[(a, p) for _, a, p in self.received[-12:]]}") from None
+
+    def _auth(self, conn: Any, request: Any) -> Any:
+        if self.password is None:
+            return None
+        import base64
+        want = "Basic " + base64.b64encode(
+            f"{request.path.rsplit('/', 1)[-1]}:{self.password}".encode()).decode()
+        if request.headers.get("Authorization") != want:
+            self.failed_logins += 1
+            return conn.respond(401, "bad login\n")
+        return None
+
+    async def _serve(self, ws: Any) -> None:
+        station = _CsmsSide(ws.request.path.rsplit("/", 1)[-1], ws, self)
+        self.station = station
+        self.arrived.set()
+        from websockets.exceptions import ConnectionClosed
+        with contextlib.suppress(ConnectionClosed):  # the station went, or stop()
+            await station.start()
+
+    async def start(self) -> Csms:
+        from websockets.asyncio.server import serve
+        ctx = None
+        if self.tls is not None:
+            ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+            ctx.load_cert_chain(self.tls.cert, self.tls.key)
+        self.server = await serve(self._serve, "127.0.0.1", self.port,
+                                  subprotocols=["ocpp2.0.1"],  # type: ignore[list-item]
+                                  process_request=self._auth, ssl=ctx)
+        return self
+
+    async def stop(self) -> None:
+        if self.server is not None:
+            self.server.close()
+            await self.server.wait_closed()
+            self.server = None
+        self.station = None
+
+    async def call(self, payload: Any) -> Any:
+        """A call to the connected station (errors raised)."""
+        assert self.station is not None, "no station connected"
+        return await self.station.call(payload, suppress=False)
+
+
+def _csms_side() -> type:
+    from ocpp.routing import on
+    from ocpp.v201 import ChargePoint, call_result
+
+    def now() -> str:
+        return datetime.datetime.now(datetime.UTC).isoformat().replace("+00:00", "Z")
+
+    class CsmsSide(ChargePoint):  # type: ignore[misc]
+        def __init__(self, ident: str, ws: Any, csms: Csms) -> None:
+            super().__init__(ident, ws, response_timeout=10)
+            self.csms = csms
+
+        async def route_message(self, raw_msg: str) -> None:
+            msg = json.loads(raw_msg)
+            if msg[0] == 2:
+                self.csms.received.append((time.monotonic(), msg[2], msg[3]))
+                self.csms.arrived.set()
+                if self.csms.stall.is_set():
+                    return
+                if msg[2] in self.csms.refuse:
+                    await self._send(json.dumps([4, msg[1], "InternalError",
+                                                 "refused by the test", {}]))
+                    return
+            await super().route_message(raw_msg)
+
+        @on("BootNotification")
+        def boot(self, **_: Any) -> Any:
+            return call_result.BootNotification(current_time=now(), interval=30,
+                                                status="Accepted")
+
+        @on("Heartbeat")
+        def heartbeat(self, **_: Any) -> Any:
+            return call_result.Heartbeat(current_time=now())
+
+        @on("StatusNotification")
+        def status(self, **_: Any) -> Any:
+            return call_result.StatusNotification()
+
+        @on("TransactionEvent")
+        def tx(self, **_: Any) -> Any:
+            return call_result.TransactionEvent()
+
+        @on("MeterValues")
+        def meter(self, **_: Any) -> Any:
+            return call_result.MeterValues()
+
+        @on("SecurityEventNotification")
+        def security(self, **_: Any) -> Any:
+            return call_result.SecurityEventNotification()
+
+        @on("Authorize")
+        def authorize(self, id_token: dict[str, Any], **_: Any) -> Any:
+            ok = id_token["id_token"] in self.csms.good_tokens
+            return call_result.Authorize(id_token_info={"status": "Accepted" if ok
+                                                        else "Invalid"})
+
+    return CsmsSide
+
+
+_CsmsSide = _csms_side()

@@ -1,0 +1,373 @@
+"""OCPP 2.0.1 (rigd.net.ocpp) against a CSMS built on the ``ocpp`` library, on loopback.
+
+Boot and status; a remote start → the simulated cycle → a transaction with meter values →
+a remote stop; a charge that completes (Local) and an e-stop (EmergencyStop); Inoperative
+refusing ``start`` from every source; the CSMS killed mid-charge and back (the gap's events
+replayed once, in order, offline); rigd SIGKILLed mid-charge (PowerLoss, nothing lost); a bad
+password (and the security event once the login works); profile 2 over TLS; GetVariables,
+SetVariables, TriggerMessage, Reset; a CALLERROR never silent; the e-stop while the CSMS
+answers nothing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import signal
+from pathlib import Path
+from typing import Any
+
+import pytest
+from inproc import DaemonHandle, running
+from netpeers import Csms, make_tls
+from ocpp.v201 import call
+from test_cycle import fast_data
+
+from rigd import config as cfgmod
+from rigd.errors import CommandError, ConfigError
+from rigd.net.ocpp import OcppService
+
+TOKEN = {"id_token": "TAG-LOCAL", "type": "ISO14443"}
+
+
+@pytest.fixture
+async def csms() -> Any:
+    c = await Csms(password="pw-1").start()
+    yield c
+    await c.stop()
+
+
+def _data(tmp_path: Path, csms: Csms, charge_s: float = 0.3, **ocpp: Any) -> dict[str, Any]:
+    data = fast_data(tmp_path, charge_time_s=charge_s)
+    data["ocpp"] = {"url": csms.url, "station_id": "ST-1", "password": csms.password,
+                    "meter_interval_s": 0.1, "local_id_tokens": ["TAG-LOCAL"],
+                    "backoff_max_s": 0.3, "call_timeout_s": 5.0, **ocpp}
+    if csms.password is None:
+        del data["ocpp"]["password"]
+    return data
+
+
+def _svc(h: DaemonHandle) -> OcppService:
+    s = h.d.services[0]
+    assert isinstance(s, OcppService)
+    return s
+
+
+def _statuses(c: Csms) -> list[str]:
+    return [p["connectorStatus"] for p in c.calls("StatusNotification")]
+
+
+def _txs(c: Csms) -> list[dict[str, Any]]:
+    """The TransactionEvents the CSMS took, each (transactionId, seqNo) once, as a CSMS keeps
+    them: delivery is at least once (an event whose answer was lost with the connection is
+    sent again, flagged offline), and a repeat must be the same event."""
+    seen: dict[tuple[str, int], dict[str, Any]] = {}
+    for t in c.calls("TransactionEvent"):
+        key = (t["transactionInfo"]["transactionId"], t["seqNo"])
+        if key in seen:
+            first = {k: v for k, v in seen[key].items() if k != "offline"}
+            assert {k: v for k, v in t.items() if k != "offline"} == first, (t, seen[key])
+        else:
+            seen[key] = t
+    return list(seen.values())
+
+
+def _check_sequence(txs: list[dict[str, Any]]) -> None:
+    """One transaction, every seqNo once from 0 and in order, Started first, Ended last."""
+    assert [t["seqNo"] for t in txs] == list(range(len(txs))), [t["seqNo"] for t in txs]
+    assert txs[0]["eventType"] == "Started" and txs[-1]["eventType"] == "Ended"
+    assert all(t["eventType"] == "Updated" for t in txs[1:-1])
+    assert len({t["transactionInfo"]["transactionId"] for t in txs}) == 1
+
+
+async def _booted(c: Csms) -> None:
+    await c.until(lambda: bool(c.calls("BootNotification")) and _statuses(c)[-1:] ==
+                  ["Available"])
+
+
+async def test_remote_start_meter_values_and_remote_stop(csms: Csms, tmp_path: Path) -> None:
+    data = _data(tmp_path, csms, charge_s=60.0)
+    async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+        await _booted(csms)
+        boot = csms.calls("BootNotification")[0]
+        assert boot["reason"] == "PowerUp" and boot["chargingStation"]["vendorName"] == "rigd"
+        res = await csms.call(call.RequestStartTransaction(id_token=TOKEN, remote_start_id=7))
+        assert res.status == "Accepted"
+        await csms.until(lambda: len(_txs(csms)) >= 4)  # Started and a few Updated
+        started = _txs(csms)[0]
+        assert started["eventType"] == "Started" and started["triggerReason"] == "RemoteStart"
+        assert started["transactionInfo"]["remoteStartId"] == 7
+        assert started["idToken"]["idToken"] == "TAG-LOCAL"
+        assert started["evse"] == {"id": 1, "connectorId": 1}
+        assert h.cycle.state == "CHARGING"
+        assert "Authorize" not in [a for _, a, _ in csms.received]  # a local token
+        energy = [float(t["meterValue"][0]["sampledValue"][0]["value"]) for t in _txs(csms)]
+        await csms.until(lambda: any(
+            sv["measurand"] == "Power.Active.Import" and sv["value"] > 0
+            for t in _txs(csms) for mv in t.get("meterValue", []) for sv in mv["sampledValue"]))
+        tx_id = started["transactionInfo"]["transactionId"]
+        stop = await csms.call(call.RequestStopTransaction(transaction_id=tx_id))
+        assert stop.status == "Accepted"
+        await h.until_idle()
+        await csms.until(lambda: _txs(csms)[-1]["eventType"] == "Ended")
+        txs = _txs(csms)
+        _check_sequence(txs)
+        assert txs[-1]["transactionInfo"]["stoppedReason"] == "Remote"
+        assert txs[-1]["triggerReason"] == "RemoteStop"
+        energy = [float(t["meterValue"][0]["sampledValue"][0]["value"]) for t in txs]
+        assert energy == sorted(energy) and energy[-1] > 0
+        assert not any(t.get("offline") for t in txs)
+        assert (await h.last_outcome())["outcome"] == "aborted"
+        await csms.until(lambda: _statuses(csms)[-1] == "Available")
+        assert _statuses(csms) == ["Available", "Occupied", "Available"]
+        assert (await csms.call(call.RequestStopTransaction(transaction_id=tx_id))).status \
+            == "Rejected"
+
+
+async def test_authorize_and_a_completed_charge(csms: Csms, tmp_path: Path) -> None:
+    data = _data(tmp_path, csms, charge_s=0.5)
+    async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+        await _booted(csms)
+        bad = {"id_token": "TAG-STOLEN", "type": "ISO14443"}
+        assert (await csms.call(call.RequestStartTransaction(
+            id_token=bad, remote_start_id=1))).status == "Accepted"
+        await csms.until(lambda: bool(csms.calls("Authorize")))
+        await asyncio.sleep(0.3)
+        assert h.cycle.state == "IDLE" and not _txs(csms)  # Invalid: never started
+        good = {"id_token": "TAG-OK", "type": "ISO14443"}
+        await csms.call(call.RequestStartTransaction(id_token=good, remote_start_id=2))
+        await h.until(lambda: h.cycle.running)
+        # a second start while the rig is busy is refused
+        assert (await csms.call(call.RequestStartTransaction(
+            id_token=good, remote_start_id=3))).status == "Rejected"
+        await h.until_idle()
+        await csms.until(lambda: bool(_txs(csms)) and _txs(csms)[-1]["eventType"] == "Ended")
+        txs = _txs(csms)
+        _check_sequence(txs)
+        assert txs[-1]["transactionInfo"]["stoppedReason"] == "Local"
+        assert (await h.last_outcome())["outcome"] == "completed"
+
+
+async def test_estop_ends_with_emergency_stop(csms: Csms, tmp_path: Path) -> None:
+    data = _data(tmp_path, csms, charge_s=60.0)
+    async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+        await _booted(csms)
+        await h.cmd("start")  # a local start is a transaction too
+        await csms.until(lambda: len(_txs(csms)) >= 2)
+        assert _txs(csms)[0]["triggerReason"] == "ChargingStateChanged"
+        await h.d.estop()
+        await csms.until(lambda: _txs(csms)[-1]["eventType"] == "Ended"
+                         and _statuses(csms)[-1] == "Unavailable")
+        _check_sequence(_txs(csms))
+        assert _txs(csms)[-1]["transactionInfo"]["stoppedReason"] == "EmergencyStop"
+
+
+async def test_inoperative_refuses_start_from_every_source(csms: Csms, tmp_path: Path) -> None:
+    data = _data(tmp_path, csms)
+    async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+        await _booted(csms)
+        res = await csms.call(call.ChangeAvailability(operational_status="Inoperative"))
+        assert res.status == "Accepted"
+        await csms.until(lambda: _statuses(csms)[-1] == "Unavailable")
+        with pytest.raises(CommandError) as err:
+            await h.cmd("start")
+        assert err.value.code == "unavailable" and "Inoperative" in err.value.message
+        assert (await csms.call(call.RequestStartTransaction(
+            id_token=TOKEN, remote_start_id=4))).status == "Rejected"
+        assert (await csms.call(call.ChangeAvailability(
+            operational_status="Operative"))).status == "Accepted"
+        await csms.until(lambda: _statuses(csms)[-1] == "Available")
+        await h.cmd("start")
+        await h.until_idle()
+
+
+async def test_csms_killed_mid_charge_replays_once_in_order(csms: Csms,
+                                                           tmp_path: Path) -> None:
+    data = _data(tmp_path, csms, charge_s=60.0)
+    async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+        await _booted(csms)
+        await csms.call(call.RequestStartTransaction(id_token=TOKEN, remote_start_id=9))
+        await csms.until(lambda: len(_txs(csms)) >= 3)
+        await csms.stop()
+        await h.until(lambda: not _svc(h).online, 10)
+        before = len(_txs(csms))
+        await asyncio.sleep(0.5)  # Updated events queue up in the journal
+        await h.cmd("abort")  # Ended while the CSMS is gone
+        await h.until_idle()
+        pending = await h.d.journal.outbox_pending("ocpp")
+        assert len(pending) >= 3
+        await csms.start()
+        await csms.until(lambda: _txs(csms)[-1]["eventType"] == "Ended")
+        await h.until(lambda: _svc(h).online, 10)
+        txs = _txs(csms)
+        _check_sequence(txs)  # every seqNo once, in order
+        assert all(t.get("offline") is True for t in txs[before:])
+        assert not any(t.get("offline") for t in txs[:before])
+        assert txs[-1]["transactionInfo"]["stoppedReason"] == "Local"
+        for _ in range(100):  # the last answer is being marked in the journal
+            if not await h.d.journal.outbox_pending("ocpp"):
+                break
+            await asyncio.sleep(0.05)
+        assert await h.d.journal.outbox_pending("ocpp") == []
+
+
+async def test_rigd_killed_mid_charge_ends_with_power_loss(csms: Csms, tools: Any,
+                                                           spawn_daemon: Any,
+                                                           short_tmp: Path) -> None:
+    ocpp = {"url": csms.url, "station_id": "ST-1", "password": "pw-1",
+            "meter_interval_s": 0.2, "local_id_tokens": ["TAG-LOCAL"]}
+    long = tools.merged(tools.FAST, {"sim": {"charge_time_s": 600.0},
+                                     "cycle": {"timeouts_s": {"CHARGING": 900.0}},
+                                     "ocpp": ocpp})
+    cfg = tools.write_config(short_tmp / "o.toml", long)
+    d = spawn_daemon(cfg)
+    await _booted(csms)
+    await csms.call(call.RequestStartTransaction(id_token=TOKEN, remote_start_id=5))
+    await csms.until(lambda: len(_txs(csms)) >= 3, 60)
+    d.signal(signal.SIGKILL)
+    assert await d.await_exit() == -signal.SIGKILL
+    seen = len(_txs(csms))
+    d2 = spawn_daemon(cfg)
+    await csms.until(lambda: _txs(csms)[-1]["eventType"] == "Ended", 60)
+    await csms.until(lambda: _statuses(csms)[-1] == "Faulted")  # held, latched FAULT
+    txs = _txs(csms)
+    _check_sequence(txs)  # what was written before the kill is sent, then PowerLoss
+    assert len(txs) >= seen + 1
+    end = txs[-1]
+    assert end["transactionInfo"]["stoppedReason"] == "PowerLoss" and end["offline"] is True
+    assert len(csms.calls("BootNotification")) == 2
+    d2.stop()
+
+
+async def test_a_bad_password_then_the_security_event(tmp_path: Path,
+                                                      caplog: pytest.LogCaptureFixture) -> None:
+    c = await Csms(password="right").start()
+    try:
+        data = _data(tmp_path, c)
+        data["ocpp"]["password"] = "wrong"
+        c.password = "wrong-at-first"
+        async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+            await h.until(lambda: c.failed_logins >= 2, 20)
+            assert not c.received and not _svc(h).online
+            await h.cmd("start")  # the rig works without its CSMS
+            await h.until_idle()
+            assert any("HTTP 401" in r.getMessage() for r in caplog.records)
+            c.password = "wrong"  # the CSMS now takes the station's password
+            await _booted(c)
+            await c.until(lambda: bool(c.calls("SecurityEventNotification")))
+            ev = c.calls("SecurityEventNotification")[0]
+            assert ev["type"] == "FailedToAuthenticateAtCsms" and "401" in ev["techInfo"]
+            # the local cycle's transaction, kept while the CSMS refused, arrives
+            await c.until(lambda: bool(_txs(c)) and _txs(c)[-1]["eventType"] == "Ended")
+            _check_sequence(_txs(c))
+    finally:
+        await c.stop()
+
+
+async def test_security_profile_2_over_tls(tmp_path: Path) -> None:
+    tls = make_tls(tmp_path)
+    c = await Csms(password="pw-2", tls=tls).start()
+    try:
+        data = _data(tmp_path, c, ca_file=str(tls.ca))
+        async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+            await _booted(c)
+            res = await c.call(call.GetVariables(get_variable_data=[{
+                "component": {"name": "SecurityCtrlr"},
+                "variable": {"name": "SecurityProfile"}}]))
+            assert res.get_variable_result[0]["attribute_value"] == "2"
+            assert _svc(h).online
+        data["ocpp"].pop("ca_file")  # the system CAs do not know the test CA
+        async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+            await asyncio.sleep(1.0)
+            assert not _svc(h).online and len(c.calls("BootNotification")) == 1
+    finally:
+        await c.stop()
+
+
+async def test_variables_trigger_and_reset(csms: Csms, tmp_path: Path) -> None:
+    data = _data(tmp_path, csms, charge_s=60.0, heartbeat_s=300)
+    async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+        await _booted(csms)
+
+        def var(c: str, v: str, value: str | None = None) -> dict[str, Any]:
+            d: dict[str, Any] = {"component": {"name": c}, "variable": {"name": v}}
+            if value is not None:
+                d["attribute_value"] = value
+            return d
+
+        got = (await csms.call(call.GetVariables(get_variable_data=[
+            var("OCPPCommCtrlr", "HeartbeatInterval"), var("SecurityCtrlr", "Identity"),
+            var("OCPPCommCtrlr", "NoSuch"), var("Nope", "X")]))).get_variable_result
+        assert [g["attribute_status"] for g in got] == ["Accepted", "Accepted",
+                                                       "UnknownVariable", "UnknownComponent"]
+        assert got[0]["attribute_value"] == "300" and got[1]["attribute_value"] == "ST-1"
+        put = (await csms.call(call.SetVariables(set_variable_data=[
+            var("SampledDataCtrlr", "TxUpdatedInterval", "7"),
+            var("SecurityCtrlr", "Identity", "X"),
+            var("OCPPCommCtrlr", "HeartbeatInterval", "-3")]))).set_variable_result
+        assert [p["attribute_status"] for p in put] == ["Accepted", "Rejected", "Rejected"]
+        assert _svc(h).meter_interval_s == 7.0 and _svc(h).heartbeat_s == 300
+        n = len(csms.calls("StatusNotification"))
+        assert (await csms.call(call.TriggerMessage(
+            requested_message="StatusNotification"))).status == "Accepted"
+        await csms.until(lambda: len(csms.calls("StatusNotification")) == n + 1)
+        assert (await csms.call(call.TriggerMessage(
+            requested_message="LogStatusNotification"))).status == "NotImplemented"
+        await h.cmd("start")
+        await h.until(lambda: h.cycle.state == "CHARGING")
+        assert (await csms.call(call.Reset(type="Immediate"))).status == "Rejected"
+        await h.cmd("abort")
+        await h.until_idle()
+        assert (await csms.call(call.Reset(type="Immediate"))).status == "Accepted"
+        await csms.until(lambda: len(csms.calls("BootNotification")) == 2)
+        assert csms.calls("BootNotification")[1]["reason"] == "RemoteReset"
+        assert h.cycle.state == "IDLE"
+
+
+async def test_a_csms_error_is_never_silent(csms: Csms, tmp_path: Path,
+                                            caplog: pytest.LogCaptureFixture) -> None:
+    csms.refuse = {"BootNotification"}
+    data = _data(tmp_path, csms)
+    async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+        await csms.until(lambda: len(csms.calls("BootNotification")) >= 2)
+        assert not _svc(h).online and not csms.calls("StatusNotification")
+        assert any("CsmsError" in r.getMessage() and "BootNotification" in r.getMessage()
+                   for r in caplog.records)
+        csms.refuse = {"TransactionEvent"}
+        await _booted(csms)
+        await h.cmd("start")
+        await h.until_idle()
+        # each TransactionEvent refused tx_attempts (3) times, then dropped with an error
+        await csms.until(lambda: sum(t["eventType"] == "Ended"
+                                     for t in csms.calls("TransactionEvent")) == 3)
+        await h.until(lambda: any("dropped after 3 refusals" in r.getMessage()
+                                  for r in caplog.records), 10)
+
+
+async def test_estop_is_answered_while_the_csms_stalls(csms: Csms, tmp_path: Path,
+                                                       connect: Any) -> None:
+    data = _data(tmp_path, csms, charge_s=60.0, call_timeout_s=60.0)
+    async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+        await _booted(csms)
+        csms.stall.set()  # from now on no call of the station is answered
+        await csms.call(call.RequestStartTransaction(id_token=TOKEN, remote_start_id=3))
+        await h.until(lambda: h.cycle.state == "CHARGING")
+        # the station sent a call (StatusNotification Occupied) and waits for its answer
+        n = len(csms.received)
+        assert csms.received[-1][1] == "StatusNotification"
+        conn = await connect(h.d.config.daemon.socket_path)
+        reply = await conn.call("estop")
+        assert reply["state"] == "ESTOPPED"
+        assert h.d.safety.latch is not None and h.d.safety.latch.kind == "estop"
+        # the station is still waiting for the CSMS's answer to that call
+        assert len(csms.received) == n and _svc(h).online
+        await conn.close()
+
+
+def test_settings_are_checked(tmp_path: Path) -> None:
+    for bad, key in (({"url": "http://x"}, "url"), ({"ca_file": "/nope.pem"}, "ca_file"),
+                     ({"station_id": "a/b"}, "station_id"), ({"tx_attempts": 0}, "tx_attempts")):
+        data = fast_data(tmp_path)
+        data["ocpp"] = {"url": "ws://127.0.0.1:9/ocpp", "station_id": "ST-1", **bad}
+        with pytest.raises(ConfigError, match=rf"\[ocpp\] {key}"):
+            cfgmod.parse(data, "o.toml")
+
