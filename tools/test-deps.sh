@@ -17,3 +17,9 @@ if ((${#need[@]})); then
   echo "test-deps: apt-get install ${need[*]}"
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
 fi
+
+# the strict CSMS's node packages, as locked in tests/peers/package-lock.json
+if [ ! -d tests/peers/node_modules/ocpp-rpc ]; then
+  echo "test-deps: npm ci in tests/peers"
+  (cd tests/peers && npm ci --no-audit --no-fund --silent)
+fi

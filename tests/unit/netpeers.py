@@ -359,3 +359,80 @@ def _csms_side() -> type:
 
 
 _CsmsSide = _csms_side()
+
+
+# -- the strict independent CSMS: ocpp-rpc on node (tests/peers/csms.js) ---------------------
+PEERS = Path(__file__).resolve().parent.parent / "peers"
+
+
+class StrictCsms:
+    """``node tests/peers/csms.js``: ocpp-rpc's server in strict mode (OCPP 2.0.1 schemas).
+
+    :attr:`received` holds the station's calls as (monotonic time, action, payload), as
+    :class:`Csms` does; :attr:`invalid` every strict-validation failure either way."""
+
+    def __init__(self, password: str = "pw-1") -> None:
+        node = shutil.which("node")
+        if node is None or not (PEERS / "node_modules" / "ocpp-rpc").is_dir():
+            pytest.skip("node or ocpp-rpc missing (tools/test-deps.sh installs them)")
+        self.node = node
+        self.port = free_port()
+        self.password = password
+        self.received: list[tuple[float, str, dict[str, Any]]] = []
+        self.invalid: list[dict[str, Any]] = []
+        self.lines: list[dict[str, Any]] = []
+        self.arrived = asyncio.Event()
+        self.proc: asyncio.subprocess.Process | None = None
+        self._replies: dict[int, asyncio.Future[dict[str, Any]]] = {}
+        self._next = 0
+        self._reader: asyncio.Task[None] | None = None
+
+    url = Csms.url
+    calls = Csms.calls
+    until = Csms.until
+    tls = None
+
+    async def start(self) -> StrictCsms:
+        self.proc = await asyncio.create_subprocess_exec(
+            self.node, str(PEERS / "csms.js"), str(self.port), self.password,
+            stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE, cwd=PEERS)
+        self._reader = asyncio.create_task(self._read())
+        await self.until(lambda: any(x["kind"] == "listening" for x in self.lines), 20)
+        return self
+
+    async def _read(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        async for raw in self.proc.stdout:
+            msg = json.loads(raw)
+            self.lines.append(msg)
+            kind = msg["kind"]
+            if kind == "call":
+                self.received.append((time.monotonic(), msg["method"], msg["params"]))
+            elif kind == "invalid":
+                self.invalid.append(msg)
+            elif kind in ("result", "error") and msg.get("id") in self._replies:
+                self._replies.pop(msg["id"]).set_result(msg)
+            self.arrived.set()
+
+    async def call(self, method: str, params: dict[str, Any]) -> dict[str, Any]:
+        """A call to the station; its result (an error raises AssertionError)."""
+        assert self.proc is not None and self.proc.stdin is not None
+        self._next += 1
+        fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+        self._replies[self._next] = fut
+        self.proc.stdin.write(json.dumps({"id": self._next, "method": method,
+                                          "params": params}).encode() + b"\n")
+        await self.proc.stdin.drain()
+        reply = await asyncio.wait_for(fut, 20)
+        assert reply["kind"] == "result", reply
+        result: dict[str, Any] = reply["result"]
+        return result
+
+    async def stop(self) -> None:
+        if self.proc is not None and self.proc.returncode is None:
+            self.proc.terminate()
+            await asyncio.wait_for(self.proc.wait(), 10)
+        if self._reader is not None:
+            self._reader.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._reader

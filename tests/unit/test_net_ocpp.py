@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 from inproc import DaemonHandle, running
-from netpeers import Csms, make_tls
+from netpeers import Csms, StrictCsms, make_tls
 from ocpp.v201 import call
 from test_cycle import fast_data
 
@@ -371,3 +371,48 @@ def test_settings_are_checked(tmp_path: Path) -> None:
         with pytest.raises(ConfigError, match=rf"\[ocpp\] {key}"):
             cfgmod.parse(data, "o.toml")
 
+
+
+async def test_the_cycle_passes_a_strict_independent_csms(tmp_path: Path) -> None:
+    """ocpp-rpc (node) in strict mode checks every message both ways against the OCPP 2.0.1
+    schemas: the whole remote cycle, and the answers to the CSMS's own calls."""
+    c = await StrictCsms(password="pw-1").start()
+    try:
+        data = _data(tmp_path, c, charge_s=60.0)  # type: ignore[arg-type]
+        async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+            await _booted(c)  # type: ignore[arg-type]
+            res = await c.call("RequestStartTransaction", {
+                "idToken": {"idToken": "TAG-OK", "type": "ISO14443"}, "remoteStartId": 11})
+            assert res["status"] == "Accepted"
+            await c.until(lambda: len(c.calls("TransactionEvent")) >= 3)
+            assert c.calls("Authorize")[0]["idToken"]["idToken"] == "TAG-OK"
+            tx_id = c.calls("TransactionEvent")[0]["transactionInfo"]["transactionId"]
+            got = await c.call("GetVariables", {"getVariableData": [
+                {"component": {"name": "OCPPCommCtrlr"}, "variable": {"name": "HeartbeatInterval"}},
+                {"component": {"name": "Nope"}, "variable": {"name": "X"}}]})
+            assert [g["attributeStatus"] for g in got["getVariableResult"]] == [
+                "Accepted", "UnknownComponent"]
+            put = await c.call("SetVariables", {"setVariableData": [
+                {"component": {"name": "SampledDataCtrlr"},
+                 "variable": {"name": "TxUpdatedInterval"}, "attributeValue": "1"}]})
+            assert put["setVariableResult"][0]["attributeStatus"] == "Accepted"
+            assert (await c.call("Reset", {"type": "Immediate"}))["status"] == "Rejected"
+            trig = await c.call("TriggerMessage", {"requestedMessage": "MeterValues"})
+            assert trig["status"] == "Accepted"
+            await c.until(lambda: bool(c.calls("MeterValues")))
+            stop = await c.call("RequestStopTransaction", {"transactionId": tx_id})
+            assert stop["status"] == "Accepted"
+            await h.until_idle()
+            await c.until(lambda: c.calls("TransactionEvent")[-1]["eventType"] == "Ended")
+            ended = c.calls("TransactionEvent")[-1]
+            assert ended["transactionInfo"]["stoppedReason"] == "Remote"
+            av = await c.call("ChangeAvailability", {"operationalStatus": "Inoperative"})
+            assert av["status"] == "Accepted"
+            await c.until(lambda: _statuses(c)[-1] == "Unavailable")  # type: ignore[arg-type]
+            assert (await c.call("Reset", {"type": "OnIdle"}))["status"] == "Accepted"
+            await c.until(lambda: len(c.calls("BootNotification")) == 2)
+            await c.until(lambda: len(c.calls("Heartbeat")) + len(c.calls("StatusNotification"))
+                          >= 4)
+        assert c.invalid == [], c.invalid
+    finally:
+        await c.stop()
