@@ -116,6 +116,9 @@ class OcppSettings(Settings):
     authorize_remote_start: bool = True
     #: A TransactionEvent the CSMS answers with a CALLERROR this often is dropped.
     tx_attempts: int = Field(default=3, ge=1, le=100)
+    #: Calls of the CSMS handled per second at most (bursts of as many): a CSMS that sends
+    #: more is slowed down (its calls wait to be read), so it never takes the daemon's time.
+    csms_calls_per_s: float = Field(default=20.0, gt=0, le=1000)
 
     @field_validator("url")
     @classmethod
@@ -192,6 +195,19 @@ class _Station(ChargePoint):
     def __init__(self, svc: OcppService, ws: ClientConnection) -> None:
         super().__init__(svc.cfg.station_id, ws, response_timeout=svc.cfg.call_timeout_s)
         self.svc = svc
+        self._next_call = 0.0
+
+    async def route_message(self, raw_msg: str | bytes) -> None:
+        """Throttle the CSMS's calls to ``csms_calls_per_s`` (answers to ours pass at once)."""
+        text = raw_msg.decode(errors="replace") if isinstance(raw_msg, bytes) else raw_msg
+        if text.lstrip("[ \t\r\n").startswith("2"):
+            rate = self.svc.cfg.csms_calls_per_s
+            now = asyncio.get_running_loop().time()
+            t = max(now - 1.0, self._next_call)  # up to one second's worth at once
+            self._next_call = t + 1.0 / rate
+            if t > now:
+                await asyncio.sleep(t - now)
+        await super().route_message(raw_msg)
 
     @on("RequestStartTransaction")
     def _on_start(self, id_token: dict[str, Any], remote_start_id: int,
