@@ -187,10 +187,24 @@ def _die_with_parent() -> None:
 
 
 async def _demo(config_path: str | None, quiet: bool, tmp: str,
-                sim_endpoints: str | None = None) -> int:
+                sim_endpoints: str | None = None, ocpp: bool = False) -> int:
+    cfg = _load_config(config_path).with_overrides(os.path.join(tmp, "rigd.sock"), tmp)
+    if not ocpp:
+        return await _demo_cycle(cfg, tmp, sim_endpoints, None)
+    from rigd.net.csms import DemoCsms
+    from rigd.net.ocpp import OcppSettings
+
+    async with DemoCsms() as csms:
+        print(f"rigd demo: a local CSMS on {csms.url}; the station joins it as DEMO-1")
+        cfg.services["ocpp"] = OcppSettings(url=csms.url, station_id="DEMO-1",
+                                            meter_interval_s=0.5,
+                                            authorize_remote_start=False)
+        return await _demo_cycle(cfg, tmp, sim_endpoints, csms)
+
+
+async def _demo_cycle(cfg: Any, tmp: str, sim_endpoints: str | None, csms: Any) -> int:
     from rigd.daemon import Daemon
 
-    cfg = _load_config(config_path).with_overrides(os.path.join(tmp, "rigd.sock"), tmp)
     where = f"emulators in rigd sim (pid {_sim_pid(sim_endpoints)})" if sim_endpoints else \
         "emulators in-process"
     print(f"rigd demo: daemon on {cfg.path} (every device emulated; {where}), run dir {tmp}")
@@ -207,9 +221,16 @@ async def _demo(config_path: str | None, quiet: bool, tmp: str,
     try:
         async with RigClient(cfg.daemon.socket_path) as c:
             await c.call("subscribe")
-            started = await c.call("start")
+            if csms is None:
+                started = await c.call("start")
+                print(f"cycle {started['cycle']} started")
+            else:
+                async with asyncio.timeout(30.0):
+                    await csms.until(lambda: any(a == "StatusNotification"
+                                                 for a, _ in csms.seen))
+                if await csms.remote_start() != "Accepted":
+                    return EXIT_REFUSED
             t0 = time.monotonic()
-            print(f"cycle {started['cycle']} started")
             while True:
                 ev = await c.next_event(120.0)
                 if ev["event"] == "state":
@@ -223,6 +244,8 @@ async def _demo(config_path: str | None, quiet: bool, tmp: str,
                     print(f"cycle {ev['cycle']} {outcome} in {ev['duration_s']:.2f} s"
                           + (f": {ev['reason']}" if ev.get("reason") else ""))
                     break
+            if csms is not None:
+                await _demo_csms_end(csms)
             hist = await c.call("history", {"limit": 1})
             last = hist["cycles"][0]
             per = ", ".join(f"{k} {v:.2f}" for k, v in last["durations_s"].items())
@@ -239,6 +262,23 @@ async def _demo(config_path: str | None, quiet: bool, tmp: str,
         daemon.request_stop("demo done")
         await task
     return EXIT_OK if outcome == "completed" else EXIT_REFUSED
+
+
+async def _demo_csms_end(csms: Any) -> None:
+    """Wait (10 s at most) for the CSMS to see the transaction's end, if one began, and a
+    StatusNotification after it."""
+    def done() -> bool:
+        actions = [a for a, _ in csms.seen]
+        started = any(p.get("eventType") == "Started" for _, p in csms.seen)
+        ended = any(p.get("eventType") == "Ended" for _, p in csms.seen)
+        return actions[-1:] == ["StatusNotification"] and ended == started
+
+    try:
+        async with asyncio.timeout(10.0):
+            await csms.until(done)
+    except TimeoutError:
+        print("rigd demo: the CSMS did not see the end of the transaction within 10 s",
+              file=sys.stderr)
 
 
 def _sim_pid(path: str | None) -> object:
@@ -269,7 +309,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                     child = SimChild(config or str(cfgmod.embedded_path("sim.toml")), tmp)
                     child.wait_ready()
                 return asyncio.run(_demo(config, args.quiet, tmp,
-                                         child.endpoints if child else None))
+                                         child.endpoints if child else None, args.ocpp))
             finally:
                 if child is not None:
                     code = child.stop()
@@ -355,6 +395,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     d.add_argument("--in-process", action="store_true",
                    help="run the emulators in the daemon's process (default: a rigd sim child)")
     d.add_argument("--verbose", action="store_true", help="debug log, libraries' lines too")
+    d.add_argument("--ocpp", action="store_true",
+                   help="start a local OCPP 2.0.1 CSMS; the cycle is its remote start, and its "
+                   "messages are shown (needs the ocpp extra)")
     sub.add_parser("sim", help="serve a config's emulators and simulated world from this "
                    "process", add_help=False)
     sub.add_parser("localise", help="localise the plate in images", add_help=False)

@@ -90,6 +90,9 @@ CREATE TABLE IF NOT EXISTS outbox (
     acked REAL
 )"""
 
+#: How long a delivered outbox message is kept (s): removed at the next open after that.
+OUTBOX_KEEP_S = 30 * 86400.0
+
 #: Every table of the schema and its columns (how a journal without the id is recognised).
 _TABLES = {
     "meta": {"key", "value"},
@@ -148,6 +151,7 @@ class Journal:
                              self.path, APPLICATION_ID)
             db.execute("PRAGMA synchronous=FULL")
             db.execute(_OUTBOX)
+            self._prune_outbox(db)
         except (sqlite3.DatabaseError, JournalError) as exc:
             if db is not None:
                 db.close()
@@ -161,6 +165,14 @@ class Journal:
             raise JournalError(f"journal {self.path} cannot be used: {exc} (move it away to "
                                "start a new one; it is never replaced automatically)") from None
         self._db = db
+
+    def _prune_outbox(self, db: sqlite3.Connection) -> None:
+        """Delivered messages are kept a while (to read what a peer was sent), then go; a
+        journal that cannot take the delete (a full disk) keeps them."""
+        try:
+            db.execute("DELETE FROM outbox WHERE acked < ?", (time.time() - OUTBOX_KEEP_S,))
+        except sqlite3.Error as exc:
+            log.warning("journal %s: old outbox rows not removed: %s", self.path, exc)
 
     def _identify(self) -> str:
         """``"new"`` (missing or empty), ``"ours"`` (the header's application id) or

@@ -146,7 +146,7 @@ class MqttService(Service):
                 else:
                     sub = EVENT_TOPICS.get(ev.get("event", ""))
                     if sub is None:
-                        continue
+                        continue  # progress: the periodic state carries the latest
                     self.seq += 1
                     self._queue(f"{self.base}/{sub}", _json({"seq": self.seq, **ev}))
                 self._state_due = True

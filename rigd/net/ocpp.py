@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import collections
 import contextlib
 import datetime
 import logging
@@ -299,8 +300,10 @@ class OcppService(Service):
         self._sent_status: str | None = None
         #: Whether a session is up (booted and answering).
         self.online = False
-        #: (monotonic time, action, payload) of every call sent, for tests and the demo.
-        self.sent: list[tuple[float, str, dict[str, Any]]] = []
+        #: (monotonic time, action, payload) of the last 1000 calls sent (for a look in a
+        #: debugger or a test).
+        self.sent: collections.deque[tuple[float, str, dict[str, Any]]] = \
+            collections.deque(maxlen=1000)
         self.triggers = {"BootNotification": self._trigger_boot,
                          "Heartbeat": self._trigger_heartbeat,
                          "StatusNotification": self._trigger_status,
@@ -357,6 +360,9 @@ class OcppService(Service):
             return
         state = ev["state"]
         self._shown = state
+        if (self._remote is not None and self._remote["cycle"] is not None
+                and state in CONNECTOR_STATUS):
+            self._remote = None  # its cycle ended (or stopped) before the plug was seated
         if self.tx is not None and state != "CHARGING":
             if state == "ESTOPPED":
                 await self._end_tx("EmergencyStop", "AbnormalCondition")

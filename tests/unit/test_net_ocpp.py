@@ -147,6 +147,25 @@ async def test_authorize_and_a_completed_charge(csms: Csms, tmp_path: Path) -> N
         assert (await h.last_outcome())["outcome"] == "completed"
 
 
+async def test_a_remote_start_that_never_charged_does_not_block_the_next(
+        csms: Csms, tmp_path: Path) -> None:
+    data = _data(tmp_path, csms)
+    async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+        await _booted(csms)
+        h.pause_at = "LOCALISE"
+        await csms.call(call.RequestStartTransaction(id_token=TOKEN, remote_start_id=1))
+        await asyncio.wait_for(h.paused.wait(), 20)
+        await h.cmd("abort")  # before the plug was seated: no transaction at all
+        h.resume.set()
+        await h.until_idle()
+        await csms.until(lambda: _statuses(csms)[-1] == "Available")
+        assert not _txs(csms)
+        res = await csms.call(call.RequestStartTransaction(id_token=TOKEN, remote_start_id=2))
+        assert res.status == "Accepted"
+        await csms.until(lambda: bool(_txs(csms)) and _txs(csms)[-1]["eventType"] == "Ended")
+        assert _txs(csms)[0]["transactionInfo"]["remoteStartId"] == 2
+
+
 async def test_estop_ends_with_emergency_stop(csms: Csms, tmp_path: Path) -> None:
     data = _data(tmp_path, csms, charge_s=60.0)
     async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
@@ -416,3 +435,17 @@ async def test_the_cycle_passes_a_strict_independent_csms(tmp_path: Path) -> Non
         assert c.invalid == [], c.invalid
     finally:
         await c.stop()
+
+
+def test_demo_ocpp_shows_the_messages_of_one_cycle() -> None:
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "rigd.cli", "demo", "--ocpp", "--in-process"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    lines = out.stdout.splitlines()
+    sent = [ln.split()[2] for ln in lines if ln.startswith("  ocpp → ")]
+    assert sent[0] == "BootNotification" and "RequestStartTransaction" in out.stdout
+    assert sent.count("TransactionEvent") >= 2 and sent[-1] == "StatusNotification"
+    assert "TransactionEvent Ended seqNo" in out.stdout
+    assert "stoppedReason Local" in out.stdout and "cycle 1 completed" in out.stdout
