@@ -221,8 +221,10 @@ class Csms:
     MeterValues; records every call it receives in :attr:`received` as (monotonic time,
     action, payload). ``password``: HTTP Basic is required (a wrong one is HTTP 401, counted in
     :attr:`failed_logins`); ``tls``: wss. ``stall``: set, calls are recorded and never
-    answered. ``refuse``: actions answered with a CALLERROR. ``stop()`` kills it (the
-    connections drop); ``start()`` again serves on the same port with its records kept.
+    answered. ``refuse``: actions answered with a CALLERROR. ``lose_next``: the next call of
+    that action is lost in transit (the connection drops before the CSMS reads it).
+    ``stop()`` kills it (the connections drop); ``start()`` again serves on the same port with
+    its records kept.
     """
 
     def __init__(self, password: str | None = None, tls: Tls | None = None,
@@ -236,6 +238,8 @@ class Csms:
         self.failed_logins = 0
         self.stall = asyncio.Event()
         self.refuse: set[str] = set()
+        #: The next call of this action is lost in transit (not recorded; connection closed).
+        self.lose_next: str | None = None
         self.station: Any = None
         self.server: Any = None
 
@@ -313,6 +317,10 @@ def _csms_side() -> type:
 
         async def route_message(self, raw_msg: str) -> None:
             msg = json.loads(raw_msg)
+            if msg[0] == 2 and msg[2] == self.csms.lose_next:
+                self.csms.lose_next = None  # lost in transit: never seen, the line drops
+                await self._connection.close()
+                return
             if msg[0] == 2:
                 self.csms.received.append((time.monotonic(), msg[2], msg[3]))
                 self.csms.arrived.set()

@@ -229,6 +229,20 @@ async def test_csms_killed_mid_charge_replays_once_in_order(csms: Csms,
         assert await h.d.journal.outbox_pending("ocpp") == []
 
 
+async def test_an_event_lost_in_transit_is_sent_again(csms: Csms, tmp_path: Path) -> None:
+    data = _data(tmp_path, csms, charge_s=60.0)
+    async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+        await _booted(csms)
+        await h.cmd("start")
+        await csms.until(lambda: len(_txs(csms)) >= 2)
+        csms.lose_next = "TransactionEvent"  # one Updated never reaches the CSMS
+        await csms.until(lambda: csms.lose_next is None)
+        await h.cmd("abort")
+        await h.until_idle()
+        await csms.until(lambda: _txs(csms)[-1]["eventType"] == "Ended")
+        _check_sequence(_txs(csms))  # the lost one came again, in its place
+
+
 async def test_rigd_killed_mid_charge_ends_with_power_loss(csms: Csms, tools: Any,
                                                            spawn_daemon: Any,
                                                            short_tmp: Path) -> None:
