@@ -435,13 +435,19 @@ class Journal:
             return [(i, json.loads(b)) for i, b in rows]
         return await self._run(r)
 
+    def _outbox_state(self, channel: str) -> dict[str, Any] | None:
+        row = self._conn().execute("SELECT value FROM meta WHERE key=?",
+                                   (f"outbox:{channel}",)).fetchone()
+        return None if row is None else dict(json.loads(row[0]))
+
     async def outbox_state(self, channel: str) -> dict[str, Any] | None:
         """The state last written with :meth:`outbox_put` (or :meth:`set_outbox_state`)."""
-        def r() -> dict[str, Any] | None:
-            row = self._conn().execute("SELECT value FROM meta WHERE key=?",
-                                       (f"outbox:{channel}",)).fetchone()
-            return None if row is None else dict(json.loads(row[0]))
-        return await self._run(r)
+        return await self._run(lambda: self._outbox_state(channel))
+
+    def outbox_state_sync(self, channel: str) -> dict[str, Any] | None:
+        """:meth:`outbox_state` from outside the event loop's turn (a service being built
+        before the daemon serves: nothing may come in between)."""
+        return self._pool.submit(self._outbox_state, channel).result()
 
     async def set_outbox_state(self, channel: str, state: dict[str, Any]) -> None:
         """Write the channel's state alone."""

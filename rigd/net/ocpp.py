@@ -280,7 +280,11 @@ class OcppService(Service):
         self.authorize_remote_start: bool = settings.authorize_remote_start
         self.security_profile: int = (0 if settings.password is None
                                  else 2 if settings.url.startswith("wss") else 1)
-        self.inoperative = False
+        # read before the daemon takes its first command: a start must not slip in before
+        self.inoperative = bool((host.journal.outbox_state_sync(CHANNEL) or {})
+                                .get("inoperative", False))
+        if self.inoperative:
+            host.block_start(CHANNEL, "the central system set the connector Inoperative")
         #: The open transaction: {"id", "cycle", "seq", "energy_wh", "remote_start_id",
         #: "id_token", "started_remotely"} (also in the journal's ``meta``).
         self.tx: dict[str, Any] | None = None
@@ -319,12 +323,10 @@ class OcppService(Service):
         return {"tx": self.tx, "inoperative": self.inoperative}
 
     async def _restore(self) -> None:
-        """Read the journal's state once: Inoperative stays; a transaction the daemon died in
-        ends with PowerLoss (a service restarted in the same daemon takes it up again)."""
+        """Read the journal's state once (Inoperative was read when built): a transaction the
+        daemon died in ends with PowerLoss (a service restarted in the same daemon takes it
+        up again)."""
         st = await self.host.journal.outbox_state(CHANNEL) or {}
-        self.inoperative = bool(st.get("inoperative", False))
-        if self.inoperative:
-            self.host.block_start(CHANNEL, "the central system set the connector Inoperative")
         status = self.host.status()
         self._shown = status["state"]
         tx = st.get("tx")

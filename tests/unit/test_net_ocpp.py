@@ -199,6 +199,19 @@ async def test_inoperative_refuses_start_from_every_source(csms: Csms, tmp_path:
         await h.until_idle()
 
 
+async def test_inoperative_outlives_a_restart(csms: Csms, tmp_path: Path) -> None:
+    data = _data(tmp_path, csms)
+    async with running(cfgmod.parse(data, "o.toml"), DaemonHandle):
+        await _booted(csms)
+        await csms.call(call.ChangeAvailability(operational_status="Inoperative"))
+        await csms.until(lambda: _statuses(csms)[-1] == "Unavailable")
+    async with running(cfgmod.parse(data, "o.toml"), DaemonHandle) as h:
+        with pytest.raises(CommandError, match="Inoperative"):
+            await h.cmd("start")
+        await csms.until(lambda: len(csms.calls("BootNotification")) == 2)
+        await csms.until(lambda: _statuses(csms)[-1] == "Unavailable")
+
+
 async def test_csms_killed_mid_charge_replays_once_in_order(csms: Csms,
                                                            tmp_path: Path) -> None:
     data = _data(tmp_path, csms, charge_s=60.0)
@@ -244,7 +257,7 @@ async def test_an_event_lost_in_transit_is_sent_again(csms: Csms, tmp_path: Path
 
 
 async def test_rigd_killed_mid_charge_ends_with_power_loss(csms: Csms, tools: Any,
-                                                           spawn_daemon: Any,
+                                                           spawn_daemon: Any, connect: Any,
                                                            short_tmp: Path) -> None:
     ocpp = {"url": csms.url, "station_id": "ST-1", "password": "pw-1",
             "meter_interval_s": 0.2, "local_id_tokens": ["TAG-LOCAL"]}
@@ -268,6 +281,13 @@ async def test_rigd_killed_mid_charge_ends_with_power_loss(csms: Csms, tools: An
     end = txs[-1]
     assert end["transactionInfo"]["stoppedReason"] == "PowerLoss" and end["offline"] is True
     assert len(csms.calls("BootNotification")) == 2
+    conn = await connect(d2.socket)
+    await conn.call("reset")  # held in CHARGING, unlatched: Unavailable
+    await csms.until(lambda: _statuses(csms)[-1] == "Unavailable")
+    await conn.call("abort")  # the undo path home: Occupied, then Available
+    await csms.until(lambda: _statuses(csms)[-2:] == ["Occupied", "Available"], 60)
+    assert len(_txs(csms)) == len(txs)  # the recovery is no transaction
+    await conn.close()
     d2.stop()
 
 
