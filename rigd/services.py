@@ -42,6 +42,8 @@ log = logging.getLogger("rigd.services")
 #: Config table → ``"module:Class"`` of its :class:`Service`.
 SERVICES: dict[str, str] = {
     "web": "rigd.web.service:WebService",
+    "ocpp": "rigd.net.ocpp:OcppService",
+    "mqtt": "rigd.net.mqtt:MqttService",
 }
 
 
@@ -70,6 +72,11 @@ class Host(Protocol):
 
     def last_stop(self) -> StopReport | None:
         """The last stop fan-out (e-stop or fault): when each device acknowledged."""
+        ...
+
+    def block_start(self, source: str, reason: str | None) -> None:
+        """Make ``start`` refused (``unavailable``, naming ``source`` and ``reason``) until
+        called again with ``None``; a running cycle goes on (e.g. OCPP's Inoperative)."""
         ...
 
 

@@ -11,8 +11,18 @@ ldconfig -p | grep -q libusb-1.0.so.0 || need+=(libusb-1.0-0)
 # the web page's browser tests: Playwright drives Debian's chromium (executable_path; no
 # browser download, never `playwright install`)
 [[ -x /usr/bin/chromium ]] || need+=(chromium)
+# the MQTT tests run Debian's broker (tests/helpers/netpeers.py)
+command -v mosquitto >/dev/null || [ -x /usr/sbin/mosquitto ] || need+=(mosquitto)
+# the strict OCPP 2.0.1 central system of the tests is ocpp-rpc on node (tests/peers/)
+command -v npm >/dev/null || need+=(nodejs npm)
 
 if ((${#need[@]})); then
   echo "test-deps: apt-get install ${need[*]}"
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
+fi
+
+# the strict CSMS's node packages, as locked in tests/peers/package-lock.json
+if [ ! -d tests/peers/node_modules/ocpp-rpc ]; then
+  echo "test-deps: npm ci in tests/peers"
+  (cd tests/peers && npm ci --no-audit --no-fund --silent)
 fi
