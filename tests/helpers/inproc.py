@@ -10,14 +10,19 @@ from __future__ import annotations
 
 import asyncio
 import os
+import tomllib
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any, TypeVar
+
+import pytest
 
 from rigd import config as cfgmod
 from rigd import cycle as cy
 from rigd.daemon import Daemon
 from rigd.mocks.devices import MockDevice
+from rigd.mocks.sim import with_mock_devices
 from rigd.mocks.world import World
 from rigd.server import Peer
 
@@ -118,3 +123,47 @@ async def running(config: cfgmod.Config, handle: type[H], ready_s: float = 20.0,
         h.resume.set()
         d.request_stop("test done")
         await asyncio.wait_for(task, stop_s)
+
+
+# -- the all-mock fast ship rig the cycle, latch, fault-matrix and service tests share ----
+def fast_config(tmp: Path, **sim: Any) -> cfgmod.Config:
+    """sim.toml with fast motion and a short charge, private socket and journal."""
+    return cfgmod.parse(fast_data(tmp, **sim), "fast-sim")
+
+
+def fast_data(tmp: Path, **sim: Any) -> dict[str, Any]:
+    """The config table of :func:`fast_config`, for tests that change a key or two."""
+    data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
+    data["daemon"].update(socket_path=str(tmp / "rigd.sock"), state_dir=str(tmp))
+    data["plan"].update(velocity_scale=1.0, acceleration_scale=1.0)
+    data["arm"]["max_velocity_rad_s"] = [6.0] * 6
+    data["cycle"]["steady_window_s"] = 0.1
+    data["sim"]["charge_time_s"] = 0.3
+    data["sim"].update(sim)
+    data["platform"]["drive_speed_m_s"] = 2.0
+    data["platform"]["axis_speed_m_s"] = 0.5
+    # the state machine is under test here, not the drivers or the vision stage: the arm and
+    # gripper are in-process mocks (the Dynamixel path has its own protocol and system tests)
+    # and frames carry truth only
+    data = with_mock_devices(data)
+    data["arm"]["max_velocity_rad_s"] = [6.0] * 6
+    data["servo_drives"]["feed"]["max_speed_m_s"] = 2.0
+    data["linear_axis"]["max_speed_m_s"] = 0.5
+    data["camera"].update(render=False, fps=60.0)
+    data["localiser"] = {"driver": "mock", "timeout_s": 1.0}
+    return data
+
+
+class Rig(DaemonHandle):
+    """The ship rig's daemon, with the check of where a finished cycle leaves it."""
+
+    def assert_home(self) -> None:
+        """The rig is where a finished cycle leaves it: plug stowed in the gripper, all home."""
+        w = self.world
+        assert w.plug_in_gripper(), w.plug
+        assert w.carriage() == pytest.approx(0.0, abs=1e-6)
+        assert not w.charging
+        plan = self.d.config.plan
+        assert plan is not None
+        q = [a.position() for a in w.joints.values()]
+        assert q == pytest.approx(list(plan.home_joints_rad), abs=plan.joint_tolerance_rad)

@@ -25,13 +25,12 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from test_cycle import fast_data
 
 from rigd import config as cfgmod
 from rigd import cycle as cy
 from rigd.errors import CommandError
 from rigd.profiles import ship
-from tests.helpers.inproc import DaemonHandle, running
+from tests.helpers.inproc import DaemonHandle, fast_data, running
 
 KINDS = ("timeout", "disconnect", "error", "stale")
 DEVICES = ("arm", "gripper", "camera", "localiser", "linear_axis", "displacement", "charger",

@@ -13,11 +13,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from test_cycle import fast_data
 
 from rigd import cli_common, journald
 from rigd import config as cfgmod
-from tests.helpers.inproc import DaemonHandle, running
+from tests.helpers.inproc import DaemonHandle, fast_data, running
 
 
 def parse(data: bytes) -> dict[str, str]:

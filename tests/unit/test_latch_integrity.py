@@ -12,13 +12,12 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_cycle import Rig, fast_config, fast_data
 
 from rigd import config as cfgmod
 from rigd import cycle as cy
 from rigd.errors import CommandError, DeviceTimeout
 from rigd.profiles import ship
-from tests.helpers.inproc import running
+from tests.helpers.inproc import Rig, fast_config, fast_data, running
 
 
 @pytest.fixture

@@ -17,12 +17,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_cycle import fast_data
 
 from rigd import config as cfgmod
 from rigd.errors import ConfigError
 from rigd.net.mqtt import MqttService
-from tests.helpers.inproc import DaemonHandle, running
+from tests.helpers.inproc import DaemonHandle, fast_data, running
 from tests.helpers.netpeers import Mosquitto, Watcher, make_tls, watching
 
 FORWARD = ["ACQUIRE", "LOCALISE", "PLAN", "APPROACH", "PLACE", "RELEASE", "RETRACT", "INSERT",

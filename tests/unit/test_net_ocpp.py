@@ -18,12 +18,11 @@ from typing import Any
 
 import pytest
 from ocpp.v201 import call
-from test_cycle import fast_data
 
 from rigd import config as cfgmod
 from rigd.errors import CommandError, ConfigError
 from rigd.net.ocpp import OcppService
-from tests.helpers.inproc import DaemonHandle, running
+from tests.helpers.inproc import DaemonHandle, fast_data, running
 from tests.helpers.netpeers import Csms, StrictCsms, make_tls
 
 TOKEN = {"id_token": "TAG-LOCAL", "type": "ISO14443"}

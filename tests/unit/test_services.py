@@ -13,13 +13,12 @@ from typing import ClassVar
 
 import pytest
 from pydantic import Field
-from test_cycle import fast_data
 
 from rigd import config as cfgmod
 from rigd import services
 from rigd.errors import CommandError, ConfigError
 from rigd.settings import Settings
-from tests.helpers.inproc import DaemonHandle, running
+from tests.helpers.inproc import DaemonHandle, fast_data, running
 
 
 class ToySettings(Settings):

@@ -16,11 +16,10 @@ from typing import Any
 import aiohttp
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
-from test_cycle import fast_data
 
 from rigd import config as cfgmod
 from rigd.web.service import WebService
-from tests.helpers.inproc import DaemonHandle, running
+from tests.helpers.inproc import DaemonHandle, fast_data, running
 
 
 class Web(DaemonHandle):
