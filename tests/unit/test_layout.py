@@ -97,3 +97,19 @@ def test_no_private_name_imported_from_another_module() -> None:
                           for a in node.names
                           if a.name.startswith("_") and not a.name.startswith("__") and not own]
     assert found == []
+
+
+def test_tests_share_code_only_through_the_helpers() -> None:
+    """The one way tests share code: ``tests.helpers`` (and conftest fixtures); a test module
+    never imports another test module or conftest."""
+    found = []
+    for p in sorted((REPO / "tests").rglob("*.py")):
+        for node in ast.walk(ast.parse(p.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            for name in names:
+                last = name.rsplit(".", 1)[-1]
+                if last.startswith("test_") or last == "conftest" or name in {"inproc",
+                                                                                "netpeers"}:
+                    found.append(f"{p.relative_to(REPO)}:{node.lineno}: {name}")
+    assert found == []

@@ -18,11 +18,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from test_web_metrics import Web, web_data
-from test_web_page import HASH, PASSWORD
 
 from rigd import config as cfgmod
 from tests.helpers.inproc import running
+from tests.helpers.web import HASH, PASSWORD, Web, web_data
 
 playwright_api = pytest.importorskip("playwright.async_api")
 

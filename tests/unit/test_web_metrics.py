@@ -8,38 +8,16 @@ stop's acknowledgement time.
 
 from __future__ import annotations
 
-import asyncio
 from collections.abc import AsyncIterator
 from pathlib import Path
-from typing import Any
 
 import aiohttp
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from rigd import config as cfgmod
-from rigd.web.service import WebService
-from tests.helpers.inproc import DaemonHandle, fast_data, running
-
-
-class Web(DaemonHandle):
-    """A daemon with its web service."""
-
-    @property
-    def web(self) -> WebService:
-        svc = self.d.services[0]
-        assert isinstance(svc, WebService)
-        return svc
-
-    async def serving(self) -> str:
-        await asyncio.wait_for(self.web.serving.wait(), 10)
-        return self.web.url
-
-
-def web_data(tmp_path: Path, **web: Any) -> dict[str, Any]:
-    data = fast_data(tmp_path)
-    data["web"] = {"port": 0, **web}
-    return data
+from tests.helpers.inproc import running
+from tests.helpers.web import Web, web_data
 
 
 @pytest.fixture

@@ -13,16 +13,13 @@ import aiohttp
 import cv2
 import numpy as np
 import pytest
-from test_web_metrics import Web, web_data
 
 from rigd import config as cfgmod
 from rigd.client import RigClient
 from rigd.errors import ConfigError
 from rigd.web import auth, plots
 from tests.helpers.inproc import running
-
-PASSWORD = "correct horse"
-HASH = auth.hash_password(PASSWORD, iterations=1000)
+from tests.helpers.web import HASH, PASSWORD, Web, web_data
 
 
 def session() -> aiohttp.ClientSession:

@@ -1,0 +1,36 @@
+"""What the [web] service's tests share: a daemon handle with its web service, the config
+table with ``[web]`` on a free port, and a login password with its hash."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any
+
+from rigd.web import auth
+from rigd.web.service import WebService
+from tests.helpers.inproc import DaemonHandle, fast_data
+
+PASSWORD = "correct horse"
+HASH = auth.hash_password(PASSWORD, iterations=1000)
+
+
+class Web(DaemonHandle):
+    """A daemon with its web service."""
+
+    @property
+    def web(self) -> WebService:
+        svc = self.d.services[0]
+        assert isinstance(svc, WebService)
+        return svc
+
+    async def serving(self) -> str:
+        await asyncio.wait_for(self.web.serving.wait(), 10)
+        return self.web.url
+
+
+def web_data(tmp_path: Path, **web: Any) -> dict[str, Any]:
+    """The fast all-mock config table with a ``[web]`` table (port 0: any free one)."""
+    data = fast_data(tmp_path)
+    data["web"] = {"port": 0, **web}
+    return data
