@@ -47,6 +47,11 @@ async def serve(config_path: str, endpoints_path: str, stop: asyncio.Event | Non
     cfg = cfgmod.load(config_path)
     if cfg.sim is None:
         raise ConfigError(f"{cfg.path}: no [sim] table: nothing to simulate")
+    # The emulators' threads (the Dynamixel pty servers, the CAN transport) wait on I/O and
+    # then need the GIL back from the loop (the world, the Modbus servers): with Python's 5 ms
+    # switch interval a reply to the daemon could wait up to 5 ms per hand-over; the daemon's
+    # own interval applies here as in ``rigd run``.
+    sys.setswitchinterval(cfg.daemon.gil_switch_interval_s)
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):

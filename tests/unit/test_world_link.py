@@ -133,3 +133,31 @@ def test_endpoints_file_round_trip_and_refusals(short_tmp: Path) -> None:
     write_endpoints(p, {**doc, "pid": 2 ** 22 + 12345})  # above pid_max: never a process
     with pytest.raises(ConfigError, match="is not running"):
         load_endpoints(p)
+
+
+async def test_rigd_sim_applies_the_daemons_gil_switch_interval(short_tmp: Path) -> None:
+    # The emulators' reply threads share the sim process's GIL with its loop: Python's 5 ms
+    # default would hold each reply up to 5 ms (issue 12's e-stop p99).
+    import sys
+
+    from rigd import config as cfgmod
+    from rigd.mocks.sim_process import serve
+
+    cfg_path = str(cfgmod.embedded_path("sim.toml"))
+    want = cfgmod.load(cfg_path).daemon.gil_switch_interval_s
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(0.005)
+    stop = asyncio.Event()
+    endpoints = short_tmp / "ep.json"
+    task = asyncio.ensure_future(serve(cfg_path, str(endpoints), stop))
+    try:
+        async with asyncio.timeout(30):
+            while not endpoints.exists():
+                assert not task.done(), task.result()
+                await asyncio.sleep(0.05)
+        assert sys.getswitchinterval() == pytest.approx(want)
+        assert want < 0.005
+    finally:
+        stop.set()
+        await asyncio.wait_for(task, 30)
+        sys.setswitchinterval(before)
