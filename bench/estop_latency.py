@@ -112,12 +112,16 @@ async def rounds(sock: str, n: int
     reader, writer = await asyncio.open_unix_connection(sock, limit=1 << 20)
     async with RigClient(sock) as c:
         for i in range(n):
-            st = await wait_state(c, {"IDLE", "FAULT"})
-            if st == "FAULT":  # a device fault latched during the undo path
-                faults.append((await c.call("status"))["latched"]["reason"])
-                if (await reset(c, refused)).get("held"):
-                    await c.call("abort")
-                await wait_state(c, {"IDLE"})
+            try:
+                st = await wait_state(c, {"IDLE", "FAULT"})
+                if st == "FAULT":  # a device fault latched during the undo path
+                    faults.append((await c.call("status"))["latched"]["reason"])
+                    if (await reset(c, refused)).get("held"):
+                        await c.call("abort")
+                    await wait_state(c, {"IDLE"})
+            except TimeoutError as exc:  # counted, not fatal: the round is skipped
+                faults.append(f"no IDLE after reset: {exc}")
+                continue
             try:
                 await c.call("start")
             except CommandError as exc:  # counted, not fatal: a device may answer late
