@@ -233,8 +233,8 @@ class ThreadedCamera(dev.Camera):
                     self._report("disconnect", f"reopen failed: {exc.reason}")
                     continue
                 except Exception as exc:  # any other failure to reopen is a disconnect too
-                    self._set_error(Disconnected(self.name, f"reopen failed: {exc}"))
                     self._report("disconnect", f"reopen failed: {type(exc).__name__}: {exc}")
+                    self._set_error(Disconnected(self.name, f"reopen failed: {exc}"))
                     continue
                 self.reopens += 1
                 self._last_frame_mono = time.monotonic()
@@ -249,20 +249,22 @@ class ThreadedCamera(dev.Camera):
             try:
                 raw = src.read(s.poll_s)
             except StreamEnded as exc:
-                self._set_error(Disconnected(self.name, f"end of stream: {exc}"))
+                # the event is recorded before the error is visible: a caller that sees the
+                # error finds its event in ``events``
                 self._report("ended", str(exc))
+                self._set_error(Disconnected(self.name, f"end of stream: {exc}"))
                 self._close_source(src)
                 src = None
                 break
             except Disconnected as exc:
-                self._set_error(exc)
                 self._report("disconnect", exc.reason)
+                self._set_error(exc)
                 self._close_source(src)
                 src = None
                 continue
             except Exception as exc:  # an SDK error we cannot classify: treat as a disconnect
-                self._set_error(Disconnected(self.name, f"{type(exc).__name__}: {exc}"))
                 self._report("disconnect", f"{type(exc).__name__}: {exc}")
+                self._set_error(Disconnected(self.name, f"{type(exc).__name__}: {exc}"))
                 self._close_source(src)
                 src = None
                 continue
