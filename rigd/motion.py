@@ -1,0 +1,413 @@
+"""The plate-motion estimator: where the berthed ship's plate is, how fast it moves, and
+where it will be a moment from now.
+
+Every localised pose (``PoseEstimate.t`` is the exposure time) becomes a 6-vector: the plate
+origin in the camera frame (m) and the rotation vector of its attitude about a reference
+attitude (rad; the first accepted pose, so the rotation stays small and the six degrees of
+freedom are filtered one by one). Each degree of freedom has a filter of the kind ``model``
+names:
+
+``cv``    a constant-velocity Kalman filter (white-acceleration process noise);
+``ca``    a constant-acceleration Kalman filter (white-jerk process noise);
+``sine``  the ``ca`` filter until the history spans ``sine_min_span_s``, then a least-squares
+          fit of an offset, a drift and one or two sinusoids whose periods are searched on a
+          grid in ``[sine_period_min_s, sine_period_max_s]``; the prediction's sigma comes
+          from the fit's residual and its covariance.
+
+``bench/motion_estimator.py`` measures the three (and "hold the last pose") on the same
+synthetic seas; the default ``sine`` is the one it chose (see DESIGN.md, "Ship motion").
+
+Outliers are rejected by a Mahalanobis gate on the innovation of the ``ca``/``cv`` filter
+(chi-square with 6 degrees of freedom, ``gate_chi2``) and counted; ``max_rejections`` in a row
+mean the plate really moved (a re-detection, a jolt): the filter starts again from the new
+pose. Nothing here knows about devices or the cycle (numpy and scipy only); nothing raises
+except ValueError for a malformed pose.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field
+from scipy.spatial.transform import Rotation
+
+from rigd.settings import Settings
+
+FloatArray = np.ndarray
+
+
+class EstimatorSettings(Settings):
+    """``[motion.estimator]``: how the plate's motion is estimated from localised poses."""
+
+    model: Literal["cv", "ca", "sine"] = "sine"
+    #: Standard deviation of one localised pose (m, rad): the filters' measurement noise.
+    measurement_noise_m: float = Field(default=0.0003, gt=0, le=0.1)
+    measurement_noise_rad: float = Field(default=0.001, gt=0, le=0.5)
+    #: Spectral density of the process noise: of the acceleration (``cv``, m²/s³, rad²/s³)
+    #: or of the jerk (``ca``, m²/s⁵, rad²/s⁵). Sized for ±50 mm heave at a 6 s period.
+    process_noise_m: float = Field(default=0.001, gt=0, le=100)
+    process_noise_rad: float = Field(default=0.00003, gt=0, le=100)
+    #: Innovation gate (chi-square, 6 degrees of freedom; 22.46 is p = 0.001).
+    gate_chi2: float = Field(default=22.46, gt=0)
+    #: Rejections in a row after which the filter restarts from the newest pose.
+    max_rejections: int = Field(default=5, ge=1, le=1000)
+    #: History kept for the amplitude and the sinusoid fit (s).
+    window_s: float = Field(default=16.0, gt=0, le=600)
+    #: ``sine``: history span before the fit replaces the filter's prediction, period grid.
+    sine_min_span_s: float = Field(default=8.0, gt=0, le=600)
+    sine_period_min_s: float = Field(default=3.0, gt=0, le=600)
+    sine_period_max_s: float = Field(default=20.0, gt=0, le=600)
+    sine_components: int = Field(default=2, ge=1, le=3)
+    #: ``sine``: how often the periods are searched again (s; the coefficients are fitted
+    #: at every pose), and the residual (× the measurement noise) above which the fit is
+    #: not trusted and the Kalman filter predicts instead.
+    sine_refit_s: float = Field(default=1.0, gt=0, le=600)
+    sine_max_rms_ratio: float = Field(default=2.0, gt=0, le=100)
+    #: Poses before an estimate may be called good enough to plan on.
+    min_samples: int = Field(default=6, ge=2, le=10000)
+
+
+@dataclass(frozen=True)
+class MotionState:
+    """The estimate at time ``t``: pose, 6-vector, its velocity and sigma (m, rad, per s)."""
+
+    t: float
+    T: FloatArray
+    x: FloatArray
+    v: FloatArray
+    sigma: FloatArray
+
+    @property
+    def sigma_m(self) -> float:
+        """Translation sigma (m, the norm over x, y, z)."""
+        return float(np.linalg.norm(self.sigma[:3]))
+
+    @property
+    def sigma_rad(self) -> float:
+        """Rotation sigma (rad, the norm over the rotation vector)."""
+        return float(np.linalg.norm(self.sigma[3:]))
+
+    @property
+    def speed_m_s(self) -> float:
+        """Speed of the plate origin (m/s)."""
+        return float(np.linalg.norm(self.v[:3]))
+
+    @property
+    def rate_rad_s(self) -> float:
+        """Angular rate (rad/s)."""
+        return float(np.linalg.norm(self.v[3:]))
+
+
+def _transition(order: int, dt: float) -> FloatArray:
+    F = np.eye(order)
+    F[0, 1] = dt
+    if order == 3:
+        F[0, 2] = dt * dt / 2
+        F[1, 2] = dt
+    return F
+
+
+def _process(order: int, dt: float) -> FloatArray:
+    """Discrete process noise of a unit-density white noise on the highest derivative."""
+    if order == 2:
+        return np.array([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]])
+    return np.array([[dt ** 5 / 20, dt ** 4 / 8, dt ** 3 / 6],
+                     [dt ** 4 / 8, dt ** 3 / 3, dt ** 2 / 2],
+                     [dt ** 3 / 6, dt ** 2 / 2, dt]])
+
+
+class Kalman:
+    """Six independent polynomial Kalman filters (order 2: position and velocity; 3: and
+    acceleration), one per degree of freedom, vectorised."""
+
+    def __init__(self, order: int, q: FloatArray, r: FloatArray) -> None:
+        self.order = order
+        self.q = np.asarray(q, dtype=np.float64)
+        self.r = np.asarray(r, dtype=np.float64)
+        self.X = np.zeros((6, order))
+        self.P = np.zeros((6, order, order))
+        self.t: float | None = None
+
+    def reset(self, t: float, z: FloatArray) -> None:
+        """Start from measurement ``z`` at ``t``: velocity (and acceleration) unknown."""
+        self.t = t
+        self.X = np.zeros((6, self.order))
+        self.X[:, 0] = z
+        # prior sigma of the rates: a berthed ship's (m/s, m/s²; rad/s, rad/s²)
+        prior = (np.array([0.0, 0.25, 0.05][: self.order]),
+                 np.array([0.0, 0.05, 0.01][: self.order]))
+        self.P = np.zeros((6, self.order, self.order))
+        for i in range(6):
+            big = prior[0] if i < 3 else prior[1]
+            self.P[i] = np.diag(np.concatenate(([self.r[i]], big[1:] ** 2)))
+
+    def propagated(self, t: float) -> tuple[FloatArray, FloatArray]:
+        """State and covariance propagated to ``t`` (no update)."""
+        assert self.t is not None
+        dt = t - self.t
+        F = _transition(self.order, dt)
+        X = self.X @ F.T
+        Qu = _process(self.order, abs(dt))
+        P = F @ self.P @ F.T + self.q[:, None, None] * Qu
+        return X, P
+
+    def innovation(self, t: float, z: FloatArray) -> tuple[FloatArray, FloatArray, float]:
+        """Propagated state, covariance and the squared Mahalanobis distance of ``z``."""
+        X, P = self.propagated(t)
+        S = P[:, 0, 0] + self.r
+        y = z - X[:, 0]
+        return X, P, float(np.sum(y * y / S))
+
+    def update(self, t: float, z: FloatArray, X: FloatArray, P: FloatArray) -> None:
+        """Fold ``z`` at ``t`` into the propagated ``X``, ``P``."""
+        S = P[:, 0, 0] + self.r
+        K = P[:, :, 0] / S[:, None]
+        y = z - X[:, 0]
+        self.X = X + K * y[:, None]
+        self.P = P - K[:, :, None] * P[:, 0, :][:, None, :]
+        self.t = t
+
+    def state(self, t: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Position, velocity and position sigma of each degree of freedom at ``t``."""
+        X, P = self.propagated(t)
+        return X[:, 0], X[:, 1], np.sqrt(np.maximum(P[:, 0, 0], 0.0))
+
+
+def _design(t: FloatArray, periods: list[float]) -> FloatArray:
+    cols = [np.ones_like(t), t]
+    for p in periods:
+        w = 2 * math.pi / p
+        cols += [np.sin(w * t), np.cos(w * t)]
+    return np.stack(cols, axis=1)
+
+
+@dataclass(frozen=True)
+class SineFit:
+    """One degree of freedom fitted as offset + drift + sinusoids (times from ``t0``)."""
+
+    t0: float
+    periods: list[float]
+    coef: FloatArray
+    cov: FloatArray
+    rms: float
+
+    def at(self, t: float) -> tuple[float, float, float]:
+        """Value, rate and sigma of the fit at ``t``."""
+        s = t - self.t0
+        a = _design(np.array([s]), self.periods)[0]
+        da = np.zeros_like(a)
+        da[1] = 1.0
+        for k, p in enumerate(self.periods):
+            w = 2 * math.pi / p
+            da[2 + 2 * k] = w * math.cos(w * s)
+            da[3 + 2 * k] = -w * math.sin(w * s)
+        var = float(a @ self.cov @ a)
+        return float(a @ self.coef), float(da @ self.coef), math.sqrt(max(var, 0.0))
+
+
+def _residual(s: FloatArray, z: FloatArray, periods: list[float]) -> float:
+    A = _design(s, periods)
+    coef, *_ = np.linalg.lstsq(A, z, rcond=None)
+    return float(np.sum((A @ coef - z) ** 2))
+
+
+def search_periods(t: FloatArray, z: FloatArray, components: int, pmin: float,
+                   pmax: float) -> list[float]:
+    """Periods of ``components`` sinusoids in ``z(t)``, one at a time: the best of a
+    log-spaced grid (32 steps), refined by a bounded scalar search around it."""
+    from scipy.optimize import minimize_scalar
+
+    s = t - t[-1]
+    grid = np.geomspace(pmin, pmax, 32)
+    step = float(grid[1] / grid[0])
+    periods: list[float] = []
+    for _ in range(components):
+        free = [float(p) for p in grid if all(abs(p - q) / q >= 0.15 for q in periods)]
+        if not free:
+            break
+        best = min(free, key=lambda p: _residual(s, z, [*periods, p]))
+        res = minimize_scalar(lambda p: _residual(s, z, [*periods, float(p)]),
+                              bounds=(best / step, best * step), method="bounded",
+                              options={"xatol": 1e-4 * best})
+        periods.append(float(res.x))
+    return periods
+
+
+def fit_sines(t: FloatArray, z: FloatArray, periods: list[float], noise: float) -> SineFit:
+    """Least-squares offset + drift + sinusoids of the given ``periods`` (times from the
+    newest sample), with the coefficients' covariance from the residual."""
+    t0 = float(t[-1])
+    A = _design(t - t0, periods)
+    coef, *_ = np.linalg.lstsq(A, z, rcond=None)
+    resid = z - A @ coef
+    dof = max(1, len(z) - A.shape[1])
+    rms = max(math.sqrt(float(resid @ resid) / dof), noise)
+    cov = rms ** 2 * np.linalg.pinv(A.T @ A)
+    return SineFit(t0, periods, coef, cov, rms)
+
+
+class MotionEstimator:
+    """The plate's motion from its localised poses (see the module docstring)."""
+
+    def __init__(self, settings: EstimatorSettings | None = None) -> None:
+        self.s = settings or EstimatorSettings()
+        s = self.s
+        r = np.array([s.measurement_noise_m] * 3 + [s.measurement_noise_rad] * 3) ** 2
+        q = np.array([s.process_noise_m] * 3 + [s.process_noise_rad] * 3)
+        self.kf = Kalman(2 if s.model == "cv" else 3, q, r)
+        self.R_ref: Rotation | None = None
+        self.history: deque[tuple[float, FloatArray]] = deque()
+        self.accepted = 0
+        self.rejected = 0
+        self.restarts = 0
+        self._in_a_row = 0
+        self._fits: list[SineFit] | None = None
+        self._fit_n = -1
+        self._periods: list[list[float]] | None = None
+        self._periods_t = 0.0
+
+    # -- input ----------------------------------------------------------------------------
+    def vector(self, T: FloatArray) -> FloatArray:
+        """The 6-vector of pose ``T`` (translation, rotation vector about the reference)."""
+        T = np.asarray(T, dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError(f"a plate pose must be a finite 4×4 matrix (got shape {T.shape})")
+        R = Rotation.from_matrix(T[:3, :3])
+        if self.R_ref is None:
+            self.R_ref = R
+        return np.concatenate([T[:3, 3], (self.R_ref.inv() * R).as_rotvec()])
+
+    def pose(self, x: FloatArray) -> FloatArray:
+        """The 4×4 pose of 6-vector ``x``."""
+        assert self.R_ref is not None
+        T = np.eye(4)
+        T[:3, :3] = (self.R_ref * Rotation.from_rotvec(x[3:])).as_matrix()
+        T[:3, 3] = x[:3]
+        return T
+
+    def update(self, t: float, T: FloatArray) -> bool:
+        """Fold the pose ``T`` seen at exposure time ``t`` in. Returns False for a pose
+        rejected by the gate (counted in ``rejected``) or older than the newest."""
+        z = self.vector(T)
+        if self.kf.t is None:
+            self._restart(t, z)
+            return True
+        if t <= self.kf.t:
+            return False
+        X, P, d2 = self.kf.innovation(t, z)
+        if d2 > self.s.gate_chi2:
+            self.rejected += 1
+            self._in_a_row += 1
+            if self._in_a_row >= self.s.max_rejections:
+                self.restarts += 1
+                self._restart(t, z)
+                return True
+            return False
+        self._in_a_row = 0
+        self.kf.update(t, z, X, P)
+        self._keep(t, z)
+        return True
+
+    def _restart(self, t: float, z: FloatArray) -> None:
+        self.kf.reset(t, z)
+        self.history.clear()
+        self._in_a_row = 0
+        self._fits = None
+        self._periods = None
+        self._keep(t, z)
+
+    def _keep(self, t: float, z: FloatArray) -> None:
+        self.accepted += 1
+        self.history.append((t, z))
+        while self.history and t - self.history[0][0] > self.s.window_s:
+            self.history.popleft()
+
+    # -- output ---------------------------------------------------------------------------
+    @property
+    def ready(self) -> bool:
+        """Whether any pose has been accepted."""
+        return self.kf.t is not None
+
+    @property
+    def t_last(self) -> float | None:
+        """Exposure time of the newest accepted pose."""
+        return self.kf.t
+
+    @property
+    def span_s(self) -> float:
+        """Time covered by the kept history (s)."""
+        return self.history[-1][0] - self.history[0][0] if len(self.history) > 1 else 0.0
+
+    def _sine(self) -> list[SineFit] | None:
+        """The sinusoid fits, or None (not the ``sine`` model, too short a history, or a fit
+        whose residual the measurement noise does not explain: the Kalman filter predicts)."""
+        s = self.s
+        if s.model != "sine" or self.span_s < s.sine_min_span_s:
+            return None
+        if self._fit_n != self.accepted:
+            t = np.array([h[0] for h in self.history])
+            Z = np.array([h[1] for h in self.history])
+            noise = [s.measurement_noise_m] * 3 + [s.measurement_noise_rad] * 3
+            if self._periods is None or t[-1] - self._periods_t >= s.sine_refit_s:
+                self._periods = [search_periods(t, Z[:, i], s.sine_components,
+                                                s.sine_period_min_s, s.sine_period_max_s)
+                                 for i in range(6)]
+                self._periods_t = float(t[-1])
+            fits = [fit_sines(t, Z[:, i], self._periods[i], noise[i]) for i in range(6)]
+            good = all(f.rms <= s.sine_max_rms_ratio * n for f, n in zip(fits, noise,
+                                                                         strict=True))
+            self._fits = fits if good else None
+            self._fit_n = self.accepted
+        return self._fits
+
+    def predict(self, t: float) -> MotionState:
+        """The estimate at ``t`` (past or future). Needs :attr:`ready`."""
+        if not self.ready:
+            raise ValueError("no plate pose estimated yet")
+        fits = self._sine()
+        if fits is not None:
+            vals = np.array([f.at(t) for f in fits])
+            x, v, sig = vals[:, 0], vals[:, 1], vals[:, 2]
+        else:
+            x, v, sig = self.kf.state(t)
+        return MotionState(t, self.pose(x), x, v, sig)
+
+    def good_enough(self, t: float, max_sigma_m: float, max_sigma_rad: float) -> bool:
+        """Whether the prediction at ``t`` is good enough to plan on: enough poses, and its
+        translation and rotation sigma within the bounds."""
+        if not self.ready or len(self.history) < self.s.min_samples:
+            return False
+        p = self.predict(t)
+        return p.sigma_m <= max_sigma_m and p.sigma_rad <= max_sigma_rad
+
+    def amplitude(self) -> tuple[float, float]:
+        """Half the peak-to-peak excursion seen over the history: the largest of the three
+        translations (m) and of the three rotations (rad)."""
+        if len(self.history) < 2:
+            return 0.0, 0.0
+        Z = np.array([h[1] for h in self.history])
+        half = (Z.max(axis=0) - Z.min(axis=0)) / 2
+        return float(half[:3].max()), float(half[3:].max())
+
+    def summary(self, t: float) -> dict[str, Any]:
+        """The estimate as ``status`` and the journal carry it (mm, deg, s)."""
+        if not self.ready:
+            return {"model": self.s.model, "poses": 0}
+        p = self.predict(t)
+        amp_m, amp_rad = self.amplitude()
+        assert self.t_last is not None
+        return {"model": self.s.model, "poses": self.accepted, "rejected": self.rejected,
+                "restarts": self.restarts, "age_s": round(t - self.t_last, 3),
+                "span_s": round(self.span_s, 2),
+                "xyz_mm": [round(float(a) * 1e3, 2) for a in p.x[:3]],
+                "rot_deg": [round(math.degrees(float(a)), 3) for a in p.x[3:]],
+                "speed_mm_s": round(p.speed_m_s * 1e3, 2),
+                "rate_deg_s": round(math.degrees(p.rate_rad_s), 3),
+                "amplitude_mm": round(amp_m * 1e3, 2),
+                "amplitude_deg": round(math.degrees(amp_rad), 3),
+                "sigma_mm": round(p.sigma_m * 1e3, 3),
+                "sigma_deg": round(math.degrees(p.sigma_rad), 4)}

@@ -1,0 +1,127 @@
+"""The plate-motion estimator on known motion: prediction error against the truth."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from rigd.motion import EstimatorSettings, MotionEstimator
+
+FPS = 15.0
+
+
+def pose(z: float, roll: float = 0.0, x: float = 0.0) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("x", roll).as_matrix()
+    T[:3, 3] = (x, 0.0, 1.0 + z)
+    return T
+
+
+def sea(t: float) -> tuple[float, float]:
+    """Heave ±50 mm at 7 s, roll ±1° at 9 s."""
+    return 0.05 * math.sin(2 * math.pi * t / 7.0 + 0.4), math.radians(1) * math.sin(
+        2 * math.pi * t / 9.0)
+
+
+def feed(est: MotionEstimator, seconds: float, rng: np.random.Generator,
+         f=sea, t0: float = 0.0) -> float:
+    t = t0
+    while t < t0 + seconds:
+        z, r = f(t)
+        T = pose(z, r)
+        T[:3, 3] += rng.normal(0, 0.0002, 3)
+        est.update(t, T)
+        t += 1 / FPS
+    return t
+
+
+def prediction_errors(model: str, ahead: float) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(3)
+    est = MotionEstimator(EstimatorSettings(model=model))
+    t = feed(est, 10.0, rng)
+    errs, hold = [], []
+    for _ in range(60):
+        t = feed(est, 1 / FPS, rng, t0=t)
+        z, r = sea(t + ahead)
+        p = est.predict(t + ahead)
+        errs.append(np.linalg.norm(p.T[:3, 3] - pose(z, r)[:3, 3]))
+        z0, r0 = sea(t)
+        hold.append(np.linalg.norm(pose(z0, r0)[:3, 3] - pose(z, r)[:3, 3]))
+    return np.array(errs), np.array(hold)
+
+
+@pytest.mark.parametrize(("model", "bound_mm"), [("sine", 0.4), ("ca", 3.0), ("cv", 4.5)])
+def test_prediction_error_on_a_sinusoidal_sea(model: str, bound_mm: float) -> None:
+    errs, hold = prediction_errors(model, 0.2)
+    assert np.percentile(errs, 95) * 1e3 < bound_mm
+    assert np.median(errs) < 0.5 * np.median(hold)  # far better than holding the last pose
+
+
+def test_sine_fit_beats_the_kalman_filter_on_a_regular_sea() -> None:
+    sine, _ = prediction_errors("sine", 0.3)
+    ca, _ = prediction_errors("ca", 0.3)
+    assert np.median(sine) < 0.5 * np.median(ca)
+
+
+def test_velocity_and_sigma() -> None:
+    rng = np.random.default_rng(1)
+    est = MotionEstimator(EstimatorSettings(model="ca"))
+    t = feed(est, 3.0, rng)
+    p = est.predict(t)
+    true_vz = 0.05 * 2 * math.pi / 7.0 * math.cos(2 * math.pi * t / 7.0 + 0.4)
+    assert p.v[2] == pytest.approx(true_vz, abs=0.004)
+    assert 0 < p.sigma_m < 0.001
+    assert est.predict(t + 1.0).sigma_m > p.sigma_m  # further ahead, less sure
+
+
+def test_outliers_are_rejected_and_counted() -> None:
+    rng = np.random.default_rng(2)
+    est = MotionEstimator(EstimatorSettings(model="ca"))
+    t = feed(est, 3.0, rng)
+    for k in range(4):
+        z, r = sea(t)
+        assert not est.update(t, pose(z + 0.02 * (-1) ** k, r))  # a 20 mm jump: refused
+        t = feed(est, 0.5, rng, t0=t + 1 / FPS)
+    assert est.rejected == 4
+    assert est.restarts == 0
+    z, r = sea(t + 0.1)
+    assert np.linalg.norm(est.predict(t + 0.1).T[:3, 3] - pose(z, r)[:3, 3]) < 0.002
+
+
+def test_a_real_move_restarts_the_filter_and_is_tracked() -> None:
+    """The plate is re-seated 30 mm over (a loading jolt): after ``max_rejections`` poses in
+    a row the filter starts again there, and follows the new place and a slow drift."""
+    rng = np.random.default_rng(4)
+    est = MotionEstimator(EstimatorSettings(model="sine", max_rejections=3))
+
+    def moved(t: float) -> tuple[float, float]:
+        return 0.03 + 0.002 * t, 0.0
+
+    t = feed(est, 2.0, rng, f=lambda t: (0.0, 0.0))
+    t = feed(est, 10.0, rng, f=moved, t0=t)
+    assert est.restarts == 1
+    p = est.predict(t)
+    assert p.x[2] == pytest.approx(1.0 + moved(t)[0], abs=0.001)
+    assert p.v[2] == pytest.approx(0.002, abs=0.0005)
+
+
+def test_good_enough_to_plan_on() -> None:
+    rng = np.random.default_rng(5)
+    est = MotionEstimator(EstimatorSettings(model="ca", min_samples=6))
+    assert not est.good_enough(0.0, 0.001, 0.01)
+    est.update(0.0, pose(0.0))
+    assert not est.good_enough(0.3, 0.001, 0.01)  # one pose: no velocity yet
+    t = feed(est, 2.0, rng, t0=1 / FPS)
+    assert est.good_enough(t + 0.3, 0.005, 0.01)
+    assert not est.good_enough(t + 0.3, 1e-6, 0.01)  # a bound tighter than the noise
+
+
+def test_malformed_pose_is_refused() -> None:
+    est = MotionEstimator()
+    with pytest.raises(ValueError, match="4×4"):
+        est.update(0.0, np.eye(3))
+    with pytest.raises(ValueError, match="no plate pose"):
+        est.predict(0.0)
