@@ -221,6 +221,9 @@ class Config:
     raw: dict[str, Any]
     #: ``[ugv]`` (rigd.ugv.UgvSettings) for the ugv profile, else None.
     ugv: Any = None
+    #: ``[motion]`` (rigd.tracking.MotionSettings): the plate-motion estimator, tracking and
+    #: operating envelope (defaults when the table is absent).
+    motion: Any = None
 
     def with_overrides(self, socket_path: str | None = None,
                        state_dir: str | None = None) -> Config:
@@ -280,7 +283,8 @@ def _device(path: str, section: str, family: str, table: Any) -> DeviceSpec:
 
 def parse(data: dict[str, Any], path: str = "<config>") -> Config:
     """Validate a decoded TOML document. Raises ConfigError naming the key."""
-    known = {"daemon", "server", "cycle", "plan", "platform", "sim", "ugv", *SINGLE_DEVICES,
+    known = {"daemon", "server", "cycle", "plan", "platform", "sim", "ugv", "motion",
+             *SINGLE_DEVICES,
              *MULTI_DEVICES}
     for key in data:
         if key not in known:
@@ -307,6 +311,7 @@ def parse(data: dict[str, Any], path: str = "<config>") -> Config:
         devices=devices,
         raw=data,
         ugv=_ugv(data, path),
+        motion=_motion(data, path),
     )
     _cross_check(cfg)
     return cfg
@@ -319,6 +324,13 @@ def _ugv(data: dict[str, Any], path: str) -> Any:
     from rigd.ugv import UgvSettings
 
     return _validate(UgvSettings, data["ugv"], path, "ugv")
+
+
+def _motion(data: dict[str, Any], path: str) -> Any:
+    """The ``[motion]`` table, validated by the tracking module's own settings model."""
+    from rigd.tracking import MotionSettings
+
+    return _validate(MotionSettings, data.get("motion", {}), path, "motion")
 
 
 def _cross_check(cfg: Config) -> None:

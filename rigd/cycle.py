@@ -29,6 +29,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from rigd import devices as dev
+from rigd import tracking
 from rigd.config import Config
 from rigd.errors import (
     CommandError,
@@ -41,10 +42,11 @@ from rigd.errors import (
     JournalError,
     Latched,
     LocaliseError,
+    MotionHeld,
     RigError,
 )
 from rigd.journal import Journal
-from rigd.planner import Planner, backed_off, load_arm_for, pose, pose_error, resolve_file
+from rigd.planner import Planner, load_arm_for, pose, pose_error, resolve_file
 from rigd.safety import Latch, Safety
 
 log = logging.getLogger("rigd.cycle")
@@ -272,6 +274,8 @@ class Cycle:
         #: Awaited at the entry of every state, after it is journalled (a seam for tests and
         #: tools that need the rig to pause at a known state).
         self.enter_hook: Callable[[str], Awaitable[None]] | None = None
+        #: The plate-motion estimate, its vision watch and the tracker (rigd/tracking.py).
+        self.motion = tracking.MotionContext(self)
 
     # -- commands -------------------------------------------------------------------------
     @property
@@ -306,6 +310,8 @@ class Cycle:
         if profile != self.cfg.profile:
             raise CommandError("bad_args", f"profile {profile!r} is not configured "
                                f"(this station runs {self.cfg.profile!r})")
+        if self.planner is not None:
+            self.motion.check_start()
         cycle = await self.journal.begin_cycle(profile)
         if self.safety.latch is not None or self.running or self.held is not None:
             # an estop (or another start) came in while the journal was writing
@@ -437,6 +443,9 @@ class Cycle:
             await self.safety.fault(None, f"internal error in {state}: {exc!r}", state)
 
     async def _failed(self, state: str, exc: RigError) -> None:
+        if isinstance(exc, MotionHeld):
+            await self._hold(state, exc)
+            return
         is_device = isinstance(exc, DeviceError)
         timed_out = isinstance(exc, CycleTimeout)
         if is_device or timed_out or self.undoing or self.profile.undo[state] == state:
@@ -450,6 +459,22 @@ class Cycle:
         self.undoing = True
         self.task = asyncio.create_task(self._run(self.profile.undo[state],
                                                   f"{state} failed: {exc}"))
+
+    async def _hold(self, state: str, exc: MotionHeld) -> None:
+        """End the cycle held in ``state`` (its handler put the arm safe): nothing moves until
+        ``abort`` runs the state's undo path again."""
+        log.warning("%s: held: %s", state, exc)
+        rec = self.record
+        self.record = None
+        self.held = state
+        self.undoing = False
+        if rec is not None:
+            rec.faults.append(str(exc))
+            self.last_cycle = rec.cycle
+        await self.journal.set_state(state, self.last_cycle, None, self.held)
+        self._emit(HELD, str(exc), prev=state, held=state)
+        if rec is not None:
+            await self._finish(rec, "aborted", str(exc))
 
     async def _enter(self, state: str, reason: str, hook: bool = True) -> None:
         prev = self.state
@@ -626,39 +651,7 @@ _pose_delta = pose_error
 
 
 async def _localise(c: Cycle) -> None:
-    loc = c.rig.get("localiser", dev.Localiser)
-    window: list[dev.PoseEstimate] = []
-    t_first: float | None = None
-    while True:
-        frame, intr = await c.fresh_frame()
-        try:
-            est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
-        except LocaliseError as exc:
-            raise CycleError(LOCALISE, f"target lost: {exc}") from None
-        if window:
-            dt, _ = _pose_delta(window[-1].T_camera_plate, est.T_camera_plate)
-            if dt > c.cfg.max_jump_m:
-                raise CycleError(LOCALISE, f"pose jumped {dt * 1e3:.1f} mm between frames "
-                                 f"(limit {c.cfg.max_jump_m * 1e3:.1f} mm)")
-        window.append(est)
-        window = [e for e in window if est.t - e.t <= c.cfg.steady_window_s]
-        t_first = est.t if t_first is None else t_first
-        span_t = est.t - t_first
-        worst_t = max(_pose_delta(e.T_camera_plate, est.T_camera_plate)[0] for e in window)
-        worst_r = max(_pose_delta(e.T_camera_plate, est.T_camera_plate)[1] for e in window)
-        c.emit_progress(frames=len(window), spread_mm=round(worst_t * 1e3, 3))
-        if (span_t >= c.cfg.steady_window_s and worst_t <= c.cfg.steady_translation_m
-                and worst_r <= c.cfg.steady_rotation_rad):
-            if c.record is not None:
-                T = est.T_camera_plate
-                c.record.plan["T_camera_plate"] = np.round(T, 6).tolist()
-                truth = frame.meta.get("T_camera_plate") if frame.meta.get("sim") else None
-                if truth is not None:  # simulation: how far the vision stage was off
-                    et, er = _pose_delta(np.asarray(truth), T)
-                    c.record.plan["vision_error_mm"] = round(et * 1e3, 4)
-                    c.record.plan["vision_error_deg"] = round(float(np.degrees(er)), 4)
-            c.pose = est
-            return
+    await tracking.localise(c)
 
 
 async def _targets_from(c: Cycle, T_camera_plate: np.ndarray, state: str,
@@ -680,6 +673,7 @@ async def _plan(c: Cycle) -> None:
     if est is None:
         raise CycleError(PLAN, "no localised pose")
     c.joint_plan = await _targets_from(c, est.T_camera_plate, PLAN)
+    tracking.check_reach(c, PLAN)
     if c.record is not None:
         T = c.joint_plan["T_place"]
         c.record.plan["place_xyz_m"] = np.round(T[:3, 3], 5).tolist()
@@ -691,48 +685,15 @@ async def _approach(c: Cycle) -> None:
 
 
 async def _place(c: Cycle) -> None:
-    """To the near pose; re-localise; correct the last stretch; measure the final error."""
-    assert c.planner is not None and c.config.plan is not None
-    await c.move_arm(c.joint_plan["near"])
-    loc = c.rig.get("localiser", dev.Localiser)
-    frame, intr = await c.fresh_frame()
-    try:
-        est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
-    except LocaliseError as exc:
-        raise CycleError(PLACE, f"target lost before the last stretch: {exc}") from None
-    T_new = c.planner.targets(est.T_camera_plate).place
-    shift, _ = _pose_delta(c.joint_plan["T_place"], T_new)
-    if shift > c.config.plan.max_correction_m:
-        raise CycleError(PLACE, f"the place pose moved {shift * 1e3:.1f} mm since PLAN "
-                         f"(limit {c.config.plan.max_correction_m * 1e3:.1f} mm)")
-    q_place = await c.planner.solve_async(T_new, c.joint_plan["near"], "corrected place",
-                                          PLACE)
-    c.joint_plan.update(place=q_place, T_place=T_new)
-    await c.move_arm(q_place)
-    q = await c.read_q()
-    err_m, err_rad = _pose_delta(c.planner.fk(q), T_new)
-    if c.record is not None:
-        c.record.plan.update(correction_mm=round(shift * 1e3, 3),
-                             arm_error_mm=round(err_m * 1e3, 4),
-                             arm_error_deg=round(float(np.degrees(err_rad)), 4))
-        truth = await c.truth_placement() if c.truth_placement is not None else None
-        if truth is not None:
-            c.record.plan.update(placement_error_mm=round(truth[0] * 1e3, 3),
-                                 placement_error_deg=round(float(np.degrees(truth[1])), 3))
+    await tracking.place(c)
 
 
 async def _release(c: Cycle) -> None:
-    g = c.rig.get("gripper", dev.Gripper)
-    await c.rig.call(g, g.release, motion=True)
-    while True:
-        st = await c.rig.call(g, g.read)
-        if not st.moving and not st.grasped:
-            return
-        await c.sleep()
+    await tracking.release(c)
 
 
 async def _retract(c: Cycle) -> None:
-    await c.move_arm(c.joint_plan["preplace"])
+    await tracking.retract(c)
 
 
 async def _insert(c: Cycle) -> None:
@@ -745,8 +706,10 @@ async def _insert(c: Cycle) -> None:
         await c.wait_drive(d, p.connect_positions_m[name])
     axis = c.rig.get("linear_axis", dev.LinearAxis)
     await c.rig.call(axis, axis.enable, motion=True)
+    c.motion.check_envelope(INSERT)
     # closed loop on the displacement sensor: step the axis by the measured gap
     for _ in range(c.config.platform.insert_steps):
+        c.motion.check_envelope(INSERT)
         gap = await c.read_gap()
         error = gap - p.seated_m
         c.emit_progress(gap_mm=round(gap * 1e3, 3))
@@ -776,6 +739,7 @@ async def _charging(c: Cycle) -> None:
     ch = c.rig.get("charger", dev.Charger)
     await c.rig.call(ch, ch.start_charge, motion=True)
     while True:
+        c.motion.check_envelope(CHARGING)
         gap = await c.read_gap()
         if abs(gap - p.seated_m) > p.drift_limit_m:
             raise DeviceFault("displacement", f"plug drifted {abs(gap - p.seated_m) * 1e3:.2f} mm "
@@ -812,51 +776,12 @@ async def _withdraw(c: Cycle) -> None:
         await c.wait_drive(d, p.home_positions_m[name])
 
 
-async def _fresh_pose(c: Cycle, state: str) -> np.ndarray:
-    loc = c.rig.get("localiser", dev.Localiser)
-    frame, intr = await c.fresh_frame()
-    try:
-        est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
-    except LocaliseError as exc:
-        raise CycleError(state, f"target lost: {exc}") from None
-    return est.T_camera_plate
-
-
 async def _retrieve(c: Cycle) -> None:
-    """Take the plug back from the platform: re-localise (the ship moved), approach, grip."""
-    g = c.rig.get("gripper", dev.Gripper)
-    st = await c.rig.call(g, g.read)
-    if st.grasped:
-        return  # the plug never left the gripper (abort during RELEASE)
-    c.joint_plan = await _targets_from(c, await _fresh_pose(c, RETRIEVE), RETRIEVE)
-    await c.move_arm(c.joint_plan["preplace"])
-    await c.move_arm(c.joint_plan["place"])
-    await c.rig.call(g, g.grip, motion=True)
-    while True:
-        st = await c.rig.call(g, g.read)
-        if not st.moving:
-            if not st.grasped:
-                raise DeviceFault(g.name, "closed without the plug: plug not where expected")
-            return
-        await c.sleep()
+    await tracking.retrieve(c)
 
 
 async def _stow(c: Cycle) -> None:
-    """Back off along the approach axis from wherever the arm is, then go home."""
-    plan = c.config.plan
-    assert plan is not None and c.planner is not None
-    q = await c.read_q()
-    home = np.asarray(plan.home_joints_rad)
-    if float(np.max(np.abs(q - home))) <= plan.joint_tolerance_rad:
-        return
-    retreat = backed_off(c.planner.fk(q), plan.preplace_distance_m)
-    try:
-        q_back = await c.planner.solve_async(retreat, q, "retreat", STOW)
-    except CycleError:
-        q_back = None  # no straight retreat from here (e.g. folded near home): go home
-    if q_back is not None:
-        await c.move_arm(q_back)
-    await c.move_arm(home)
+    await tracking.stow_arm(c)
 
 
 def make_planner(config: Config) -> Planner | None:

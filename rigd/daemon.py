@@ -351,6 +351,7 @@ class Daemon:
             "progress": c.progress,
             "elapsed_s": round(now - rec.t_start, 3) if rec else None,
             "last_cycle": c.last_cycle,
+            "motion": c.motion.status(),
             "devices": devices,
             "uptime_s": round(now - self.t_start, 3),
             "loop_lag_s": round(self.loop_lag_s, 4),

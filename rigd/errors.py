@@ -84,6 +84,14 @@ class CycleTimeout(CycleError, TimeoutError):
     code = "cycle_timeout"
 
 
+class MotionHeld(CycleError):
+    """The plate moved so that a state of the undo path cannot finish safely (the plug not
+    caught, the motion beyond the envelope): the arm is put safe and the rig ends HELD in
+    that state, not FAULT; ``abort`` tries it again."""
+
+    code = "motion_held"
+
+
 class LocaliseError(RigError, ValueError):
     """The vision stage found no valid pose: the message says why."""
 

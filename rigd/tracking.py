@@ -1,0 +1,729 @@
+"""Tracking a moving plate: the vision watch, the servo loop, the release gate, the envelope.
+
+The ship moves while the station works. From LOCALISE on, a *watch* task takes every camera
+frame through the localiser into the cycle's :class:`~rigd.motion.MotionEstimator` (poses
+stamped with their exposure time). LOCALISE ends once the estimate is good enough to plan on.
+In PLACE, RELEASE, RETRACT and RETRIEVE a *tracker* task runs a position-based visual servo:
+every control period it predicts the plug seat at the time the next goal takes effect (the
+exposure-to-actuation latency is compensated by predicting to ``now + lead_s + period_s``),
+solves IK for the seat backed off along the insertion axis by the present *offset*, on the
+branch the arm is on (the nearest answer to the last goal, every joint's step bounded: never a
+jump), and streams the goal to the arm with the joint speeds that make it arrive at that time
+(``Arm.move_joints`` again and again: the mock and the Dynamixel driver take a new goal at
+any time). The offset closes at ``approach_speed_m_s`` only while the arm follows within
+``capture_error_m``; backing out is always allowed.
+
+The release (and the grip in RETRIEVE) waits for the *gate*: at the seat, the arm's error now
+within ``settle_error_m``/``_rad``, the error predicted at the moment the gripper acts (error
+now + relative velocity × ``release_latency_s`` + ``sigma_factor`` × the prediction's sigma)
+within the alignment device's tolerance, and the relative velocity within
+``release_speed_m_s``.
+
+The *envelope* (``[motion.envelope]``) bounds the motion the arm may follow. ``start`` is
+refused on the latest estimate (the last cycle's, while younger than
+``estimate_max_age_s``: an idle watch would take a core of the two for frames nobody uses);
+LOCALISE refuses on its own fresh one; beyond it mid-cycle, a forward state fails (its undo
+path: plug stowed, retrieved or withdrawn) and RETRIEVE ends held (:class:`MotionHeld`).
+
+Both tasks end by themselves when the cycle leaves their states, its record changes or a latch
+holds (they are cancelled at once when a latch sets); what went wrong in them (a device error,
+a lost target, the envelope) is raised in the state handler that waits on them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import functools
+import logging
+import math
+import time
+from collections import deque
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from pydantic import Field
+
+from rigd import devices as dev
+from rigd import kinematics as kin
+from rigd.errors import (
+    CommandError,
+    CycleError,
+    CycleTimeout,
+    DeviceError,
+    Latched,
+    LocaliseError,
+    MotionHeld,
+)
+from rigd.motion import EstimatorSettings, MotionEstimator
+from rigd.planner import backed_off, pose_error
+from rigd.settings import Settings
+
+if TYPE_CHECKING:
+    from rigd.cycle import Cycle
+
+log = logging.getLogger("rigd.tracking")
+
+LOCALISE, PLACE, RELEASE, RETRACT, RETRIEVE = "LOCALISE", "PLACE", "RELEASE", "RETRACT", \
+    "RETRIEVE"
+#: States in which the tracker may move the arm.
+TRACK_STATES = frozenset({PLACE, RELEASE, RETRACT, RETRIEVE})
+
+
+class TrackingSettings(Settings):
+    """``[motion.tracking]``: the servo loop, the plan criterion and the release gate."""
+
+    #: Control period of the servo loop (s) and the arm's latency from a goal's write to its
+    #: joints moving toward it (s; a Dynamixel bus tick, a driver's queue).
+    period_s: float = Field(default=0.02, gt=0, le=1.0)
+    lead_s: float = Field(default=0.01, ge=0, le=1.0)
+    #: LOCALISE ends when the prediction ``plan_horizon_s`` ahead has a sigma within these.
+    plan_horizon_s: float = Field(default=0.3, ge=0, le=10)
+    plan_sigma_m: float = Field(default=0.005, gt=0, le=0.1)
+    plan_sigma_rad: float = Field(default=0.01, gt=0, le=0.5)
+    #: How fast the plug closes in along the insertion axis, and how close the arm must follow
+    #: before it may (m/s, m).
+    approach_speed_m_s: float = Field(default=0.06, gt=0, le=1.0)
+    capture_error_m: float = Field(default=0.004, gt=0, le=0.1)
+    #: The gate: error now (m, rad), tolerance of the alignment device (paper 000: ±5 mm,
+    #: ≤ 5°) for the error predicted at the moment the gripper acts, relative speed (m/s).
+    settle_error_m: float = Field(default=0.0008, gt=0, le=0.05)
+    settle_error_rad: float = Field(default=0.005, gt=0, le=0.5)
+    release_tolerance_m: float = Field(default=0.005, gt=0, le=0.05)
+    release_tolerance_rad: float = Field(default=0.0873, gt=0, le=0.5)
+    release_speed_m_s: float = Field(default=0.02, gt=0, le=1.0)
+    release_latency_s: float = Field(default=0.03, ge=0, le=1.0)
+    sigma_factor: float = Field(default=3.0, ge=0, le=10)
+    #: Longest wait for the gate before the state gives up (s).
+    align_timeout_s: float = Field(default=8.0, gt=0, le=120)
+    #: Jump guard of the servo loop: largest step of any joint between two goals (rad).
+    max_step_rad: float = Field(default=0.3, gt=0, le=3.2)
+    #: No plate pose for this long: the target is lost (s).
+    max_pose_age_s: float = Field(default=0.6, gt=0, le=10)
+    #: RETRIEVE: grips tried before the rig ends held with the plug on the platform.
+    catch_attempts: int = Field(default=3, ge=1, le=10)
+
+
+class EnvelopeSettings(Settings):
+    """``[motion.envelope]``: the motion the arm can follow (amplitude over the estimator's
+    history, speed and rate now, and the seat's predicted reach with a margin)."""
+
+    max_amplitude_m: float = Field(default=0.08, gt=0, le=1.0)
+    max_amplitude_rad: float = Field(default=0.035, gt=0, le=1.0)
+    max_speed_m_s: float = Field(default=0.12, gt=0, le=5.0)
+    max_rate_rad_s: float = Field(default=0.05, gt=0, le=5.0)
+    #: The place pose moved by ± (amplitude + this) along each base axis must stay reachable.
+    reach_margin_m: float = Field(default=0.02, ge=0, le=1.0)
+    #: ``start`` judges the last cycle's estimate while it is younger than this (s).
+    estimate_max_age_s: float = Field(default=600.0, gt=0)
+
+
+class MotionSettings(Settings):
+    """``[motion]``: estimator, tracking and envelope of a station whose plate moves."""
+
+    estimator: EstimatorSettings = Field(default_factory=EstimatorSettings)
+    tracking: TrackingSettings = Field(default_factory=TrackingSettings)
+    envelope: EnvelopeSettings = Field(default_factory=EnvelopeSettings)
+
+
+def _mm(x: float) -> str:
+    return f"{x * 1e3:.1f} mm"
+
+
+def _deg(x: float) -> str:
+    return f"{math.degrees(x):.2f}°"
+
+
+def envelope_violation(est: MotionEstimator, env: EnvelopeSettings, t: float) -> str | None:
+    """What of the motion ``est`` measured exceeds the envelope, or None."""
+    if not est.ready:
+        return None
+    p = est.predict(t)
+    amp_m, amp_rad = est.amplitude()
+    checks = ((amp_m, env.max_amplitude_m, "amplitude", "max_amplitude_m", _mm),
+              (amp_rad, env.max_amplitude_rad, "angular amplitude", "max_amplitude_rad", _deg),
+              (p.speed_m_s, env.max_speed_m_s, "speed", "max_speed_m_s", lambda v: f"{_mm(v)}/s"),
+              (p.rate_rad_s, env.max_rate_rad_s, "angular rate", "max_rate_rad_s",
+               lambda v: f"{_deg(v)}/s"))
+    for value, limit, what, key, fmt in checks:
+        if value > limit:
+            return (f"plate motion beyond the envelope: {what} {fmt(value)} > "
+                    f"[motion.envelope] {key} {fmt(limit)}")
+    return None
+
+
+class Watch:
+    """Camera → localiser → estimator at the camera's rate, in a task of its own."""
+
+    def __init__(self, ctx: MotionContext) -> None:
+        self.ctx = ctx
+        self.error: BaseException | None = None
+        self.lost = 0
+        self.last_problem = ""
+        self.t_start = time.monotonic()
+        self.last_pose_t: float | None = None
+        #: Simulation only: (truth, estimate) of the newest frame, for the vision error.
+        self.truth: tuple[np.ndarray, np.ndarray] | None = None
+        self.task: asyncio.Task[None] | None = None
+
+    def start(self) -> None:
+        """Run the loop (for the present cycle record)."""
+        self.task = asyncio.create_task(self._run(self.ctx.c.record), name="motion-watch")
+
+    @property
+    def running(self) -> bool:
+        """Whether the loop runs."""
+        return self.task is not None and not self.task.done()
+
+    def _alive(self, rec: Any) -> bool:
+        c = self.ctx.c
+        return c.safety.latch is None and c.record is rec and rec is not None
+
+    async def _run(self, rec: Any) -> None:
+        c = self.ctx.c
+        loc = c.rig.get("localiser", dev.Localiser)
+        try:
+            while self._alive(rec):
+                frame, intr = await c.fresh_frame()
+                try:
+                    est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
+                except LocaliseError as exc:
+                    self.lost += 1
+                    self.last_problem = str(exc)
+                    continue
+                if not self._alive(rec):
+                    return
+                self.ctx.estimator.update(est.t, est.T_camera_plate)
+                self.last_pose_t = time.monotonic()
+                truth = frame.meta.get("T_camera_plate") if frame.meta.get("sim") else None
+                if truth is not None:
+                    self.truth = (np.asarray(truth), est.T_camera_plate)
+        except (DeviceError, CycleError) as exc:
+            self.error = exc
+        except Exception as exc:  # a bug must surface in the state that waits on the watch
+            log.exception("motion watch failed")
+            self.error = exc
+
+    def check(self, state: str) -> None:
+        """Raise what stopped the watch, or CycleError if no pose came for too long."""
+        if self.error is not None:
+            raise self.error
+        limit = self.ctx.cfg.tracking.max_pose_age_s
+        since = self.last_pose_t if self.last_pose_t is not None else self.t_start
+        age = time.monotonic() - since
+        if age > limit:
+            why = self.last_problem or "no pose"
+            raise CycleError(state, f"target lost: {why} (no plate pose for {age:.2f} s, "
+                             f"limit {limit:g} s)")
+        if not self.running:
+            raise CycleError(state, "target lost: the vision watch stopped")
+
+    def stop(self) -> None:
+        """Cancel the loop."""
+        if self.task is not None:
+            self.task.cancel()
+
+
+class Tracker:
+    """The servo loop: the arm follows the predicted seat backed off by ``offset`` (m)."""
+
+    def __init__(self, ctx: MotionContext, offset_m: float) -> None:
+        self.ctx = ctx
+        self.offset = offset_m
+        self.goal_offset = offset_m
+        self.q_goal: np.ndarray | None = None
+        self.error: BaseException | None = None
+        self.err: tuple[float, float] = (math.inf, math.inf)
+        self.v_rel = math.inf
+        self.predicted_m = math.inf
+        self.predicted_rad = math.inf
+        self.ticks = 0
+        self._tool: deque[tuple[float, np.ndarray]] = deque(maxlen=8)
+        self.task: asyncio.Task[None] | None = None
+
+    @property
+    def running(self) -> bool:
+        """Whether the loop runs."""
+        return self.task is not None and not self.task.done()
+
+    def start(self) -> None:
+        """Run the loop (for the present cycle record)."""
+        self.task = asyncio.create_task(self._run(self.ctx.c.record), name="tracker")
+
+    def _alive(self, rec: Any) -> bool:
+        c = self.ctx.c
+        return (c.safety.latch is None and c.record is rec and rec is not None
+                and c.state in TRACK_STATES)
+
+    async def _run(self, rec: Any) -> None:
+        period = self.ctx.cfg.tracking.period_s
+        try:
+            next_t = time.monotonic()
+            while self._alive(rec):
+                await self._tick()
+                self.ticks += 1
+                next_t = max(next_t + period, time.monotonic() + period / 4)
+                await asyncio.sleep(next_t - time.monotonic())
+        except (DeviceError, CycleError, Latched) as exc:
+            self.error = exc
+        except Exception as exc:  # a bug must surface in the state that waits on the tracker
+            log.exception("tracker failed")
+            self.error = exc
+
+    def seat(self, t: float) -> np.ndarray:
+        """The predicted plug seat at ``t`` (tool pose in the arm base frame)."""
+        return self.ctx.seat(t)
+
+    async def _tick(self) -> None:
+        ctx = self.ctx
+        c = ctx.c
+        ts = ctx.cfg.tracking
+        state = c.state
+        ctx.watch_check(state)
+        why = envelope_violation(ctx.estimator, ctx.cfg.envelope, time.monotonic())
+        if why is not None:
+            raise (MotionHeld if state == RETRIEVE else CycleError)(state, why)
+        planner = c.planner
+        assert planner is not None
+        arm = c.rig.get("arm", dev.Arm)
+        js = await c.rig.call(arm, arm.read_joints)
+        q = np.asarray(js.positions, dtype=np.float64)
+        T_tool = planner.fk(q)
+        seat_now = self.seat(js.t)
+        self.err = pose_error(T_tool, backed_off(seat_now, self.offset))
+        self._gate(js.t, T_tool, seat_now)
+        self._close_in(ts.period_s)
+        now = time.monotonic()
+        t_goal = now + ts.lead_s + ts.period_s
+        T_goal = backed_off(self.seat(t_goal), self.offset)
+        q_goal = step_ik(planner, T_goal, self.q_goal if self.q_goal is not None else q, q,
+                         ts.max_step_rad, state)
+        speed = np.abs(q_goal - q) / max(t_goal - js.t, ts.period_s)
+        caps = np.clip(speed * 1.1, 1e-3, planner.model.max_velocity)
+        if not self._alive(c.record):
+            return
+        await c.rig.call(arm, functools.partial(arm.move_joints, tuple(map(float, q_goal)),
+                                                tuple(map(float, caps))), motion=True)
+        self.q_goal = q_goal
+
+    def _close_in(self, dt: float) -> None:
+        ts = self.ctx.cfg.tracking
+        d = self.goal_offset - self.offset
+        if d > 0:  # backing out: always
+            self.offset = min(self.goal_offset, self.offset + ts.approach_speed_m_s * dt)
+        elif d < 0 and self.err[0] <= ts.capture_error_m:
+            self.offset = max(self.goal_offset, self.offset - ts.approach_speed_m_s * dt)
+
+    def _gate(self, t: float, T_tool: np.ndarray, seat_now: np.ndarray) -> None:
+        """The error predicted at the moment the gripper acts, and the relative speed."""
+        ts = self.ctx.cfg.tracking
+        self._tool.append((t, T_tool[:3, 3].copy()))
+        t0, p0 = self._tool[0]
+        if t - t0 < 0.04:
+            self.v_rel = math.inf
+            return
+        v_tool = (T_tool[:3, 3] - p0) / (t - t0)
+        h = 0.01
+        v_seat = (self.seat(t + h)[:3, 3] - self.seat(t - h)[:3, 3]) / (2 * h)
+        self.v_rel = float(np.linalg.norm(v_tool - v_seat))
+        p = self.ctx.estimator.predict(t + ts.release_latency_s)
+        self.predicted_m = (self.err[0] + self.v_rel * ts.release_latency_s
+                            + ts.sigma_factor * p.sigma_m)
+        self.predicted_rad = self.err[1] + ts.sigma_factor * p.sigma_rad
+
+    @property
+    def at_offset(self) -> bool:
+        """Whether the offset has reached its goal."""
+        return self.offset == self.goal_offset
+
+    @property
+    def aligned(self) -> bool:
+        """The release (or grip) gate: at the seat, settled, predicted error and relative
+        speed within the alignment device's tolerance."""
+        ts = self.ctx.cfg.tracking
+        return (self.goal_offset == 0.0 and self.offset == 0.0
+                and self.err[0] <= ts.settle_error_m and self.err[1] <= ts.settle_error_rad
+                and self.predicted_m <= ts.release_tolerance_m
+                and self.predicted_rad <= ts.release_tolerance_rad
+                and self.v_rel <= ts.release_speed_m_s)
+
+    def check(self) -> None:
+        """Raise what stopped the loop."""
+        if self.error is not None:
+            raise self.error
+
+    def report(self) -> dict[str, float]:
+        """The gate's figures (mm, deg, mm/s) for the journal."""
+        return {"tracking_error_mm": round(self.err[0] * 1e3, 4),
+                "tracking_error_deg": round(math.degrees(self.err[1]), 4),
+                "predicted_error_mm": round(self.predicted_m * 1e3, 4),
+                "relative_speed_mm_s": round(self.v_rel * 1e3, 3)}
+
+    async def stop(self) -> None:
+        """End the loop and wait for it (the arm stops at its last goal)."""
+        if self.task is not None and not self.task.done():
+            self.task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self.task
+
+
+def step_ik(planner: Any, T: np.ndarray, q_ref: np.ndarray, q_now: np.ndarray,
+            max_step_rad: float, state: str) -> np.ndarray:
+    """Joints for tool pose ``T`` on the branch the arm is on: the IK answer nearest
+    ``q_ref`` (the last goal), no joint further than ``max_step_rad`` (and the planner's
+    ``max_joint_jump_rad``) from ``q_now``. Raises CycleError naming the joint and the
+    distance, or why the pose is unreachable."""
+    r = kin.solve_ik(planner.model, T, q_ref)
+    if not r.success:
+        raise CycleError(state, f"tracking: the seat is out of reach: {r.reason}")
+    q = np.asarray(r.q, dtype=np.float64)
+    step = np.abs(q - q_now)
+    i = int(np.argmax(step))
+    bound = min(max_step_rad, planner.max_joint_jump_rad)
+    if float(step[i]) > bound:
+        raise CycleError(state, f"tracking: joint {planner.model.joints[i].name!r} would move "
+                         f"{float(step[i]):.3f} rad in one step (> {bound:g} rad): refused")
+    return q
+
+
+class MotionContext:
+    """The cycle's estimator, watch and tracker, and the latest estimate kept between cycles
+    (``start`` judges it; ``status`` and the journal carry it)."""
+
+    def __init__(self, cycle: Cycle) -> None:
+        self.c = cycle
+        cfg = getattr(cycle.config, "motion", None)
+        self.cfg: MotionSettings = cfg if isinstance(cfg, MotionSettings) else MotionSettings()
+        self.estimator = MotionEstimator(self.cfg.estimator)
+        self.watch: Watch | None = None
+        self.tracker: Tracker | None = None
+        #: The newest estimate summary and when it was taken (monotonic s).
+        self.latest: dict[str, Any] | None = None
+        self.latest_t = 0.0
+        self.latest_violation: str | None = None
+        cycle.safety.on_latch.append(self._on_latch)
+
+    def _on_latch(self, _latch: Any) -> None:
+        """A latch set: no task of ours may send the arm another goal."""
+        if self.tracker is not None and self.tracker.task is not None:
+            self.tracker.task.cancel()
+        if self.watch is not None:
+            self.watch.stop()
+
+    # -- the estimate ---------------------------------------------------------------------
+    def begin(self) -> None:
+        """A fresh estimate (LOCALISE): a new estimator and watch."""
+        if self.watch is not None:
+            self.watch.stop()
+        self.estimator = MotionEstimator(self.cfg.estimator)
+        self.ensure_watch()
+
+    def ensure_watch(self) -> None:
+        """Start the watch unless it runs for this cycle already."""
+        if self.watch is not None and self.watch.running and self.watch.error is None:
+            return
+        self.watch = Watch(self)
+        self.watch.start()
+
+    def watch_check(self, state: str) -> None:
+        """Raise what the watch met (lost target, device error)."""
+        assert self.watch is not None
+        self.watch.check(state)
+        self.keep()
+
+    def keep(self) -> None:
+        """Keep the newest summary (for ``status``, the journal and the next ``start``)."""
+        if self.estimator.ready:
+            now = time.monotonic()
+            self.latest = self.estimator.summary(now)
+            self.latest_t = now
+            self.latest_violation = envelope_violation(self.estimator, self.cfg.envelope, now)
+
+    def status(self) -> dict[str, Any] | None:
+        """The estimate as ``status`` shows it (with its age), or None before any."""
+        if self.latest is None:
+            return None
+        return {**self.latest, "estimated_s_ago": round(time.monotonic() - self.latest_t, 2),
+                "beyond_envelope": self.latest_violation}
+
+    def check_start(self) -> None:
+        """Refuse ``start`` while the latest estimate (if fresh) is beyond the envelope.
+        Raises CommandError ``envelope``."""
+        if self.latest_violation is None or self.latest is None:
+            return
+        age = time.monotonic() - self.latest_t
+        if age > self.cfg.envelope.estimate_max_age_s:
+            return
+        raise CommandError("envelope", f"{self.latest_violation} (estimated {age:.0f} s ago)")
+
+    def check_envelope(self, state: str) -> None:
+        """Fail ``state`` (CycleError) if the motion now is beyond the envelope."""
+        if self.watch is None:
+            return
+        self.watch_check(state)
+        if self.latest_violation is not None:
+            raise CycleError(state, self.latest_violation)
+
+    def seat(self, t: float) -> np.ndarray:
+        """The predicted plug seat at ``t`` (tool pose in the arm base frame)."""
+        planner = self.c.planner
+        assert planner is not None
+        return planner.targets(self.estimator.predict(t).T).place
+
+    # -- the tracker ----------------------------------------------------------------------
+    def start_tracker(self, offset_m: float) -> Tracker:
+        """The running tracker, or a new one starting at ``offset_m`` back from the seat."""
+        if self.tracker is not None and self.tracker.running:
+            return self.tracker
+        self.tracker = Tracker(self, offset_m)
+        self.tracker.start()
+        return self.tracker
+
+    async def stop_tracker(self) -> None:
+        """Stop the tracker (before any other arm motion)."""
+        if self.tracker is not None:
+            await self.tracker.stop()
+
+    async def until(self, state: str, done: Any, what: str, limit_s: float) -> None:
+        """Wait, a control period at a time, until ``done()``; raise what the tracker or
+        the watch met, CycleError (MotionHeld in RETRIEVE) after ``limit_s``."""
+        tr = self.tracker
+        assert tr is not None
+        t0 = time.monotonic()
+        while not done():
+            tr.check()
+            self.watch_check(state)
+            if not tr.running:
+                raise CycleError(state, f"tracking stopped before {what}")
+            if time.monotonic() - t0 > limit_s:
+                figures = ", ".join(f"{k} {v}" for k, v in tr.report().items())
+                raise (MotionHeld if state == RETRIEVE else CycleError)(
+                    state, f"not {what} within {limit_s:g} s ({figures})")
+            self.c.emit_progress(offset_mm=round(tr.offset * 1e3, 2), **tr.report())
+            await asyncio.sleep(self.cfg.tracking.period_s)
+
+
+# -- the state handlers' work -----------------------------------------------------------------
+async def localise(c: Cycle) -> None:
+    """LOCALISE: estimate until good enough to plan on; refuse motion beyond the envelope."""
+    ctx = c.motion
+    ts = ctx.cfg.tracking
+    ctx.begin()
+    while True:
+        ctx.watch_check(LOCALISE)
+        est = ctx.estimator
+        now = time.monotonic()
+        if est.good_enough(now + ts.plan_horizon_s, ts.plan_sigma_m, ts.plan_sigma_rad):
+            break
+        p = est.predict(now + ts.plan_horizon_s) if est.ready else None
+        c.emit_progress(poses=est.accepted, rejected=est.rejected,
+                        sigma_mm=round(p.sigma_m * 1e3, 3) if p else None)
+        await c.sleep()
+    ctx.check_envelope(LOCALISE)
+    now = time.monotonic()
+    T = ctx.estimator.predict(now).T
+    c.pose = dev.PoseEstimate(t=now, T_camera_plate=T)
+    if c.record is not None:
+        c.record.plan["T_camera_plate"] = np.round(T, 6).tolist()
+        c.record.plan["motion"] = ctx.latest
+        w = ctx.watch
+        if w is not None and w.truth is not None:  # simulation: how far vision was off
+            et, er = pose_error(*w.truth)
+            c.record.plan["vision_error_mm"] = round(et * 1e3, 4)
+            c.record.plan["vision_error_deg"] = round(float(np.degrees(er)), 4)
+
+
+def check_reach(c: Cycle, state: str) -> None:
+    """The place pose at the motion's predicted extremes (± amplitude + margin along each
+    axis of the base frame) must be reachable. Raises CycleError naming the worst one."""
+    planner = c.planner
+    assert planner is not None and c.pose is not None
+    ctx = c.motion
+    amp_m, _ = ctx.estimator.amplitude()
+    reach = amp_m + ctx.cfg.envelope.reach_margin_m
+    place = planner.targets(c.pose.T_camera_plate).place
+    q0 = c.joint_plan.get("place")
+    for axis in range(3):
+        for sign in (1.0, -1.0):
+            T = place.copy()
+            T[axis, 3] += sign * reach
+            r = kin.solve_ik(planner.model, T, q0)
+            if not r.success:
+                raise CycleError(state, f"the seat would leave the arm's reach: the place pose "
+                                 f"{'+' if sign > 0 else '-'}{_mm(reach)} along base "
+                                 f"{'xyz'[axis]} is unreachable ({r.reason})")
+
+
+async def place(c: Cycle) -> None:
+    """PLACE: track the seat from the pre-place offset in to the seat, until the gate."""
+    assert c.config.plan is not None
+    ctx = c.motion
+    ctx.ensure_watch()
+    tr = ctx.start_tracker(c.config.plan.preplace_distance_m)
+    tr.goal_offset = 0.0
+    await ctx.until(PLACE, lambda: tr.aligned, "aligned at the seat",
+                    ctx.cfg.tracking.align_timeout_s)
+    if c.record is not None:
+        c.record.plan.update(tr.report(), motion=ctx.latest)
+        c.record.plan["arm_error_mm"] = round(tr.err[0] * 1e3, 4)
+        c.record.plan["arm_error_deg"] = round(math.degrees(tr.err[1]), 4)
+
+
+async def release(c: Cycle) -> None:
+    """RELEASE: open the gripper at the gate while the arm still follows the seat."""
+    ctx = c.motion
+    tr = ctx.tracker
+    if tr is None or not tr.running:
+        raise CycleError(RELEASE, "not tracking the seat: the plug is not released")
+    await ctx.until(RELEASE, lambda: tr.aligned, "aligned for the release",
+                    ctx.cfg.tracking.align_timeout_s)
+    g = c.rig.get("gripper", dev.Gripper)
+    report = tr.report()
+    await c.rig.call(g, g.release, motion=True)
+    truth = await c.truth_placement() if c.truth_placement is not None else None
+    if c.record is not None:
+        c.record.plan.update({f"release_{k}": v for k, v in report.items()})
+        if truth is not None:
+            c.record.plan.update(placement_error_mm=round(truth[0] * 1e3, 3),
+                                 placement_error_deg=round(float(np.degrees(truth[1])), 3))
+    while True:
+        tr.check()
+        st = await c.rig.call(g, g.read)
+        if not st.moving and not st.grasped:
+            return
+        await c.sleep()
+
+
+async def retract(c: Cycle) -> None:
+    """RETRACT: back out along the insertion axis while following, then stop there."""
+    assert c.config.plan is not None
+    ctx = c.motion
+    tr = ctx.start_tracker(0.0)
+    tr.goal_offset = c.config.plan.preplace_distance_m
+    await ctx.until(RETRACT, lambda: tr.at_offset, "backed out",
+                    ctx.cfg.tracking.align_timeout_s)
+    await ctx.stop_tracker()
+
+
+async def _await_estimate(c: Cycle, state: str) -> None:
+    ctx = c.motion
+    ts = ctx.cfg.tracking
+    ctx.ensure_watch()
+    t0 = time.monotonic()
+    while not ctx.estimator.good_enough(time.monotonic() + ts.plan_horizon_s, ts.plan_sigma_m,
+                                        ts.plan_sigma_rad):
+        ctx.watch_check(state)
+        if time.monotonic() - t0 > ts.align_timeout_s:
+            raise MotionHeld(state, "no plate estimate good enough to catch the plug on")
+        await c.sleep()
+    ctx.watch_check(state)
+
+
+async def _wait_gripper(c: Cycle, g: dev.Gripper) -> dev.GripperState:
+    while True:
+        tr = c.motion.tracker
+        if tr is not None:
+            tr.check()
+        st = await c.rig.call(g, g.read)
+        if not st.moving:
+            return st
+        await c.sleep()
+
+
+async def retrieve(c: Cycle) -> None:
+    """RETRIEVE: catch the plug on the moving platform: track in to the seat, grip at the
+    gate; a grip without the plug opens, backs out and tries again (``catch_attempts``),
+    then the arm goes home without it and the rig ends held in RETRIEVE (MotionHeld). A lost
+    target or the envelope end it held the same way; device errors stay faults."""
+    g = c.rig.get("gripper", dev.Gripper)
+    st = await c.rig.call(g, g.read)
+    if st.grasped:
+        return  # the plug never left the gripper (abort during RELEASE)
+    try:
+        await _catch(c, g)
+    except MotionHeld as exc:
+        await _give_up(c, exc.reason)
+    except CycleError as exc:
+        if isinstance(exc, CycleTimeout):
+            raise
+        await _give_up(c, exc.reason)
+
+
+async def _catch(c: Cycle, g: dev.Gripper) -> None:
+    plan = c.config.plan
+    assert plan is not None and c.planner is not None
+    ctx = c.motion
+    ts = ctx.cfg.tracking
+    await ctx.stop_tracker()
+    await _await_estimate(c, RETRIEVE)
+    why = envelope_violation(ctx.estimator, ctx.cfg.envelope, time.monotonic())
+    if why is not None:
+        raise MotionHeld(RETRIEVE, why)
+    T_pre = backed_off(ctx.seat(time.monotonic() + 1.0), plan.preplace_distance_m)
+    q_now = await c.read_q()
+    q_pre = await c.planner.solve_async(T_pre, q_now, "pre-place", RETRIEVE)
+    if float(np.max(np.abs(q_pre - q_now))) > ts.max_step_rad:
+        await c.move_arm(q_pre)  # from afar (home, a recovery): a planned move first
+    tried = []
+    for attempt in range(1, ts.catch_attempts + 1):
+        tr = ctx.start_tracker(plan.preplace_distance_m)
+        tr.goal_offset = 0.0
+        await ctx.until(RETRIEVE, lambda tr=tr: tr.aligned, "aligned to catch the plug",
+                        ts.align_timeout_s)
+        await c.rig.call(g, g.grip, motion=True)
+        st = await _wait_gripper(c, g)
+        if st.grasped:
+            if c.record is not None:
+                c.record.plan.update({f"catch_{k}": v for k, v in tr.report().items()},
+                                     catch_attempts=attempt)
+            tr.goal_offset = plan.preplace_distance_m
+            await ctx.until(RETRIEVE, lambda tr=tr: tr.at_offset, "backed out with the plug",
+                            ts.align_timeout_s)
+            await ctx.stop_tracker()
+            return
+        tried.append(f"attempt {attempt}: closed without the plug "
+                     f"({', '.join(f'{k} {v}' for k, v in tr.report().items())})")
+        log.warning("RETRIEVE %s", tried[-1])
+        await c.rig.call(g, g.release, motion=True)
+        await _wait_gripper(c, g)
+        tr.goal_offset = plan.preplace_distance_m
+        await ctx.until(RETRIEVE, lambda tr=tr: tr.at_offset, "backed out", ts.align_timeout_s)
+    raise MotionHeld(RETRIEVE, f"the plug was not caught in {ts.catch_attempts} attempts: "
+                     + "; ".join(tried))
+
+
+async def _give_up(c: Cycle, why: str) -> None:
+    """Back out (if tracking), stop following, take the empty gripper home and end held in
+    RETRIEVE: the plug stays on the platform until an ``abort`` tries again."""
+    ctx = c.motion
+    tr = ctx.tracker
+    assert c.config.plan is not None
+    if tr is not None and tr.running:
+        tr.goal_offset = max(tr.offset, c.config.plan.preplace_distance_m)
+        with contextlib.suppress(CycleError):
+            await ctx.until(RETRIEVE, lambda: tr.at_offset, "backed out", 3.0)
+    await ctx.stop_tracker()
+    await stow_arm(c)
+    raise MotionHeld(RETRIEVE, f"{why}; the plug is left on the platform, the arm is home "
+                     "(abort retries the catch)")
+
+
+async def stow_arm(c: Cycle) -> None:
+    """Back off along the approach axis from wherever the arm is, then go home."""
+    from rigd.cycle import STOW
+
+    plan = c.config.plan
+    assert plan is not None and c.planner is not None
+    await c.motion.stop_tracker()
+    q = await c.read_q()
+    home = np.asarray(plan.home_joints_rad)
+    if float(np.max(np.abs(q - home))) <= plan.joint_tolerance_rad:
+        return
+    retreat = backed_off(c.planner.fk(q), plan.preplace_distance_m)
+    try:
+        q_back = await c.planner.solve_async(retreat, q, "retreat", STOW)
+    except CycleError:
+        q_back = None  # no straight retreat from here (e.g. folded near home): go home
+    if q_back is not None:
+        await c.move_arm(q_back)
+    await c.move_arm(home)
