@@ -77,10 +77,13 @@ class TrackingSettings(Settings):
     #: joints moving toward it (s; a Dynamixel bus tick, a driver's queue).
     period_s: float = Field(default=0.02, gt=0, le=1.0)
     lead_s: float = Field(default=0.01, ge=0, le=1.0)
-    #: LOCALISE ends when the prediction ``plan_horizon_s`` ahead has a sigma within these.
+    #: LOCALISE ends when the prediction ``plan_horizon_s`` ahead has a sigma within these
+    #: (PLAN only sets the approach: the tracker corrects), and fails after
+    #: ``plan_timeout_s`` without (keep it below LOCALISE's state timeout).
     plan_horizon_s: float = Field(default=0.3, ge=0, le=10)
-    plan_sigma_m: float = Field(default=0.005, gt=0, le=0.1)
-    plan_sigma_rad: float = Field(default=0.01, gt=0, le=0.5)
+    plan_sigma_m: float = Field(default=0.02, gt=0, le=0.5)
+    plan_sigma_rad: float = Field(default=0.02, gt=0, le=0.5)
+    plan_timeout_s: float = Field(default=4.0, gt=0, le=120)
     #: How fast the plug closes in along the insertion axis, and how close the arm must follow
     #: before it may (m/s, m).
     approach_speed_m_s: float = Field(default=0.06, gt=0, le=1.0)
@@ -95,11 +98,13 @@ class TrackingSettings(Settings):
     release_latency_s: float = Field(default=0.03, ge=0, le=1.0)
     sigma_factor: float = Field(default=3.0, ge=0, le=10)
     #: Longest wait for the gate before the state gives up (s).
-    align_timeout_s: float = Field(default=8.0, gt=0, le=120)
+    align_timeout_s: float = Field(default=12.0, gt=0, le=120)
     #: Jump guard of the servo loop: largest step of any joint between two goals (rad).
     max_step_rad: float = Field(default=0.3, gt=0, le=3.2)
-    #: No plate pose for this long: the target is lost (s).
-    max_pose_age_s: float = Field(default=0.6, gt=0, le=10)
+    #: No plate pose for this long: the target is lost (s); before the first pose of a
+    #: watch (the localiser's coarse stage, warm-up) ``first_pose_timeout_s``.
+    max_pose_age_s: float = Field(default=1.5, gt=0, le=10)
+    first_pose_timeout_s: float = Field(default=4.0, gt=0, le=60)
     #: RETRIEVE: grips tried before the rig ends held with the plug on the platform.
     catch_attempts: int = Field(default=3, ge=1, le=10)
 
@@ -208,7 +213,8 @@ class Watch:
         """Raise what stopped the watch, or CycleError if no pose came for too long."""
         if self.error is not None:
             raise self.error
-        limit = self.ctx.cfg.tracking.max_pose_age_s
+        ts = self.ctx.cfg.tracking
+        limit = ts.max_pose_age_s if self.last_pose_t is not None else ts.first_pose_timeout_s
         since = self.last_pose_t if self.last_pose_t is not None else self.t_start
         age = time.monotonic() - since
         if age > limit:
@@ -509,6 +515,7 @@ async def localise(c: Cycle) -> None:
     ctx = c.motion
     ts = ctx.cfg.tracking
     ctx.begin()
+    t0 = time.monotonic()
     while True:
         ctx.watch_check(LOCALISE)
         est = ctx.estimator
@@ -516,6 +523,12 @@ async def localise(c: Cycle) -> None:
         if est.good_enough(now + ts.plan_horizon_s, ts.plan_sigma_m, ts.plan_sigma_rad):
             break
         p = est.predict(now + ts.plan_horizon_s) if est.ready else None
+        if now - t0 > ts.plan_timeout_s:
+            got = (f"sigma {_mm(p.sigma_m)}, {_deg(p.sigma_rad)} from {est.accepted} poses"
+                   if p else "no pose")
+            raise CycleError(LOCALISE, f"no estimate good enough to plan on within "
+                             f"{ts.plan_timeout_s:g} s ({got}; bound {_mm(ts.plan_sigma_m)}, "
+                             f"{_deg(ts.plan_sigma_rad)} at {ts.plan_horizon_s:g} s ahead)")
         c.emit_progress(poses=est.accepted, rejected=est.rejected,
                         sigma_mm=round(p.sigma_m * 1e3, 3) if p else None)
         await c.sleep()

@@ -1,0 +1,171 @@
+"""Charging a ship that moves: the cycle through the mocks on a heaving, rolling ship.
+
+The estimator feeds LOCALISE, the tracker follows the predicted seat through PLACE, RELEASE,
+RETRACT and RETRIEVE; the envelope refuses ``start`` and ends a phase safely; every undo path
+under motion ends with the plug in the gripper (or, if it cannot be caught, held with the
+arm home), never with a fault.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from inproc import running
+from test_cycle import Rig, fast_data
+
+from rigd import config as cfgmod
+from rigd import cycle as cy
+from rigd.errors import CommandError
+from rigd.mocks.world import World
+
+#: Heave ±30 mm at 6 s and roll ±1° at 9 s (the fast tests' sea; the bench runs ±50 mm).
+SEA = {"heave_amplitude_m": 0.03, "heave_period_s": 6.0, "roll_amplitude_rad": 0.0175,
+       "roll_period_s": 9.0}
+
+
+@pytest.fixture(autouse=True)
+def ship_internal_gap(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The displacement sensor is on the ship: its gap does not change with heave."""
+    monkeypatch.setattr(World, "gap", lambda self, t=None: self.settings.socket_distance_m
+                        - self.carriage(t))
+
+
+def ship_config(tmp: Path, motion: dict[str, Any] | None = None, **sim: Any) -> cfgmod.Config:
+    data = fast_data(tmp, **{**SEA, **sim})
+    if motion:
+        data["motion"] = motion
+    return cfgmod.parse(data, "moving-ship")
+
+
+@pytest.fixture
+async def ship(tmp_path: Path) -> AsyncIterator[Rig]:
+    async with running(ship_config(tmp_path), Rig, ready_s=10.0, stop_s=10.0) as h:
+        yield h
+
+
+async def test_cycle_completes_on_a_moving_ship(ship: Rig) -> None:
+    await ship.cmd("start")
+    await ship.until_idle()
+    h = await ship.last_outcome()
+    assert h["outcome"] == "completed", h
+    assert h["placement_error_mm"] < 2.0
+    assert h["release_predicted_error_mm"] <= 5.0
+    assert h["release_relative_speed_mm_s"] <= 20.0
+    assert h["motion"]["poses"] > 10
+    assert h["catch_attempts"] == 1
+    st = await ship.cmd("status")
+    assert st["motion"]["speed_mm_s"] >= 0 and st["motion"]["beyond_envelope"] is None
+    ship.assert_home()
+    assert ship.d.safety.latch is None
+
+
+async def test_start_refused_beyond_the_envelope(tmp_path: Path) -> None:
+    cfg = ship_config(tmp_path, motion={"envelope": {"max_speed_m_s": 0.005}})
+    async with running(cfg, Rig, ready_s=10.0, stop_s=10.0) as h:
+        await h.cmd("start")
+        await h.until_idle()
+        out = await h.last_outcome()
+        assert out["outcome"] == "aborted"
+        assert any("beyond the envelope: speed" in f and "max_speed_m_s 5.0 mm/s" in f
+                   for f in out["faults"]), out["faults"]
+        assert cy.APPROACH not in out["durations_s"]  # nothing moved
+        h.assert_home()
+        st = await h.cmd("status")
+        assert "max_speed_m_s" in st["motion"]["beyond_envelope"]
+        with pytest.raises(CommandError, match="speed .* > .*max_speed_m_s") as exc:
+            await h.cmd("start")
+        assert exc.value.code == "envelope"
+        assert h.d.safety.latch is None
+
+
+async def test_motion_growing_past_the_envelope_in_place_stows_the_plug(tmp_path: Path) -> None:
+    cfg = ship_config(tmp_path, motion={"envelope": {"max_speed_m_s": 0.05}},
+                      heave_amplitude_m=0.01)
+    async with running(cfg, Rig, ready_s=10.0, stop_s=10.0) as h:
+        await h.start_and_pause(cy.PLACE)
+        w = h.world
+        w.settings = w.settings.model_copy(update={"heave_amplitude_m": 0.08})  # a swell
+        h.resume.set()
+        await h.until_idle()
+        out = await h.last_outcome()
+        assert out["outcome"] == "aborted"
+        assert any("beyond the envelope" in f for f in out["faults"]), out["faults"]
+        assert h.d.safety.latch is None
+        h.assert_home()  # the plug came home in the gripper
+
+
+async def _abort_when(h: Rig, state: str, ready: Any) -> None:
+    await h.start_and_pause(state)
+    h.resume.set()
+    await h.until(ready, 20.0)
+    await h.cmd("abort")
+    await h.until_idle()
+
+
+def _closing_in(h: Rig) -> bool:
+    tr = h.cycle.motion.tracker
+    return tr is not None and tr.running and 0.0 < tr.offset < 0.06
+
+
+@pytest.mark.parametrize("state", [cy.PLACE, cy.INSERT, cy.CHARGING])
+async def test_abort_under_motion_ends_with_the_plug_home(ship: Rig, state: str) -> None:
+    ready = {cy.PLACE: lambda: _closing_in(ship),
+             cy.INSERT: lambda: ship.world.carriage() > 0.05,
+             cy.CHARGING: lambda: ship.world.charging}[state]
+    await _abort_when(ship, state, ready)
+    h = await ship.last_outcome()
+    assert h["outcome"] == "aborted", h
+    assert ship.d.safety.latch is None
+    if state != cy.PLACE:
+        assert h["catch_attempts"] == 1  # RETRIEVE caught the plug on the moving platform
+    ship.assert_home()
+
+
+async def test_a_missed_catch_is_tried_again(ship: Rig) -> None:
+    w = ship.world
+    grip = w.gripper_grip
+    misses = [1]
+
+    def miss_once() -> bool:
+        if misses[0]:
+            misses[0] -= 1
+            return False  # closed beside the plug
+        return grip()
+
+    w.gripper_grip = miss_once  # type: ignore[method-assign]
+    await ship.cmd("start")
+    await ship.until_idle()
+    h = await ship.last_outcome()
+    assert h["outcome"] == "completed", h
+    assert h["catch_attempts"] == 2
+    ship.assert_home()
+
+
+async def test_a_plug_that_cannot_be_caught_ends_held_not_faulted(ship: Rig) -> None:
+    w = ship.world
+    grip = w.gripper_grip
+    w.gripper_grip = lambda: False  # type: ignore[method-assign]
+    await ship.cmd("start")
+    await ship.until(lambda: not ship.cycle.running, 60.0)
+    h = await ship.last_outcome()
+    assert h["outcome"] == "aborted"
+    assert any("not caught in 3 attempts" in f for f in h["faults"]), h["faults"]
+    assert ship.d.safety.latch is None
+    assert ship.cycle.shown_state == cy.HELD and ship.cycle.held == cy.RETRIEVE
+    assert w.plug == World.PLUG_PLATFORM and not w.plug_in_gripper()
+    plan = ship.d.config.plan
+    assert plan is not None
+    q = [a.position() for a in w.joints.values()]
+    assert q == pytest.approx(list(plan.home_joints_rad), abs=plan.joint_tolerance_rad)
+    with pytest.raises(CommandError, match="abort first"):
+        await ship.cmd("start")
+    w.gripper_grip = grip  # type: ignore[method-assign]
+    await ship.cmd("abort")  # tries the catch again
+    await ship.until_idle()
+    assert (await ship.last_outcome())["outcome"] == "aborted"
+    ship.assert_home()
+    await asyncio.sleep(0)
