@@ -16,6 +16,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, NoReturn, TextIO
 
 from rigd import __version__
@@ -186,6 +187,67 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))
 
 
+#: ``rigd demo --sea NAME``: the ship's motion, as ``[sim]`` keys (heave along the insertion
+#: axis, roll about it). ``rough`` is beyond the default operating envelope.
+SEAS: dict[str, dict[str, float]] = {
+    "calm": {"heave_amplitude_m": 0.001, "heave_period_s": 8.0, "roll_amplitude_rad": 0.002,
+             "roll_period_s": 11.0},
+    "moderate": {"heave_amplitude_m": 0.05, "heave_period_s": 8.0,
+                 "roll_amplitude_rad": 0.0175, "roll_period_s": 11.0},
+    "rough": {"heave_amplitude_m": 0.12, "heave_period_s": 6.0, "roll_amplitude_rad": 0.035,
+              "roll_period_s": 9.0},
+}
+
+
+def sea_config(config_path: str | None, sea: str, folder: str) -> str:
+    """A copy of the simulation config with the ship moving as sea ``sea``, written in
+    ``folder``; its path. Relative file keys resolve against the shipped files."""
+    import tomllib
+
+    from rigd import config as cfgmod
+
+    src = Path(config_path) if config_path else cfgmod.embedded_path("sim.toml")
+    data = tomllib.loads(src.read_text(encoding="utf-8"))
+    data.setdefault("sim", {}).update(SEAS[sea])
+    out = Path(folder) / f"sim-sea-{sea}.toml"
+    out.write_text(cfgmod.dump_toml(data), encoding="utf-8")
+    return str(out)
+
+
+def _motion_table(est: dict[str, Any] | None, cfg: Any) -> list[str]:
+    """The estimated motion next to the simulated truth, one line per degree of freedom."""
+    if not est or "amplitudes" not in est:
+        return ["motion: no estimate"]
+    truth = _sim_truth(cfg)
+    names = ("surge x", "sway y", "heave z", "roll x", "pitch y", "yaw z")
+    periods = est.get("periods_s") or [None] * 6
+    lines = [f"motion ({est['model']} estimator, {est['poses']} poses, {est['rejected']} "
+             f"rejected): estimated vs the simulated truth",
+             f"  {'DoF (camera axes)':<18} {'est. amplitude':>15} {'est. period':>12} "
+             f"{'true amplitude':>15} {'true period':>12}"]
+    for i, name in enumerate(names):
+        unit = "mm" if i < 3 else "deg"
+        p = periods[i]
+        ta, tp = truth[i]
+        lines.append(f"  {name:<18} {est['amplitudes'][i]:>12.2f} {unit:<3}"
+                     f"{(f'{p[0]:.2f} s' if p else '-'):>12} {ta:>12.2f} {unit:<3}"
+                     f"{(f'{tp:.2f} s' if tp else '-'):>12}")
+    return lines
+
+
+def _sim_truth(cfg: Any) -> list[tuple[float, float | None]]:
+    """(amplitude mm or deg, period s) of each degree of freedom from ``[sim]``."""
+    import math
+
+    out: list[tuple[float, float | None]] = [(0.0, None)] * 6
+    s = cfg.sim
+    if s is None:
+        return out
+    out[2] = (s.heave_amplitude_m * 1e3, s.heave_period_s)
+    out[5] = (math.degrees(s.roll_amplitude_rad), s.roll_period_s)
+    return out
+
+
 async def _demo(config_path: str | None, quiet: bool, tmp: str,
                 sim_endpoints: str | None = None) -> int:
     from rigd.daemon import Daemon
@@ -235,6 +297,10 @@ async def _demo(config_path: str | None, quiet: bool, tmp: str,
                 target = "port" if last.get("profile") == "ugv" else "plate"
                 print(f"{target} localised within {last['vision_error_mm']:.3f} mm / "
                       f"{last['vision_error_deg']:.3f}° of the simulated truth")
+            if last.get("profile", "ship") == "ship" and "motion" in last:
+                status = await c.call("status")
+                for line in _motion_table(status.get("motion") or last["motion"], cfg):
+                    print(line)
     finally:
         daemon.request_stop("demo done")
         await task
@@ -263,6 +329,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     try:
         with tempfile.TemporaryDirectory(prefix="rigd-demo-") as tmp:
             try:
+                if args.sea is not None:
+                    config = sea_config(config, args.sea, tmp)
                 if not in_process:
                     from rigd import config as cfgmod
 
@@ -352,6 +420,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     d.add_argument("--profile", choices=["ship", "ugv"], default="ship",
                    help="which charge cycle to run (default ship)")
     d.add_argument("--quiet", action="store_true")
+    d.add_argument("--sea", choices=list(SEAS), help="the ship moves: calm, moderate (heave "
+                   "±50 mm at 8 s, roll ±1° at 11 s) or rough (beyond the envelope); prints "
+                   "the motion estimated next to the simulated truth")
     d.add_argument("--in-process", action="store_true",
                    help="run the emulators in the daemon's process (default: a rigd sim child)")
     d.add_argument("--verbose", action="store_true", help="debug log, libraries' lines too")

@@ -384,14 +384,25 @@ class MotionEstimator:
         p = self.predict(t)
         return p.sigma_m <= max_sigma_m and p.sigma_rad <= max_sigma_rad
 
+    def amplitudes(self) -> FloatArray:
+        """Half the peak-to-peak excursion of each degree of freedom over the history."""
+        if len(self.history) < 2:
+            return np.zeros(6)
+        Z = np.array([h[1] for h in self.history])
+        return (Z.max(axis=0) - Z.min(axis=0)) / 2
+
     def amplitude(self) -> tuple[float, float]:
         """Half the peak-to-peak excursion seen over the history: the largest of the three
         translations (m) and of the three rotations (rad)."""
-        if len(self.history) < 2:
-            return 0.0, 0.0
-        Z = np.array([h[1] for h in self.history])
-        half = (Z.max(axis=0) - Z.min(axis=0)) / 2
+        half = self.amplitudes()
         return float(half[:3].max()), float(half[3:].max())
+
+    def periods(self) -> list[list[float]] | None:
+        """``sine`` (once fitted): the periods found for each degree of freedom (s)."""
+        fits = self._sine()
+        if fits is None:
+            return None
+        return [[round(p, 2) for p in f.periods] for f in fits]
 
     def summary(self, t: float) -> dict[str, Any]:
         """The estimate as ``status`` and the journal carry it (mm, deg, s)."""
@@ -408,6 +419,9 @@ class MotionEstimator:
                 "speed_mm_s": round(p.speed_m_s * 1e3, 2),
                 "rate_deg_s": round(math.degrees(p.rate_rad_s), 3),
                 "amplitude_mm": round(amp_m * 1e3, 2),
+                "amplitudes": [round(float(a) * 1e3, 2) for a in self.amplitudes()[:3]]
+                + [round(math.degrees(float(a)), 3) for a in self.amplitudes()[3:]],
                 "amplitude_deg": round(math.degrees(amp_rad), 3),
                 "sigma_mm": round(p.sigma_m * 1e3, 3),
-                "sigma_deg": round(math.degrees(p.sigma_rad), 4)}
+                "sigma_deg": round(math.degrees(p.sigma_rad), 4),
+                "periods_s": self.periods()}

@@ -105,6 +105,8 @@ class TrackingSettings(Settings):
     #: watch (the localiser's coarse stage, warm-up) ``first_pose_timeout_s``.
     max_pose_age_s: float = Field(default=1.5, gt=0, le=10)
     first_pose_timeout_s: float = Field(default=4.0, gt=0, le=60)
+    #: A gripper that shows no motion this long after a command has done it (s).
+    gripper_settle_s: float = Field(default=0.25, ge=0, le=5)
     #: RETRIEVE: grips tried before the rig ends held with the plug on the platform.
     catch_attempts: int = Field(default=3, ge=1, le=10)
 
@@ -599,12 +601,9 @@ async def release(c: Cycle) -> None:
         if truth is not None:
             c.record.plan.update(placement_error_mm=round(truth[0] * 1e3, 3),
                                  placement_error_deg=round(float(np.degrees(truth[1])), 3))
-    while True:
-        tr.check()
-        st = await c.rig.call(g, g.read)
-        if not st.moving and not st.grasped:
-            return
-        await c.sleep()
+    st = await wait_gripper(c, g)
+    if st.grasped:
+        raise CycleError(RELEASE, f"the gripper did not open (opening {_mm(st.opening_m)})")
 
 
 async def retract(c: Cycle) -> None:
@@ -632,13 +631,21 @@ async def _await_estimate(c: Cycle, state: str) -> None:
     ctx.watch_check(state)
 
 
-async def _wait_gripper(c: Cycle, g: dev.Gripper) -> dev.GripperState:
+async def wait_gripper(c: Cycle, g: dev.Gripper) -> dev.GripperState:
+    """The gripper's state once its last command has run: it moved and stopped, or it has
+    not moved for ``gripper_settle_s`` (a driver applies a goal on its next bus tick: a
+    reading straight after the command can still show the fingers at rest where they were).
+    The tracker keeps following meanwhile; what stopped it is raised."""
+    settle = c.motion.cfg.tracking.gripper_settle_s
+    t0 = time.monotonic()
+    seen_moving = False
     while True:
         tr = c.motion.tracker
         if tr is not None:
             tr.check()
         st = await c.rig.call(g, g.read)
-        if not st.moving:
+        seen_moving = seen_moving or st.moving
+        if not st.moving and (seen_moving or time.monotonic() - t0 >= settle):
             return st
         await c.sleep()
 
@@ -684,7 +691,7 @@ async def _catch(c: Cycle, g: dev.Gripper) -> None:
         await ctx.until(RETRIEVE, lambda tr=tr: tr.aligned, "aligned to catch the plug",
                         ts.align_timeout_s)
         await c.rig.call(g, g.grip, motion=True)
-        st = await _wait_gripper(c, g)
+        st = await wait_gripper(c, g)
         if st.grasped:
             if c.record is not None:
                 c.record.plan.update({f"catch_{k}": v for k, v in tr.report().items()},
@@ -698,7 +705,7 @@ async def _catch(c: Cycle, g: dev.Gripper) -> None:
                      f"({', '.join(f'{k} {v}' for k, v in tr.report().items())})")
         log.warning("RETRIEVE %s", tried[-1])
         await c.rig.call(g, g.release, motion=True)
-        await _wait_gripper(c, g)
+        await wait_gripper(c, g)
         tr.goal_offset = plan.preplace_distance_m
         await ctx.until(RETRIEVE, lambda tr=tr: tr.at_offset, "backed out", ts.align_timeout_s)
     raise MotionHeld(RETRIEVE, f"the plug was not caught in {ts.catch_attempts} attempts: "

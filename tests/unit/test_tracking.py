@@ -76,7 +76,7 @@ async def test_start_refused_beyond_the_envelope(tmp_path: Path) -> None:
         h.assert_home()
         st = await h.cmd("status")
         assert "max_speed_m_s" in st["motion"]["beyond_envelope"]
-        with pytest.raises(CommandError, match="speed .* > .*max_speed_m_s") as exc:
+        with pytest.raises(CommandError, match=r"speed .* > .*max_speed_m_s") as exc:
             await h.cmd("start")
         assert exc.value.code == "envelope"
         assert h.d.safety.latch is None
