@@ -5,7 +5,8 @@ frame through the localiser into the cycle's :class:`~rigd.motion.MotionEstimato
 stamped with their exposure time). LOCALISE ends once the estimate is good enough to plan on.
 In PLACE, RELEASE, RETRACT and RETRIEVE a *tracker* task runs a position-based visual servo:
 every control period it predicts the plug seat at the time the next goal takes effect (the
-exposure-to-actuation latency is compensated by predicting to ``now + lead_s + period_s``),
+exposure-to-actuation latency is compensated by predicting to ``now + lead_s +
+goal_periods × period_s``, the time the goal is reached),
 solves IK for the seat backed off along the insertion axis by the present *offset*, on the
 branch the arm is on (the nearest answer to the last goal, every joint's step bounded: never a
 jump), and streams the goal to the arm with the joint speeds that make it arrive at that time
@@ -77,6 +78,8 @@ class TrackingSettings(Settings):
     #: joints moving toward it (s; a Dynamixel bus tick, a driver's queue).
     period_s: float = Field(default=0.02, gt=0, le=1.0)
     lead_s: float = Field(default=0.01, ge=0, le=1.0)
+    #: How many periods ahead each goal lies (≥ 1).
+    goal_periods: float = Field(default=3.0, ge=1.0, le=50)
     #: LOCALISE ends when the prediction ``plan_horizon_s`` ahead has a sigma within these
     #: (PLAN only sets the approach: the tracker corrects), and fails after
     #: ``plan_timeout_s`` without (keep it below LOCALISE's state timeout).
@@ -103,12 +106,16 @@ class TrackingSettings(Settings):
     max_step_rad: float = Field(default=0.3, gt=0, le=3.2)
     #: No plate pose for this long: the target is lost (s); before the first pose of a
     #: watch (the localiser's coarse stage, warm-up) ``first_pose_timeout_s``.
-    max_pose_age_s: float = Field(default=1.5, gt=0, le=10)
+    max_pose_age_s: float = Field(default=3.0, gt=0, le=30)
     first_pose_timeout_s: float = Field(default=4.0, gt=0, le=60)
     #: A gripper that shows no motion this long after a command has done it (s).
     gripper_settle_s: float = Field(default=0.25, ge=0, le=5)
-    #: RETRIEVE: grips tried before the rig ends held with the plug on the platform.
+    #: RETRIEVE: grips tried before the rig ends held with the plug on the platform, and the
+    #: time kept from RETRIEVE's state timeout for giving up (back out, go home; s).
     catch_attempts: int = Field(default=3, ge=1, le=10)
+    give_up_s: float = Field(default=7.0, gt=0, le=120)
+    #: How far the open gripper backs out along the insertion axis before it tries again (m).
+    retry_backoff_m: float = Field(default=0.02, gt=0, le=0.5)
 
 
 class EnvelopeSettings(Settings):
@@ -302,11 +309,14 @@ class Tracker:
         self._gate(js.t, T_tool, seat_now)
         self._close_in(ts.period_s)
         now = time.monotonic()
-        t_goal = now + ts.lead_s + ts.period_s
+        # a goal a few periods ahead, at the speed that gets there then: the next tick
+        # replaces it before it is reached, and a late tick (a busy core) finds the arm still
+        # moving with the seat rather than stopped at the last goal
+        t_goal = now + ts.lead_s + ts.goal_periods * ts.period_s
         T_goal = backed_off(self.seat(t_goal), self.offset)
         q_goal = step_ik(planner, T_goal, self.q_goal if self.q_goal is not None else q, q,
                          ts.max_step_rad, state)
-        speed = np.abs(q_goal - q) / max(t_goal - js.t, ts.period_s)
+        speed = np.abs(q_goal - q) / max(t_goal - js.t, ts.period_s)  # arrive at t_goal
         caps = np.clip(speed * 1.1, 1e-3, planner.model.max_velocity)
         if not self._alive(c.record):
             return
@@ -430,6 +440,9 @@ class MotionContext:
         """Start the watch unless it runs for this cycle already."""
         if self.watch is not None and self.watch.running and self.watch.error is None:
             return
+        last = self.estimator.t_last
+        if last is None or time.monotonic() - last > self.cfg.tracking.max_pose_age_s:
+            self.estimator = MotionEstimator(self.cfg.estimator)  # a stale one: start again
         self.watch = Watch(self)
         self.watch.start()
 
@@ -659,8 +672,11 @@ async def retrieve(c: Cycle) -> None:
     st = await c.rig.call(g, g.read)
     if st.grasped:
         return  # the plug never left the gripper (abort during RELEASE)
+    # the give-up (back out, go home) must fit in the state's own timeout: a CycleTimeout is
+    # a FAULT, with the plug left on a moving platform and the arm wherever it was
+    deadline = time.monotonic() + c.cfg.timeout(RETRIEVE) - c.motion.cfg.tracking.give_up_s
     try:
-        await _catch(c, g)
+        await _catch(c, g, deadline)
     except MotionHeld as exc:
         await _give_up(c, exc.reason)
     except CycleError as exc:
@@ -669,7 +685,7 @@ async def retrieve(c: Cycle) -> None:
         await _give_up(c, exc.reason)
 
 
-async def _catch(c: Cycle, g: dev.Gripper) -> None:
+async def _catch(c: Cycle, g: dev.Gripper, deadline: float) -> None:
     plan = c.config.plan
     assert plan is not None and c.planner is not None
     ctx = c.motion
@@ -684,12 +700,20 @@ async def _catch(c: Cycle, g: dev.Gripper) -> None:
     q_pre = await c.planner.solve_async(T_pre, q_now, "pre-place", RETRIEVE)
     if float(np.max(np.abs(q_pre - q_now))) > ts.max_step_rad:
         await c.move_arm(q_pre)  # from afar (home, a recovery): a planned move first
-    tried = []
+    tried: list[str] = []
+
+    def budget() -> float:
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise MotionHeld(RETRIEVE, "out of time to catch the plug ("
+                             + ("; ".join(tried) or "no attempt") + ")")
+        return min(ts.align_timeout_s, left)
+
     for attempt in range(1, ts.catch_attempts + 1):
-        tr = ctx.start_tracker(plan.preplace_distance_m)
+        tr = ctx.start_tracker(plan.preplace_distance_m)  # a retry: the running one
         tr.goal_offset = 0.0
         await ctx.until(RETRIEVE, lambda tr=tr: tr.aligned, "aligned to catch the plug",
-                        ts.align_timeout_s)
+                        budget())
         await c.rig.call(g, g.grip, motion=True)
         st = await wait_gripper(c, g)
         if st.grasped:
@@ -698,7 +722,7 @@ async def _catch(c: Cycle, g: dev.Gripper) -> None:
                                      catch_attempts=attempt)
             tr.goal_offset = plan.preplace_distance_m
             await ctx.until(RETRIEVE, lambda tr=tr: tr.at_offset, "backed out with the plug",
-                            ts.align_timeout_s)
+                            ts.align_timeout_s)  # with the plug: no giving up here
             await ctx.stop_tracker()
             return
         tried.append(f"attempt {attempt}: closed without the plug "
@@ -706,8 +730,8 @@ async def _catch(c: Cycle, g: dev.Gripper) -> None:
         log.warning("RETRIEVE %s", tried[-1])
         await c.rig.call(g, g.release, motion=True)
         await wait_gripper(c, g)
-        tr.goal_offset = plan.preplace_distance_m
-        await ctx.until(RETRIEVE, lambda tr=tr: tr.at_offset, "backed out", ts.align_timeout_s)
+        tr.goal_offset = ts.retry_backoff_m
+        await ctx.until(RETRIEVE, lambda tr=tr: tr.at_offset, "backed out", budget())
     raise MotionHeld(RETRIEVE, f"the plug was not caught in {ts.catch_attempts} attempts: "
                      + "; ".join(tried))
 

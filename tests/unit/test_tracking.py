@@ -169,3 +169,21 @@ async def test_a_plug_that_cannot_be_caught_ends_held_not_faulted(ship: Rig) -> 
     assert (await ship.last_outcome())["outcome"] == "aborted"
     ship.assert_home()
     await asyncio.sleep(0)
+
+
+async def test_estop_while_tracking_stops_the_arm_and_abort_brings_it_home(ship: Rig) -> None:
+    await ship.start_and_pause(cy.PLACE)
+    ship.resume.set()
+    await ship.until(lambda: _closing_in(ship), 20.0)
+    await ship.d.estop()
+    await asyncio.sleep(0.1)
+    q0 = [a.position() for a in ship.world.joints.values()]
+    await asyncio.sleep(0.3)  # the plate goes on moving; the arm must not follow it
+    assert [a.position() for a in ship.world.joints.values()] == q0
+    tr = ship.cycle.motion.tracker
+    assert tr is not None and not tr.running
+    await ship.cmd("reset")
+    assert ship.cycle.held == cy.PLACE
+    await ship.cmd("abort")
+    await ship.until_idle()
+    ship.assert_home()
