@@ -84,8 +84,8 @@ class TrackingSettings(Settings):
     #: (PLAN only sets the approach: the tracker corrects), and fails after
     #: ``plan_timeout_s`` without (keep it below LOCALISE's state timeout).
     plan_horizon_s: float = Field(default=0.3, ge=0, le=10)
-    plan_sigma_m: float = Field(default=0.02, gt=0, le=0.5)
-    plan_sigma_rad: float = Field(default=0.02, gt=0, le=0.5)
+    plan_sigma_m: float = Field(default=0.03, gt=0, le=0.5)
+    plan_sigma_rad: float = Field(default=0.03, gt=0, le=0.5)
     plan_timeout_s: float = Field(default=4.0, gt=0, le=120)
     #: How fast the plug closes in along the insertion axis, and how close the arm must follow
     #: before it may (m/s, m).
@@ -432,7 +432,8 @@ class MotionContext:
     def begin(self) -> None:
         """A fresh estimate (LOCALISE): a new estimator and watch."""
         if self.watch is not None:
-            self.watch.stop()
+            self.watch.stop()  # cancelled, but not done before it runs again: forget it
+            self.watch = None
         self.estimator = MotionEstimator(self.cfg.estimator)
         self.ensure_watch()
 
