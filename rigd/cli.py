@@ -187,20 +187,13 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))
 
 
-#: ``rigd demo --sea NAME``: the ship's motion, as ``[sim]`` keys (heave along the insertion
-#: axis, roll about it). ``rough`` is beyond the default operating envelope.
-SEAS: dict[str, dict[str, float]] = {
-    "calm": {"heave_amplitude_m": 0.001, "heave_period_s": 8.0, "roll_amplitude_rad": 0.002,
-             "roll_period_s": 11.0},
-    "moderate": {"heave_amplitude_m": 0.05, "heave_period_s": 8.0,
-                 "roll_amplitude_rad": 0.0175, "roll_period_s": 11.0},
-    "rough": {"heave_amplitude_m": 0.12, "heave_period_s": 6.0, "roll_amplitude_rad": 0.035,
-              "roll_period_s": 9.0},
-}
+#: ``rigd demo --sea NAME``: the ship's motion, a ``[sim.motion]`` sea state
+#: (rigd.mocks.sea.SEA_STATES; ``rough`` is beyond the default operating envelope).
+SEAS = ("still", "calm", "moderate", "rough")
 
 
 def sea_config(config_path: str | None, sea: str, folder: str) -> str:
-    """A copy of the simulation config with the ship moving as sea ``sea``, written in
+    """A copy of the simulation config with the ship moving as sea state ``sea``, written in
     ``folder``; its path. Relative file keys resolve against the shipped files."""
     import tomllib
 
@@ -208,44 +201,70 @@ def sea_config(config_path: str | None, sea: str, folder: str) -> str:
 
     src = Path(config_path) if config_path else cfgmod.embedded_path("sim.toml")
     data = tomllib.loads(src.read_text(encoding="utf-8"))
-    data.setdefault("sim", {}).update(SEAS[sea])
+    sim = data.setdefault("sim", {})
+    sim["motion"] = {"sea": sea, "centre_from_plate_m": sim.get("motion", {}).get(
+        "centre_from_plate_m", [0.0, 2.0, -1.5])}
     out = Path(folder) / f"sim-sea-{sea}.toml"
     out.write_text(cfgmod.dump_toml(data), encoding="utf-8")
     return str(out)
 
 
-def _motion_table(est: dict[str, Any] | None, cfg: Any) -> list[str]:
+async def _true_amplitudes(link: Any, t_end: float, span_s: float) -> list[float]:
+    """Half the peak-to-peak excursion of the true plate over ``span_s`` before ``t_end``, per
+    degree of freedom as the estimator measures it (camera x, y, z mm; rotation vector about
+    the first pose, deg)."""
+    import math
+
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    ts = np.linspace(t_end - max(span_s, 1.0), t_end, 200)
+    poses = [np.asarray(await link.plate_pose(float(t))) for t in ts]
+    R0 = Rotation.from_matrix(poses[0][:3, :3])
+    Z = np.array([np.concatenate([T[:3, 3], (R0.inv() * Rotation.from_matrix(T[:3, :3]))
+                                  .as_rotvec()]) for T in poses])
+    half = (Z.max(axis=0) - Z.min(axis=0)) / 2
+    return [float(a) * 1e3 for a in half[:3]] + [math.degrees(float(a)) for a in half[3:]]
+
+
+def _sea_text(cfg: Any) -> str:
+    """The configured sea, one component per degree of freedom that moves."""
+    import math
+
+    m = getattr(cfg.sim, "motion", None)
+    if m is None:
+        return "unknown"
+    parts = []
+    for dof in ("surge", "sway", "heave", "roll", "pitch", "yaw"):
+        for w in getattr(m, dof):
+            amp = (f"{w.amplitude_m * 1e3:g} mm" if hasattr(w, "amplitude_m")
+                   else f"{math.degrees(w.amplitude_rad):g}°")
+            parts.append(f"{dof} ±{amp} at {w.period_s:g} s")
+    return ", ".join(parts) or "still"
+
+
+async def _motion_table(est: dict[str, Any] | None, cfg: Any, link: Any) -> list[str]:
     """The estimated motion next to the simulated truth, one line per degree of freedom."""
     if not est or "amplitudes" not in est:
         return ["motion: no estimate"]
-    truth = _sim_truth(cfg)
-    names = ("surge x", "sway y", "heave z", "roll x", "pitch y", "yaw z")
+    truth = None
+    if link is not None:
+        t_end = time.monotonic() - est.get("estimated_s_ago", 0.0) - est.get("age_s", 0.0)
+        truth = await _true_amplitudes(link, t_end, est.get("span_s", 0.0))
+    names = ("x (surge)", "y (-heave)", "z (sway, in)", "rx (roll)", "ry (-yaw)",
+             "rz (pitch)")
     periods = est.get("periods_s") or [None] * 6
-    lines = [f"motion ({est['model']} estimator, {est['poses']} poses, {est['rejected']} "
-             f"rejected): estimated vs the simulated truth",
-             f"  {'DoF (camera axes)':<18} {'est. amplitude':>15} {'est. period':>12} "
-             f"{'true amplitude':>15} {'true period':>12}"]
+    lines = [f"motion: {est['model']} estimator, {est['poses']} poses over "
+             f"{est.get('span_s', 0):.1f} s, {est['rejected']} rejected; true sea: "
+             f"{_sea_text(cfg)}",
+             f"  {'camera axis':<14} {'estimated':>12} {'period':>8} {'true':>12}"]
     for i, name in enumerate(names):
-        unit = "mm" if i < 3 else "deg"
+        unit = "mm" if i < 3 else "°"
         p = periods[i]
-        ta, tp = truth[i]
-        lines.append(f"  {name:<18} {est['amplitudes'][i]:>12.2f} {unit:<3}"
-                     f"{(f'{p[0]:.2f} s' if p else '-'):>12} {ta:>12.2f} {unit:<3}"
-                     f"{(f'{tp:.2f} s' if tp else '-'):>12}")
+        true = f"{truth[i]:9.2f} {unit:<2}" if truth else "-"
+        lines.append(f"  {name:<14} {est['amplitudes'][i]:9.2f} {unit:<2}"
+                     f"{(f'{p[0]:.2f} s' if p else '-'):>9} {true:>12}")
     return lines
-
-
-def _sim_truth(cfg: Any) -> list[tuple[float, float | None]]:
-    """(amplitude mm or deg, period s) of each degree of freedom from ``[sim]``."""
-    import math
-
-    out: list[tuple[float, float | None]] = [(0.0, None)] * 6
-    s = cfg.sim
-    if s is None:
-        return out
-    out[2] = (s.heave_amplitude_m * 1e3, s.heave_period_s)
-    out[5] = (math.degrees(s.roll_amplitude_rad), s.roll_period_s)
-    return out
 
 
 async def _demo(config_path: str | None, quiet: bool, tmp: str,
@@ -299,7 +318,10 @@ async def _demo(config_path: str | None, quiet: bool, tmp: str,
                       f"{last['vision_error_deg']:.3f}° of the simulated truth")
             if last.get("profile", "ship") == "ship" and "motion" in last:
                 status = await c.call("status")
-                for line in _motion_table(status.get("motion") or last["motion"], cfg):
+                # the simulated world's truth, as the daemon's own mocks reach it
+                link = getattr(daemon, "_world_link", None)
+                for line in await _motion_table(status.get("motion") or last["motion"], cfg,
+                                                link):
                     print(line)
     finally:
         daemon.request_stop("demo done")
@@ -420,9 +442,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     d.add_argument("--profile", choices=["ship", "ugv"], default="ship",
                    help="which charge cycle to run (default ship)")
     d.add_argument("--quiet", action="store_true")
-    d.add_argument("--sea", choices=list(SEAS), help="the ship moves: calm, moderate (heave "
-                   "±50 mm at 8 s, roll ±1° at 11 s) or rough (beyond the envelope); prints "
-                   "the motion estimated next to the simulated truth")
+    d.add_argument("--sea", choices=SEAS, help="the ship moves as this sea state ([sim.motion] "
+                   "sea; moderate: heave ±50 mm at 8 s, roll and pitch ±1°; rough: beyond the "
+                   "envelope) and the demo prints the motion it estimated next to the truth")
     d.add_argument("--in-process", action="store_true",
                    help="run the emulators in the daemon's process (default: a rigd sim child)")
     d.add_argument("--verbose", action="store_true", help="debug log, libraries' lines too")

@@ -1,7 +1,10 @@
 """The composition root: config → world → devices → cycle → server; signals and systemd.
 
-:class:`Daemon` builds the simulated world when the config has a ``[sim]`` table, opens the
-journal (and comes up latched in FAULT if the previous process died mid-cycle), builds and
+:class:`Daemon` opens the journal, loads the configured cycle profile (``rigd.profiles``) and
+prepares its context, builds the simulated world when the config has a ``[sim]`` table (the
+only place the daemon imports the simulator, and only then; the world's truth reaches the
+cycle as one :class:`~rigd.cycle.Truth`), builds every device and the cycle runner, comes up
+latched in FAULT with the profile's restart hint if the previous process died mid-cycle,
 opens every device, then serves the command socket. Its control loop polls device health
 (a fault latches FAULT) and pings systemd's watchdog only while the loop runs on time, so a
 stalled loop lets systemd act. SIGTERM/SIGINT stop every device and close the journal.
@@ -24,33 +27,24 @@ from typing import TYPE_CHECKING, Any
 from rigd import __version__
 from rigd import devices as dev
 from rigd.config import Config
-from rigd.cycle import IDLE, STATES, Cycle, EventBus
+from rigd.cycle import IDLE, STATES, Cycle, EventBus, Truth
 from rigd.errors import CommandError, DeviceError, JournalError, RigError
 from rigd.journal import Journal
+from rigd.profiles import load_profile
 from rigd.safety import Latch, Safety, assess
 from rigd.server import Peer, Server, _jsonable
+from rigd.services import Service, service_class, supervise
 
 if TYPE_CHECKING:
     from rigd.mocks.world import World
 
 log = logging.getLogger("rigd.daemon")
 
+#: The peer a service's commands run as (rigd.services: each service checks its own login).
+SERVICE_PEER = Peer(os.getpid(), os.getuid(), os.getgid())
+
 #: The largest cycle number (SQLite's INTEGER PRIMARY KEY is a signed 64-bit integer).
 MAX_CYCLE = 2**63 - 1
-
-#: What to tell the operator about a cycle interrupted in each state.
-INTERRUPTED_HINT = {
-    "APPROACH": "the arm holds the plug away from home",
-    "PLACE": "the arm holds the plug near the platform",
-    "RELEASE": "the plug may be on the platform",
-    "RETRACT": "the plug is on the platform",
-    "INSERT": "the plug may be in the socket",
-    "CHARGING": "the plug is in the socket",
-    "WITHDRAW": "the plug may be in the socket",
-    "RETRIEVE": "the plug may be on the platform",
-    "STOW": "the arm holds the plug away from home",
-}
-
 
 def sd_notify(message: str) -> bool:
     """Send ``message`` to systemd's ``$NOTIFY_SOCKET`` if set; returns whether it was sent."""
@@ -102,13 +96,18 @@ class Daemon:
         self.events = EventBus()
         self.journal = Journal(Path(config.daemon.state_dir) / "journal.sqlite3")
         self.safety = Safety(self.devices)
-        self.cycle: Cycle | None = None
+        self.cycle: Cycle[Any] | None = None
+        #: The simulated world as the daemon's mocks reach it (``rigd.mocks.world_link``).
+        self._world_link: Any = None
         self.server: Server | None = None
         self.stopping = asyncio.Event()
         self.t_start = time.monotonic()
         self.loop_lag_s = 0.0
         self._emulators: Any = None
         self._status_cache: tuple[int, float, bytes] | None = None
+        #: The optional services (rigd.services) and their supervising tasks.
+        self.services: list[Service] = []
+        self._service_tasks: list[asyncio.Task[None]] = []
         #: Whether the last journalled rig state was read back into the cycle: only then may
         #: shutdown write the state (a start-up refused before it must leave the record of
         #: an interrupted cycle exactly as it found it).
@@ -129,7 +128,7 @@ class Daemon:
                                       latched.get("state")))
         elif state != IDLE:
             how = "unclean shutdown" if last["running"] else "daemon stopped"
-            hint = INTERRUPTED_HINT.get(state, "nothing had moved yet")
+            hint = self.cycle.profile.hints.get(state, f"no restart hint for {state}")
             self.safety.restore(Latch("fault", f"{how} during {state}: {hint}", None,
                                       time.monotonic(), state))
         assert self.cycle is not None
@@ -159,7 +158,8 @@ class Daemon:
 
     async def _start_sim(self) -> None:
         """The simulated world and emulators: built here, or (``sim_endpoints``) attached to
-        those ``rigd sim`` serves; either way the cycle gets the world's placement truth."""
+        those ``rigd sim`` serves; either way the daemon keeps the world's link (the mocks'
+        context and the cycle's truth)."""
         if self.config.sim is None:
             return
         from rigd.mocks import sim
@@ -174,8 +174,15 @@ class Daemon:
             self.world = World(self.config.sim, config_path=self.config.path)
             self._emulators = await sim.start_emulators(self.world, self.config.sim)
             link = as_link(self.world)
-        if self.cycle is not None and link is not None:
-            self.cycle.truth_placement = link.placement_error
+        self._world_link = link
+
+    def _truth(self) -> Truth | None:
+        """The simulation's truth for the cycle (None without ``[sim]``)."""
+        if self.config.sim is None:
+            return None
+        from rigd.mocks.truth import SimTruth
+
+        return SimTruth(self._world_link, self.devices)
 
     def _build_devices(self) -> None:
         emus = self._emulators
@@ -259,7 +266,8 @@ class Daemon:
             return {"cycle": cycle, "state": c.state}
         if cmd == "abort":
             _no_args(cmd, args, set())
-            if c.held is not None and not self.server.allowed(peer):
+            if (c.held is not None and peer is not SERVICE_PEER
+                    and not self.server.allowed(peer)):
                 raise CommandError("forbidden", f"abort from the held state {c.held} moves the "
                                    f"rig; not allowed for uid {peer.uid} gid {peer.gid}")
             return await c.abort()
@@ -278,9 +286,27 @@ class Daemon:
             return {"cycles": await self.journal.history(limit, before)}
         raise CommandError("unknown_command", f"unknown command {cmd!r}")
 
+    async def command(self, cmd: str, args: dict[str, Any], source: str) -> dict[str, Any]:
+        """A socket command on behalf of a service (rigd.services.Host): the same checks
+        as the socket's, the service counting as an allowed peer (its own login is checked
+        by the service). ``estop`` goes to :meth:`estop_from`."""
+        if cmd == "estop":
+            return await self.estop_from(source)
+        log.info("%s from %s", cmd, source)
+        return await self.handle(cmd, args, SERVICE_PEER)
+
+    async def estop_from(self, source: str) -> dict[str, Any]:
+        """The e-stop on behalf of a service: the socket's path, named by the service."""
+        report = await self.safety.estop(f"estop from {source}", self._cycle_state())
+        return self._estop_reply(report)
+
     async def estop(self, peer: Peer | None = None) -> dict[str, Any]:
         """Latch ESTOPPED and stop every device; replies once every stop returned."""
         report = await self.safety.estop(f"estop from {peer or 'daemon'}", self._cycle_state())
+        return self._estop_reply(report)
+
+    @staticmethod
+    def _estop_reply(report: Any) -> dict[str, Any]:
         return {"state": "ESTOPPED",
                 "stop_ms": round((time.monotonic() - report.t_start) * 1e3, 3),
                 "devices": report.results,
@@ -351,7 +377,7 @@ class Daemon:
             "progress": c.progress,
             "elapsed_s": round(now - rec.t_start, 3) if rec else None,
             "last_cycle": c.last_cycle,
-            "motion": c.motion.status(),
+            **c.profile_status(),
             "devices": devices,
             "uptime_s": round(now - self.t_start, 3),
             "loop_lag_s": round(self.loop_lag_s, 4),
@@ -374,10 +400,13 @@ class Daemon:
             await asyncio.to_thread(self.journal.open_sync)
         except JournalError:
             raise
-        self.cycle = Cycle(self.config, self.devices, self.safety, self.journal, self.events)
+        profile = load_profile(self.config.cycle.profile)
+        new_context = profile.prepare(self.config)
         try:
             await self._start_sim()
             self._build_devices()
+            self.cycle = Cycle(profile, self.config.cycle, new_context, self.devices,
+                               self.safety, self.journal, self.events, self._truth())
             self._restore_state()
             await self.journal.close_open_cycles("fault", "the daemon ended during the cycle")
             await self._open_devices()
@@ -389,6 +418,7 @@ class Daemon:
                                  self.events.unsubscribe, self.status_json)
             await self.server.start()
             control = asyncio.create_task(self._control_loop(), name="control-loop")
+            self._start_services()
             log.info("rigd %s serving %s (state %s)", __version__, d.socket_path,
                      self.cycle.shown_state)
             sd_notify(f"READY=1\nSTATUS=serving {d.socket_path}, state {self.cycle.shown_state}")
@@ -402,7 +432,24 @@ class Daemon:
         finally:
             await self._shutdown()
 
-    async def _journal_final_state(self, cycle: Cycle) -> None:
+    def _start_services(self) -> None:
+        """Build every configured service and run each under :func:`supervise`."""
+        for section, settings in self.config.services.items():
+            svc = service_class(section)(section, settings, self)
+            self.services.append(svc)
+            self._service_tasks.append(asyncio.create_task(supervise(svc),
+                                                           name=f"service-{section}"))
+            log.info("%s: service started", section)
+
+    async def _stop_services(self) -> None:
+        for t in self._service_tasks:
+            t.cancel()
+        for t in self._service_tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await t
+        self._service_tasks.clear()
+
+    async def _journal_final_state(self, cycle: Cycle[Any]) -> None:
         """Write where the rig is as the daemon stops (what the next start reads). A journal
         that cannot be written (a full disk) is logged, never an error of the shutdown: the
         last row written stays, and it names the state the rig was latched or held in."""
@@ -427,6 +474,7 @@ class Daemon:
         cycle = self.cycle
         try:
             async with asyncio.timeout(self.config.daemon.shutdown_timeout_s):
+                await self._stop_services()
                 if cycle is not None and cycle.task is not None and not cycle.task.done():
                     cycle.task.cancel()
                     with contextlib.suppress(asyncio.CancelledError, RigError):

@@ -47,6 +47,7 @@ from pydantic import Field
 
 from rigd import devices as dev
 from rigd import kinematics as kin
+from rigd import steps
 from rigd.errors import (
     CommandError,
     CycleError,
@@ -61,7 +62,7 @@ from rigd.planner import backed_off, pose_error
 from rigd.settings import Settings
 
 if TYPE_CHECKING:
-    from rigd.cycle import Cycle
+    from rigd.profiles.ship import Ship as Cycle
 
 log = logging.getLogger("rigd.tracking")
 
@@ -132,8 +133,9 @@ class EnvelopeSettings(Settings):
     estimate_max_age_s: float = Field(default=600.0, gt=0)
 
 
-class MotionSettings(Settings):
-    """``[motion]``: estimator, tracking and envelope of a station whose plate moves."""
+class MotionTable(Settings):
+    """``[motion]``: estimator, tracking and envelope of a station whose plate moves (a table
+    of the ship profile)."""
 
     estimator: EstimatorSettings = Field(default_factory=EstimatorSettings)
     tracking: TrackingSettings = Field(default_factory=TrackingSettings)
@@ -169,8 +171,9 @@ def envelope_violation(est: MotionEstimator, env: EnvelopeSettings, t: float) ->
 class Watch:
     """Camera → localiser → estimator at the camera's rate, in a task of its own."""
 
-    def __init__(self, ctx: MotionContext) -> None:
+    def __init__(self, ctx: ShipMotion, c: Cycle) -> None:
         self.ctx = ctx
+        self.c = c
         self.error: BaseException | None = None
         self.lost = 0
         self.last_problem = ""
@@ -182,7 +185,7 @@ class Watch:
 
     def start(self) -> None:
         """Run the loop (for the present cycle record)."""
-        self.task = asyncio.create_task(self._run(self.ctx.c.record), name="motion-watch")
+        self.task = asyncio.create_task(self._run(self.c.record), name="motion-watch")
 
     @property
     def running(self) -> bool:
@@ -190,15 +193,15 @@ class Watch:
         return self.task is not None and not self.task.done()
 
     def _alive(self, rec: Any) -> bool:
-        c = self.ctx.c
+        c = self.c
         return c.safety.latch is None and c.record is rec and rec is not None
 
     async def _run(self, rec: Any) -> None:
-        c = self.ctx.c
+        c = self.c
         loc = c.rig.get("localiser", dev.Localiser)
         try:
             while self._alive(rec):
-                frame, intr = await c.fresh_frame()
+                frame, intr = await steps.fresh_frame(c)
                 try:
                     est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
                 except LocaliseError as exc:
@@ -209,7 +212,7 @@ class Watch:
                     return
                 self.ctx.estimator.update(est.t, est.T_camera_plate)
                 self.last_pose_t = time.monotonic()
-                truth = frame.meta.get("T_camera_plate") if frame.meta.get("sim") else None
+                truth = await c.truth.camera_target(frame) if c.truth is not None else None
                 if truth is not None:
                     self.truth = (np.asarray(truth), est.T_camera_plate)
         except (DeviceError, CycleError) as exc:
@@ -242,8 +245,9 @@ class Watch:
 class Tracker:
     """The servo loop: the arm follows the predicted seat backed off by ``offset`` (m)."""
 
-    def __init__(self, ctx: MotionContext, offset_m: float) -> None:
+    def __init__(self, ctx: ShipMotion, c: Cycle, offset_m: float) -> None:
         self.ctx = ctx
+        self.c = c
         self.offset = offset_m
         self.goal_offset = offset_m
         self.q_goal: np.ndarray | None = None
@@ -263,10 +267,10 @@ class Tracker:
 
     def start(self) -> None:
         """Run the loop (for the present cycle record)."""
-        self.task = asyncio.create_task(self._run(self.ctx.c.record), name="tracker")
+        self.task = asyncio.create_task(self._run(self.c.record), name="tracker")
 
     def _alive(self, rec: Any) -> bool:
-        c = self.ctx.c
+        c = self.c
         return (c.safety.latch is None and c.record is rec and rec is not None
                 and c.state in TRACK_STATES)
 
@@ -287,19 +291,18 @@ class Tracker:
 
     def seat(self, t: float) -> np.ndarray:
         """The predicted plug seat at ``t`` (tool pose in the arm base frame)."""
-        return self.ctx.seat(t)
+        return self.ctx.seat(self.c, t)
 
     async def _tick(self) -> None:
         ctx = self.ctx
-        c = ctx.c
+        c = self.c
         ts = ctx.cfg.tracking
         state = c.state
         ctx.watch_check(state)
         why = envelope_violation(ctx.estimator, ctx.cfg.envelope, time.monotonic())
         if why is not None:
             raise (MotionHeld if state == RETRIEVE else CycleError)(state, why)
-        planner = c.planner
-        assert planner is not None
+        planner = c.context.planner
         arm = c.rig.get("arm", dev.Arm)
         js = await c.rig.call(arm, arm.read_joints)
         q = np.asarray(js.positions, dtype=np.float64)
@@ -404,14 +407,13 @@ def step_ik(planner: Any, T: np.ndarray, q_ref: np.ndarray, q_now: np.ndarray,
     return q
 
 
-class MotionContext:
-    """The cycle's estimator, watch and tracker, and the latest estimate kept between cycles
-    (``start`` judges it; ``status`` and the journal carry it)."""
+class ShipMotion:
+    """The daemon's plate-motion estimate, its watch and its tracker, shared by every cycle's
+    context: the latest estimate outlives the cycle (``start`` judges it; ``status`` and the
+    journal carry it). The watch and the tracker run for one cycle record at a time."""
 
-    def __init__(self, cycle: Cycle) -> None:
-        self.c = cycle
-        cfg = getattr(cycle.config, "motion", None)
-        self.cfg: MotionSettings = cfg if isinstance(cfg, MotionSettings) else MotionSettings()
+    def __init__(self, cfg: MotionTable) -> None:
+        self.cfg = cfg
         self.estimator = MotionEstimator(self.cfg.estimator)
         self.watch: Watch | None = None
         self.tracker: Tracker | None = None
@@ -419,7 +421,13 @@ class MotionContext:
         self.latest: dict[str, Any] | None = None
         self.latest_t = 0.0
         self.latest_violation: str | None = None
-        cycle.safety.on_latch.append(self._on_latch)
+        self._bound: set[int] = set()
+
+    def bind(self, c: Cycle) -> None:
+        """Have ``c``'s latches cancel our tasks at once (once per safety)."""
+        if id(c.safety) not in self._bound:
+            self._bound.add(id(c.safety))
+            c.safety.on_latch.append(self._on_latch)
 
     def _on_latch(self, _latch: Any) -> None:
         """A latch set: no task of ours may send the arm another goal."""
@@ -429,22 +437,23 @@ class MotionContext:
             self.watch.stop()
 
     # -- the estimate ---------------------------------------------------------------------
-    def begin(self) -> None:
+    def begin(self, c: Cycle) -> None:
         """A fresh estimate (LOCALISE): a new estimator and watch."""
         if self.watch is not None:
             self.watch.stop()  # cancelled, but not done before it runs again: forget it
             self.watch = None
         self.estimator = MotionEstimator(self.cfg.estimator)
-        self.ensure_watch()
+        self.ensure_watch(c)
 
-    def ensure_watch(self) -> None:
+    def ensure_watch(self, c: Cycle) -> None:
         """Start the watch unless it runs for this cycle already."""
+        self.bind(c)
         if self.watch is not None and self.watch.running and self.watch.error is None:
             return
         last = self.estimator.t_last
         if last is None or time.monotonic() - last > self.cfg.tracking.max_pose_age_s:
             self.estimator = MotionEstimator(self.cfg.estimator)  # a stale one: start again
-        self.watch = Watch(self)
+        self.watch = Watch(self, c)
         self.watch.start()
 
     def watch_check(self, state: str) -> None:
@@ -480,24 +489,23 @@ class MotionContext:
 
     def check_envelope(self, state: str) -> None:
         """Fail ``state`` (CycleError) if the motion now is beyond the envelope."""
-        if self.watch is None:
+        if self.watch is None or not self.watch.running:
             return
         self.watch_check(state)
         if self.latest_violation is not None:
             raise CycleError(state, self.latest_violation)
 
-    def seat(self, t: float) -> np.ndarray:
-        """The predicted plug seat at ``t`` (tool pose in the arm base frame)."""
-        planner = self.c.planner
-        assert planner is not None
-        return planner.targets(self.estimator.predict(t).T).place
+    def seat(self, c: Cycle, t: float) -> np.ndarray:
+        """The predicted plug seat at ``t`` (tool pose in ``c``'s arm base frame)."""
+        return c.context.planner.targets(self.estimator.predict(t).T).place
 
     # -- the tracker ----------------------------------------------------------------------
-    def start_tracker(self, offset_m: float) -> Tracker:
+    def start_tracker(self, c: Cycle, offset_m: float) -> Tracker:
         """The running tracker, or a new one starting at ``offset_m`` back from the seat."""
         if self.tracker is not None and self.tracker.running:
             return self.tracker
-        self.tracker = Tracker(self, offset_m)
+        self.bind(c)
+        self.tracker = Tracker(self, c, offset_m)
         self.tracker.start()
         return self.tracker
 
@@ -506,7 +514,7 @@ class MotionContext:
         if self.tracker is not None:
             await self.tracker.stop()
 
-    async def until(self, state: str, done: Any, what: str, limit_s: float) -> None:
+    async def until(self, c: Cycle, state: str, done: Any, what: str, limit_s: float) -> None:
         """Wait, a control period at a time, until ``done()``; raise what the tracker or
         the watch met, CycleError (MotionHeld in RETRIEVE) after ``limit_s``."""
         tr = self.tracker
@@ -521,16 +529,16 @@ class MotionContext:
                 figures = ", ".join(f"{k} {v}" for k, v in tr.report().items())
                 raise (MotionHeld if state == RETRIEVE else CycleError)(
                     state, f"not {what} within {limit_s:g} s ({figures})")
-            self.c.emit_progress(offset_mm=round(tr.offset * 1e3, 2), **tr.report())
+            c.emit_progress(offset_mm=round(tr.offset * 1e3, 2), **tr.report())
             await asyncio.sleep(self.cfg.tracking.period_s)
 
 
 # -- the state handlers' work -----------------------------------------------------------------
 async def localise(c: Cycle) -> None:
     """LOCALISE: estimate until good enough to plan on; refuse motion beyond the envelope."""
-    ctx = c.motion
+    ctx = c.context.motion
     ts = ctx.cfg.tracking
-    ctx.begin()
+    ctx.begin(c)
     t0 = time.monotonic()
     while True:
         ctx.watch_check(LOCALISE)
@@ -551,7 +559,7 @@ async def localise(c: Cycle) -> None:
     ctx.check_envelope(LOCALISE)
     now = time.monotonic()
     T = ctx.estimator.predict(now).T
-    c.pose = dev.PoseEstimate(t=now, T_camera_plate=T)
+    c.context.pose = dev.PoseEstimate(t=now, T_camera_plate=T)
     if c.record is not None:
         c.record.plan["T_camera_plate"] = np.round(T, 6).tolist()
         c.record.plan["motion"] = ctx.latest
@@ -565,13 +573,14 @@ async def localise(c: Cycle) -> None:
 def check_reach(c: Cycle, state: str) -> None:
     """The place pose at the motion's predicted extremes (± amplitude + margin along each
     axis of the base frame) must be reachable. Raises CycleError naming the worst one."""
-    planner = c.planner
-    assert planner is not None and c.pose is not None
-    ctx = c.motion
+    planner = c.context.planner
+    pose = c.context.pose
+    assert pose is not None
+    ctx = c.context.motion
     amp_m, _ = ctx.estimator.amplitude()
     reach = amp_m + ctx.cfg.envelope.reach_margin_m
-    place = planner.targets(c.pose.T_camera_plate).place
-    q0 = c.joint_plan.get("place")
+    place = planner.targets(pose.T_camera_plate).place
+    q0 = c.context.joint_plan.get("place")
     for axis in range(3):
         for sign in (1.0, -1.0):
             T = place.copy()
@@ -585,12 +594,11 @@ def check_reach(c: Cycle, state: str) -> None:
 
 async def place(c: Cycle) -> None:
     """PLACE: track the seat from the pre-place offset in to the seat, until the gate."""
-    assert c.config.plan is not None
-    ctx = c.motion
-    ctx.ensure_watch()
-    tr = ctx.start_tracker(c.config.plan.preplace_distance_m)
+    ctx = c.context.motion
+    ctx.ensure_watch(c)
+    tr = ctx.start_tracker(c, c.context.plan.preplace_distance_m)
     tr.goal_offset = 0.0
-    await ctx.until(PLACE, lambda: tr.aligned, "aligned at the seat",
+    await ctx.until(c, PLACE, lambda: tr.aligned, "aligned at the seat",
                     ctx.cfg.tracking.align_timeout_s)
     if c.record is not None:
         c.record.plan.update(tr.report(), motion=ctx.latest)
@@ -600,16 +608,16 @@ async def place(c: Cycle) -> None:
 
 async def release(c: Cycle) -> None:
     """RELEASE: open the gripper at the gate while the arm still follows the seat."""
-    ctx = c.motion
+    ctx = c.context.motion
     tr = ctx.tracker
     if tr is None or not tr.running:
         raise CycleError(RELEASE, "not tracking the seat: the plug is not released")
-    await ctx.until(RELEASE, lambda: tr.aligned, "aligned for the release",
+    await ctx.until(c, RELEASE, lambda: tr.aligned, "aligned for the release",
                     ctx.cfg.tracking.align_timeout_s)
     g = c.rig.get("gripper", dev.Gripper)
     report = tr.report()
     await c.rig.call(g, g.release, motion=True)
-    truth = await c.truth_placement() if c.truth_placement is not None else None
+    truth = await c.truth.placement_error() if c.truth is not None else None
     if c.record is not None:
         c.record.plan.update({f"release_{k}": v for k, v in report.items()})
         if truth is not None:
@@ -622,19 +630,18 @@ async def release(c: Cycle) -> None:
 
 async def retract(c: Cycle) -> None:
     """RETRACT: back out along the insertion axis while following, then stop there."""
-    assert c.config.plan is not None
-    ctx = c.motion
-    tr = ctx.start_tracker(0.0)
-    tr.goal_offset = c.config.plan.preplace_distance_m
-    await ctx.until(RETRACT, lambda: tr.at_offset, "backed out",
+    ctx = c.context.motion
+    tr = ctx.start_tracker(c, 0.0)
+    tr.goal_offset = c.context.plan.preplace_distance_m
+    await ctx.until(c, RETRACT, lambda: tr.at_offset, "backed out",
                     ctx.cfg.tracking.align_timeout_s)
     await ctx.stop_tracker()
 
 
 async def _await_estimate(c: Cycle, state: str) -> None:
-    ctx = c.motion
+    ctx = c.context.motion
     ts = ctx.cfg.tracking
-    ctx.ensure_watch()
+    ctx.ensure_watch(c)
     t0 = time.monotonic()
     while not ctx.estimator.good_enough(time.monotonic() + ts.plan_horizon_s, ts.plan_sigma_m,
                                         ts.plan_sigma_rad):
@@ -650,11 +657,11 @@ async def wait_gripper(c: Cycle, g: dev.Gripper) -> dev.GripperState:
     not moved for ``gripper_settle_s`` (a driver applies a goal on its next bus tick: a
     reading straight after the command can still show the fingers at rest where they were).
     The tracker keeps following meanwhile; what stopped it is raised."""
-    settle = c.motion.cfg.tracking.gripper_settle_s
+    settle = c.context.motion.cfg.tracking.gripper_settle_s
     t0 = time.monotonic()
     seen_moving = False
     while True:
-        tr = c.motion.tracker
+        tr = c.context.motion.tracker
         if tr is not None:
             tr.check()
         st = await c.rig.call(g, g.read)
@@ -675,7 +682,7 @@ async def retrieve(c: Cycle) -> None:
         return  # the plug never left the gripper (abort during RELEASE)
     # the give-up (back out, go home) must fit in the state's own timeout: a CycleTimeout is
     # a FAULT, with the plug left on a moving platform and the arm wherever it was
-    deadline = time.monotonic() + c.cfg.timeout(RETRIEVE) - c.motion.cfg.tracking.give_up_s
+    deadline = time.monotonic() + c.cfg.timeout(RETRIEVE) - c.context.motion.cfg.tracking.give_up_s
     try:
         await _catch(c, g, deadline)
     except MotionHeld as exc:
@@ -687,20 +694,21 @@ async def retrieve(c: Cycle) -> None:
 
 
 async def _catch(c: Cycle, g: dev.Gripper, deadline: float) -> None:
-    plan = c.config.plan
-    assert plan is not None and c.planner is not None
-    ctx = c.motion
+    plan = c.context.plan
+    planner = c.context.planner
+    ctx = c.context.motion
     ts = ctx.cfg.tracking
     await ctx.stop_tracker()
     await _await_estimate(c, RETRIEVE)
     why = envelope_violation(ctx.estimator, ctx.cfg.envelope, time.monotonic())
     if why is not None:
         raise MotionHeld(RETRIEVE, why)
-    T_pre = backed_off(ctx.seat(time.monotonic() + 1.0), plan.preplace_distance_m)
-    q_now = await c.read_q()
-    q_pre = await c.planner.solve_async(T_pre, q_now, "pre-place", RETRIEVE)
+    T_pre = backed_off(ctx.seat(c, time.monotonic() + 1.0), plan.preplace_distance_m)
+    q_now = await steps.read_q(c)
+    q_pre = await planner.solve_async(T_pre, q_now, "pre-place", RETRIEVE)
     if float(np.max(np.abs(q_pre - q_now))) > ts.max_step_rad:
-        await c.move_arm(q_pre)  # from afar (home, a recovery): a planned move first
+        # from afar (home, a recovery): a planned move first
+        await steps.move_arm(c, planner, q_pre, plan.joint_tolerance_rad)
     tried: list[str] = []
 
     def budget() -> float:
@@ -711,9 +719,9 @@ async def _catch(c: Cycle, g: dev.Gripper, deadline: float) -> None:
         return min(ts.align_timeout_s, left)
 
     for attempt in range(1, ts.catch_attempts + 1):
-        tr = ctx.start_tracker(plan.preplace_distance_m)  # a retry: the running one
+        tr = ctx.start_tracker(c, plan.preplace_distance_m)  # a retry: the running one
         tr.goal_offset = 0.0
-        await ctx.until(RETRIEVE, lambda tr=tr: tr.aligned, "aligned to catch the plug",
+        await ctx.until(c, RETRIEVE, lambda tr=tr: tr.aligned, "aligned to catch the plug",
                         budget())
         await c.rig.call(g, g.grip, motion=True)
         st = await wait_gripper(c, g)
@@ -722,7 +730,7 @@ async def _catch(c: Cycle, g: dev.Gripper, deadline: float) -> None:
                 c.record.plan.update({f"catch_{k}": v for k, v in tr.report().items()},
                                      catch_attempts=attempt)
             tr.goal_offset = plan.preplace_distance_m
-            await ctx.until(RETRIEVE, lambda tr=tr: tr.at_offset, "backed out with the plug",
+            await ctx.until(c, RETRIEVE, lambda tr=tr: tr.at_offset, "backed out with the plug",
                             ts.align_timeout_s)  # with the plug: no giving up here
             await ctx.stop_tracker()
             return
@@ -732,7 +740,7 @@ async def _catch(c: Cycle, g: dev.Gripper, deadline: float) -> None:
         await c.rig.call(g, g.release, motion=True)
         await wait_gripper(c, g)
         tr.goal_offset = ts.retry_backoff_m
-        await ctx.until(RETRIEVE, lambda tr=tr: tr.at_offset, "backed out", budget())
+        await ctx.until(c, RETRIEVE, lambda tr=tr: tr.at_offset, "backed out", budget())
     raise MotionHeld(RETRIEVE, f"the plug was not caught in {ts.catch_attempts} attempts: "
                      + "; ".join(tried))
 
@@ -740,35 +748,20 @@ async def _catch(c: Cycle, g: dev.Gripper, deadline: float) -> None:
 async def _give_up(c: Cycle, why: str) -> None:
     """Back out (if tracking), stop following, take the empty gripper home and end held in
     RETRIEVE: the plug stays on the platform until an ``abort`` tries again."""
-    ctx = c.motion
+    ctx = c.context.motion
+    plan = c.context.plan
     tr = ctx.tracker
-    assert c.config.plan is not None
     if tr is not None and tr.running:
-        tr.goal_offset = max(tr.offset, c.config.plan.preplace_distance_m)
+        tr.goal_offset = max(tr.offset, plan.preplace_distance_m)
         with contextlib.suppress(CycleError):
-            await ctx.until(RETRIEVE, lambda: tr.at_offset, "backed out", 3.0)
+            await ctx.until(c, RETRIEVE, lambda: tr.at_offset, "backed out", 3.0)
     await ctx.stop_tracker()
-    await stow_arm(c)
+    await steps.stow(c, c.context.planner, plan.home_joints_rad, plan.preplace_distance_m,
+                     plan.joint_tolerance_rad, RETRIEVE)
     raise MotionHeld(RETRIEVE, f"{why}; the plug is left on the platform, the arm is home "
                      "(abort retries the catch)")
 
 
-async def stow_arm(c: Cycle) -> None:
-    """Back off along the approach axis from wherever the arm is, then go home."""
-    from rigd.cycle import STOW
-
-    plan = c.config.plan
-    assert plan is not None and c.planner is not None
-    await c.motion.stop_tracker()
-    q = await c.read_q()
-    home = np.asarray(plan.home_joints_rad)
-    if float(np.max(np.abs(q - home))) <= plan.joint_tolerance_rad:
-        return
-    retreat = backed_off(c.planner.fk(q), plan.preplace_distance_m)
-    try:
-        q_back = await c.planner.solve_async(retreat, q, "retreat", STOW)
-    except CycleError:
-        q_back = None  # no straight retreat from here (e.g. folded near home): go home
-    if q_back is not None:
-        await c.move_arm(q_back)
-    await c.move_arm(home)
+def check_envelope(c: Cycle, state: str) -> None:
+    """Fail ``state`` (CycleError) if the motion the watch sees now is beyond the envelope."""
+    c.context.motion.check_envelope(state)

@@ -20,24 +20,22 @@ from test_cycle import Rig, fast_data
 from rigd import config as cfgmod
 from rigd import cycle as cy
 from rigd.errors import CommandError
+from rigd.mocks.sea import MotionSettings as SeaMotion
+from rigd.mocks.sea import ShipMotion
 from rigd.mocks.world import World
+from rigd.profiles import ship as sp
 
-#: Heave ±30 mm at 6 s and roll ±1° at 9 s (the fast tests' sea; the bench runs ±50 mm).
-SEA = {"heave_amplitude_m": 0.03, "heave_period_s": 6.0, "roll_amplitude_rad": 0.0175,
-       "roll_period_s": 9.0}
-
-
-@pytest.fixture(autouse=True)
-def ship_internal_gap(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The displacement sensor is on the ship: its gap does not change with heave."""
-    monkeypatch.setattr(World, "gap", lambda self, t=None: self.settings.socket_distance_m
-                        - self.carriage(t))
+#: The issue's target sea: heave ±50 mm at 8 s, roll ±1° at 10 s, pitch ±1° at 6 s.
+SEA = {"motion": {"sea": "moderate"}}
 
 
-def ship_config(tmp: Path, motion: dict[str, Any] | None = None, **sim: Any) -> cfgmod.Config:
-    data = fast_data(tmp, **{**SEA, **sim})
-    if motion:
-        data["motion"] = motion
+def ship_config(tmp: Path, table: dict[str, Any] | None = None,
+                sea: dict[str, Any] | None = None) -> cfgmod.Config:
+    """The fast config on a moving ship (``sea``: ``[sim.motion]``, default SEA), with
+    ``table`` as its ``[motion]``."""
+    data = fast_data(tmp, motion=sea or SEA["motion"])
+    if table:
+        data["motion"] = table
     return cfgmod.parse(data, "moving-ship")
 
 
@@ -64,7 +62,7 @@ async def test_cycle_completes_on_a_moving_ship(ship: Rig) -> None:
 
 
 async def test_start_refused_beyond_the_envelope(tmp_path: Path) -> None:
-    cfg = ship_config(tmp_path, motion={"envelope": {"max_speed_m_s": 0.005}})
+    cfg = ship_config(tmp_path, {"envelope": {"max_speed_m_s": 0.005}})
     async with running(cfg, Rig, ready_s=10.0, stop_s=10.0) as h:
         await h.cmd("start")
         await h.until_idle()
@@ -72,7 +70,7 @@ async def test_start_refused_beyond_the_envelope(tmp_path: Path) -> None:
         assert out["outcome"] == "aborted"
         assert any("beyond the envelope: speed" in f and "max_speed_m_s 5.0 mm/s" in f
                    for f in out["faults"]), out["faults"]
-        assert cy.APPROACH not in out["durations_s"]  # nothing moved
+        assert sp.APPROACH not in out["durations_s"]  # nothing moved
         h.assert_home()
         st = await h.cmd("status")
         assert "max_speed_m_s" in st["motion"]["beyond_envelope"]
@@ -83,12 +81,13 @@ async def test_start_refused_beyond_the_envelope(tmp_path: Path) -> None:
 
 
 async def test_motion_growing_past_the_envelope_in_place_stows_the_plug(tmp_path: Path) -> None:
-    cfg = ship_config(tmp_path, motion={"envelope": {"max_speed_m_s": 0.05}},
-                      heave_amplitude_m=0.01)
+    cfg = ship_config(tmp_path, {"envelope": {"max_speed_m_s": 0.05}},
+                      sea={"heave": {"amplitude_m": 0.01, "period_s": 8.0}})
     async with running(cfg, Rig, ready_s=10.0, stop_s=10.0) as h:
-        await h.start_and_pause(cy.PLACE)
+        await h.start_and_pause(sp.PLACE)
         w = h.world
-        w.settings = w.settings.model_copy(update={"heave_amplitude_m": 0.08})  # a swell
+        swell = SeaMotion.model_validate({"heave": {"amplitude_m": 0.12, "period_s": 8.0}})
+        w.motion = ShipMotion(swell, w.motion.T_camera_plate0, w.t_start)  # a swell comes
         h.resume.set()
         await h.until_idle()
         out = await h.last_outcome()
@@ -107,20 +106,20 @@ async def _abort_when(h: Rig, state: str, ready: Any) -> None:
 
 
 def _closing_in(h: Rig) -> bool:
-    tr = h.cycle.motion.tracker
+    tr = h.cycle.context.motion.tracker
     return tr is not None and tr.running and 0.0 < tr.offset < 0.06
 
 
-@pytest.mark.parametrize("state", [cy.PLACE, cy.INSERT, cy.CHARGING])
+@pytest.mark.parametrize("state", [sp.PLACE, sp.INSERT, sp.CHARGING])
 async def test_abort_under_motion_ends_with_the_plug_home(ship: Rig, state: str) -> None:
-    ready = {cy.PLACE: lambda: _closing_in(ship),
-             cy.INSERT: lambda: ship.world.carriage() > 0.05,
-             cy.CHARGING: lambda: ship.world.charging}[state]
+    ready = {sp.PLACE: lambda: _closing_in(ship),
+             sp.INSERT: lambda: ship.world.carriage() > 0.05,
+             sp.CHARGING: lambda: ship.world.charging}[state]
     await _abort_when(ship, state, ready)
     h = await ship.last_outcome()
     assert h["outcome"] == "aborted", h
     assert ship.d.safety.latch is None
-    if state != cy.PLACE:
+    if state != sp.PLACE:
         assert h["catch_attempts"] == 1  # RETRIEVE caught the plug on the moving platform
     ship.assert_home()
 
@@ -155,7 +154,7 @@ async def test_a_plug_that_cannot_be_caught_ends_held_not_faulted(ship: Rig) -> 
     assert h["outcome"] == "aborted"
     assert any("not caught in 3 attempts" in f for f in h["faults"]), h["faults"]
     assert ship.d.safety.latch is None
-    assert ship.cycle.shown_state == cy.HELD and ship.cycle.held == cy.RETRIEVE
+    assert ship.cycle.shown_state == cy.HELD and ship.cycle.held == sp.RETRIEVE
     assert w.plug == World.PLUG_PLATFORM and not w.plug_in_gripper()
     plan = ship.d.config.plan
     assert plan is not None
@@ -172,7 +171,7 @@ async def test_a_plug_that_cannot_be_caught_ends_held_not_faulted(ship: Rig) -> 
 
 
 async def test_estop_while_tracking_stops_the_arm_and_abort_brings_it_home(ship: Rig) -> None:
-    await ship.start_and_pause(cy.PLACE)
+    await ship.start_and_pause(sp.PLACE)
     ship.resume.set()
     await ship.until(lambda: _closing_in(ship), 20.0)
     await ship.d.estop()
@@ -180,10 +179,10 @@ async def test_estop_while_tracking_stops_the_arm_and_abort_brings_it_home(ship:
     q0 = [a.position() for a in ship.world.joints.values()]
     await asyncio.sleep(0.3)  # the plate goes on moving; the arm must not follow it
     assert [a.position() for a in ship.world.joints.values()] == q0
-    tr = ship.cycle.motion.tracker
+    tr = ship.cycle.context.motion.tracker
     assert tr is not None and not tr.running
     await ship.cmd("reset")
-    assert ship.cycle.held == cy.PLACE
+    assert ship.cycle.held == sp.PLACE
     await ship.cmd("abort")
     await ship.until_idle()
     ship.assert_home()
