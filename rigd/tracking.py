@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import functools
 import logging
 import math
@@ -53,6 +54,7 @@ from rigd.errors import (
     CycleError,
     CycleTimeout,
     DeviceError,
+    DeviceTimeout,
     Latched,
     LocaliseError,
     MotionHeld,
@@ -123,8 +125,10 @@ class EnvelopeSettings(Settings):
     """``[motion.envelope]``: the motion the arm can follow (amplitude over the estimator's
     history, speed and rate now, and the seat's predicted reach with a margin)."""
 
-    max_amplitude_m: float = Field(default=0.08, gt=0, le=1.0)
-    max_amplitude_rad: float = Field(default=0.035, gt=0, le=1.0)
+    #: (defaults: the issue's moderate sea — heave ±50 mm, roll and pitch ±1° about a centre
+    #: metres away, up to ~90 mm of plate travel on one camera axis — is inside, ±2° is not)
+    max_amplitude_m: float = Field(default=0.15, gt=0, le=1.0)
+    max_amplitude_rad: float = Field(default=0.03, gt=0, le=1.0)
     max_speed_m_s: float = Field(default=0.12, gt=0, le=5.0)
     max_rate_rad_s: float = Field(default=0.05, gt=0, le=5.0)
     #: The place pose moved by ± (amplitude + this) along each base axis must stay reachable.
@@ -175,6 +179,7 @@ class Watch:
         self.ctx = ctx
         self.c = c
         self.error: BaseException | None = None
+        self.rec: Any = None
         self.lost = 0
         self.last_problem = ""
         self.t_start = time.monotonic()
@@ -185,7 +190,8 @@ class Watch:
 
     def start(self) -> None:
         """Run the loop (for the present cycle record)."""
-        self.task = asyncio.create_task(self._run(self.c.record), name="motion-watch")
+        self.rec = self.c.record
+        self.task = asyncio.create_task(self._run(self.rec), name="motion-watch")
 
     @property
     def running(self) -> bool:
@@ -200,14 +206,20 @@ class Watch:
         c = self.c
         loc = c.rig.get("localiser", dev.Localiser)
         try:
+            prior: dev.PoseEstimate | None = None
             while self._alive(rec):
                 frame, intr = await steps.fresh_frame(c)
                 try:
-                    est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
-                except LocaliseError as exc:
+                    est = await c.rig.call(loc, functools.partial(
+                        loc.track, frame, intr, self._prior(prior, frame.t)))
+                except (LocaliseError, DeviceTimeout) as exc:
+                    # a frame the vision stage could not read (or not in time, on a busy
+                    # core): the prediction carries on; too long without is "target lost"
                     self.lost += 1
                     self.last_problem = str(exc)
+                    prior = None
                     continue
+                prior = est
                 if not self._alive(rec):
                     return
                 self.ctx.estimator.update(est.t, est.T_camera_plate)
@@ -220,6 +232,14 @@ class Watch:
         except Exception as exc:  # a bug must surface in the state that waits on the watch
             log.exception("motion watch failed")
             self.error = exc
+
+    def _prior(self, last: dev.PoseEstimate | None, t: float) -> dev.PoseEstimate | None:
+        """The last pose moved to where the estimator predicts the plate at ``t`` (the
+        localiser's windows follow the ship between frames)."""
+        est = self.ctx.estimator
+        if last is None or not est.ready:
+            return last
+        return dataclasses.replace(last, t=t, T_camera_plate=est.predict(t).T)
 
     def check(self, state: str) -> None:
         """Raise what stopped the watch, or CycleError if no pose came for too long."""
@@ -257,6 +277,7 @@ class Tracker:
         self.predicted_m = math.inf
         self.predicted_rad = math.inf
         self.ticks = 0
+        self.rec: Any = None
         self._tool: deque[tuple[float, np.ndarray]] = deque(maxlen=8)
         self.task: asyncio.Task[None] | None = None
 
@@ -267,7 +288,8 @@ class Tracker:
 
     def start(self) -> None:
         """Run the loop (for the present cycle record)."""
-        self.task = asyncio.create_task(self._run(self.c.record), name="tracker")
+        self.rec = self.c.record
+        self.task = asyncio.create_task(self._run(self.rec), name="tracker")
 
     def _alive(self, rec: Any) -> bool:
         c = self.c
@@ -448,8 +470,11 @@ class ShipMotion:
     def ensure_watch(self, c: Cycle) -> None:
         """Start the watch unless it runs for this cycle already."""
         self.bind(c)
-        if self.watch is not None and self.watch.running and self.watch.error is None:
+        w = self.watch
+        if w is not None and w.running and w.error is None and w.rec is c.record:
             return
+        if w is not None:
+            w.stop()  # an earlier cycle's, ending at its next frame: not this cycle's
         last = self.estimator.t_last
         if last is None or time.monotonic() - last > self.cfg.tracking.max_pose_age_s:
             self.estimator = MotionEstimator(self.cfg.estimator)  # a stale one: start again
@@ -502,8 +527,11 @@ class ShipMotion:
     # -- the tracker ----------------------------------------------------------------------
     def start_tracker(self, c: Cycle, offset_m: float) -> Tracker:
         """The running tracker, or a new one starting at ``offset_m`` back from the seat."""
-        if self.tracker is not None and self.tracker.running:
-            return self.tracker
+        tr = self.tracker
+        if tr is not None and tr.running and tr.rec is c.record:
+            return tr
+        if tr is not None and tr.task is not None:
+            tr.task.cancel()  # an earlier cycle's
         self.bind(c)
         self.tracker = Tracker(self, c, offset_m)
         self.tracker.start()
