@@ -321,9 +321,12 @@ class Tracker:
         ts = ctx.cfg.tracking
         state = c.state
         ctx.watch_check(state)
+        # beyond the envelope a forward state stops (its undo path follows); RETRIEVE is that
+        # undo path: it still tries the catch (the plug back is the safe end) and ends held
+        # only when it cannot
         why = envelope_violation(ctx.estimator, ctx.cfg.envelope, time.monotonic())
-        if why is not None:
-            raise (MotionHeld if state == RETRIEVE else CycleError)(state, why)
+        if why is not None and state != RETRIEVE:
+            raise CycleError(state, why)
         planner = c.context.planner
         arm = c.rig.get("arm", dev.Arm)
         js = await c.rig.call(arm, arm.read_joints)
@@ -703,7 +706,8 @@ async def retrieve(c: Cycle) -> None:
     """RETRIEVE: catch the plug on the moving platform: track in to the seat, grip at the
     gate; a grip without the plug opens, backs out and tries again (``catch_attempts``),
     then the arm goes home without it and the rig ends held in RETRIEVE (MotionHeld). A lost
-    target or the envelope end it held the same way; device errors stay faults."""
+    target or a seat out of reach ends it held the same way (beyond the envelope it still
+    tries: the plug back is the safe end); device errors stay faults."""
     g = c.rig.get("gripper", dev.Gripper)
     st = await c.rig.call(g, g.read)
     if st.grasped:
@@ -728,9 +732,6 @@ async def _catch(c: Cycle, g: dev.Gripper, deadline: float) -> None:
     ts = ctx.cfg.tracking
     await ctx.stop_tracker()
     await _await_estimate(c, RETRIEVE)
-    why = envelope_violation(ctx.estimator, ctx.cfg.envelope, time.monotonic())
-    if why is not None:
-        raise MotionHeld(RETRIEVE, why)
     T_pre = backed_off(ctx.seat(c, time.monotonic() + 1.0), plan.preplace_distance_m)
     q_now = await steps.read_q(c)
     q_pre = await planner.solve_async(T_pre, q_now, "pre-place", RETRIEVE)
