@@ -24,7 +24,8 @@ The *envelope* (``[motion.envelope]``) bounds the motion the arm may follow. ``s
 refused on the latest estimate (the last cycle's, while younger than
 ``estimate_max_age_s``: an idle watch would take a core of the two for frames nobody uses);
 LOCALISE refuses on its own fresh one; beyond it mid-cycle, a forward state fails (its undo
-path: plug stowed, retrieved or withdrawn) and RETRIEVE ends held (:class:`MotionHeld`).
+path: plug stowed, retrieved or withdrawn); RETRIEVE still tries the catch and, when it
+cannot catch the plug, ends held with the arm home (:class:`MotionHeld`).
 
 Both tasks end by themselves when the cycle leaves their states, its record changes or a latch
 holds (they are cancelled at once when a latch sets); what went wrong in them (a device error,
