@@ -152,7 +152,7 @@ def _mm(x: float) -> str:
 
 
 def _deg(x: float) -> str:
-    return f"{math.degrees(x):.2f}°"
+    return f"{math.degrees(x):.3f}°"
 
 
 def envelope_violation(est: MotionEstimator, env: EnvelopeSettings, t: float) -> str | None:
