@@ -114,6 +114,8 @@ class TrackingSettings(Settings):
     first_pose_timeout_s: float = Field(default=4.0, gt=0, le=60)
     #: A gripper that shows no motion this long after a command has done it (s).
     gripper_settle_s: float = Field(default=0.25, ge=0, le=5)
+    #: ... and one still moving this long after it has failed (s).
+    gripper_timeout_s: float = Field(default=3.0, gt=0, le=60)
     #: RETRIEVE: grips tried before the rig ends held with the plug on the platform, and the
     #: time kept from RETRIEVE's state timeout for giving up (back out, go home; s).
     catch_attempts: int = Field(default=3, ge=1, le=10)
@@ -670,7 +672,7 @@ async def retract(c: Cycle) -> None:
     await ctx.stop_tracker()
 
 
-async def _await_estimate(c: Cycle, state: str) -> None:
+async def _await_estimate(c: Cycle, state: str, deadline: float) -> None:
     ctx = c.context.motion
     ts = ctx.cfg.tracking
     ctx.ensure_watch(c)
@@ -678,7 +680,8 @@ async def _await_estimate(c: Cycle, state: str) -> None:
     while not ctx.estimator.good_enough(time.monotonic() + ts.plan_horizon_s, ts.plan_sigma_m,
                                         ts.plan_sigma_rad):
         ctx.watch_check(state)
-        if time.monotonic() - t0 > ts.align_timeout_s:
+        now = time.monotonic()
+        if now - t0 > ts.align_timeout_s or now > deadline:
             raise MotionHeld(state, "no plate estimate good enough to catch the plug on")
         await c.sleep()
     ctx.watch_check(state)
@@ -689,10 +692,14 @@ async def wait_gripper(c: Cycle, g: dev.Gripper) -> dev.GripperState:
     not moved for ``gripper_settle_s`` (a driver applies a goal on its next bus tick: a
     reading straight after the command can still show the fingers at rest where they were).
     The tracker keeps following meanwhile; what stopped it is raised."""
-    settle = c.context.motion.cfg.tracking.gripper_settle_s
+    ts = c.context.motion.cfg.tracking
+    settle = ts.gripper_settle_s
     t0 = time.monotonic()
     seen_moving = False
     while True:
+        if time.monotonic() - t0 > ts.gripper_timeout_s:
+            raise CycleError(c.state, f"the gripper still moves {ts.gripper_timeout_s:g} s "
+                             "after its command")
         tr = c.context.motion.tracker
         if tr is not None:
             tr.check()
@@ -732,7 +739,7 @@ async def _catch(c: Cycle, g: dev.Gripper, deadline: float) -> None:
     ctx = c.context.motion
     ts = ctx.cfg.tracking
     await ctx.stop_tracker()
-    await _await_estimate(c, RETRIEVE)
+    await _await_estimate(c, RETRIEVE, deadline)
     T_pre = backed_off(ctx.seat(c, time.monotonic() + 1.0), plan.preplace_distance_m)
     q_now = await steps.read_q(c)
     q_pre = await planner.solve_async(T_pre, q_now, "pre-place", RETRIEVE)
@@ -760,8 +767,10 @@ async def _catch(c: Cycle, g: dev.Gripper, deadline: float) -> None:
                 c.record.plan.update({f"catch_{k}": v for k, v in tr.report().items()},
                                      catch_attempts=attempt)
             tr.goal_offset = plan.preplace_distance_m
+            # with the plug: giving up would only take it home the same way
             await ctx.until(c, RETRIEVE, lambda tr=tr: tr.at_offset, "backed out with the plug",
-                            ts.align_timeout_s)  # with the plug: no giving up here
+                            max(1.0, min(ts.align_timeout_s,
+                                         deadline + ts.give_up_s / 2 - time.monotonic())))
             await ctx.stop_tracker()
             return
         tried.append(f"attempt {attempt}: closed without the plug "
