@@ -45,6 +45,7 @@ from rigd.errors import (
     JournalError,
     Latched,
     LocaliseError,
+    MotionHeld,
     RigError,
 )
 from rigd.journal import Journal
@@ -152,6 +153,11 @@ class Profile(Generic[C]):
     prepare: Callable[[Any], Callable[[], C]]
     #: Profile-specific cross-checks of a validated config; raise ConfigError.
     check: Callable[[Any], None] | None = None
+    #: ``admit(context)``: called by ``start`` with the last cycle's context before a new one
+    #: is made; raises CommandError to refuse (the ship's operating envelope).
+    admit: Callable[[C], None] | None = None
+    #: ``status(context)``: keys the profile adds to the ``status`` reply (the ship's motion).
+    status: Callable[[C], dict[str, Any]] | None = None
 
     @property
     def states(self) -> tuple[str, ...]:
@@ -340,6 +346,8 @@ class Cycle(Generic[C]):
         if profile != self.profile.name:
             raise CommandError("bad_args", f"profile {profile!r} is not configured "
                                f"(this station runs {self.profile.name!r})")
+        if self.profile.admit is not None:
+            self.profile.admit(self.context)
         cycle = await self.journal.begin_cycle(profile)
         if self.safety.latch is not None or self.running or self.held is not None:
             # an estop (or another start) came in while the journal was writing
@@ -472,7 +480,14 @@ class Cycle(Generic[C]):
             log.exception("internal error in %s", state)
             await self.safety.fault(None, f"internal error in {state}: {exc!r}", state)
 
+    def profile_status(self) -> dict[str, Any]:
+        """What the profile adds to ``status`` (:attr:`Profile.status`)."""
+        return self.profile.status(self.context) if self.profile.status is not None else {}
+
     async def _failed(self, state: str, exc: RigError) -> None:
+        if isinstance(exc, MotionHeld):
+            await self._hold(state, exc)
+            return
         is_device = isinstance(exc, DeviceError)
         timed_out = isinstance(exc, CycleTimeout)
         if is_device or timed_out or self.undoing or self.profile.undo[state] == state:
@@ -486,6 +501,22 @@ class Cycle(Generic[C]):
         self.undoing = True
         self.task = asyncio.create_task(self._run(self.profile.undo[state],
                                                   f"{state} failed: {exc}"))
+
+    async def _hold(self, state: str, exc: MotionHeld) -> None:
+        """End the cycle held in ``state`` (its handler put the arm safe first): nothing moves
+        until ``abort`` runs the state's undo path again. Not a FAULT."""
+        log.warning("%s: held: %s", state, exc)
+        rec = self.record
+        self.record = None
+        self.held = state
+        self.undoing = False
+        if rec is not None:
+            rec.faults.append(str(exc))
+            self.last_cycle = rec.cycle
+        await self.journal.set_state(state, self.last_cycle, None, self.held)
+        self._emit(HELD, str(exc), prev=state, held=state)
+        if rec is not None:
+            await self._finish(rec, "aborted", str(exc))
 
     async def _enter(self, state: str, reason: str, hook: bool = True) -> None:
         prev = self.state

@@ -99,7 +99,7 @@ class Daemon:
         self.safety = Safety(self.devices)
         self.cycle: Cycle[Any] | None = None
         #: The simulated world as the daemon's mocks reach it (``rigd.mocks.world_link``).
-        self._world_link: Any = None
+        self.world_link: Any = None
         self.server: Server | None = None
         self.stopping = asyncio.Event()
         self.t_start = time.monotonic()
@@ -177,7 +177,7 @@ class Daemon:
             self.world = World(self.config.sim, config_path=self.config.path)
             self._emulators = await sim.start_emulators(self.world, self.config.sim)
             link = as_link(self.world)
-        self._world_link = link
+        self.world_link = link
 
     def _truth(self) -> Truth | None:
         """The simulation's truth for the cycle (None without ``[sim]``)."""
@@ -185,7 +185,7 @@ class Daemon:
             return None
         from rigd.mocks.truth import SimTruth
 
-        return SimTruth(self._world_link, self.devices)
+        return SimTruth(self.world_link, self.devices)
 
     def _build_devices(self) -> None:
         emus = self._emulators
@@ -407,6 +407,7 @@ class Daemon:
             "progress": c.progress,
             "elapsed_s": round(now - rec.t_start, 3) if rec else None,
             "last_cycle": c.last_cycle,
+            **c.profile_status(),
             "devices": devices,
             "uptime_s": round(now - self.t_start, 3),
             "loop_lag_s": round(self.loop_lag_s, 4),

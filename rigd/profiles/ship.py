@@ -28,11 +28,10 @@ import numpy as np
 from pydantic import Field
 
 from rigd import devices as dev
-from rigd import steps
+from rigd import steps, tracking
 from rigd.cycle import IDLE, Cycle, Handler, Profile
 from rigd.errors import ConfigError, CycleError, DeviceFault, LocaliseError
 from rigd.geometry import T_from_xyz_rpy as pose
-from rigd.geometry import pose_distance as pose_error
 from rigd.planner import Planner, load_arm_for, resolve_file
 from rigd.settings import Settings
 
@@ -152,6 +151,9 @@ class ShipContext:
     planner: Planner
     plan: PlanSettings
     platform: PlatformSettings
+    #: The plate-motion estimate, its watch and the tracker (rigd/tracking.py): one per
+    #: daemon, shared by every cycle's context (``start`` judges the last estimate).
+    motion: tracking.ShipMotion
     pose: dev.PoseEstimate | None = None
     joint_plan: dict[str, np.ndarray] = field(default_factory=dict)
 
@@ -188,7 +190,8 @@ def prepare(config: Any) -> Callable[[], ShipContext]:
     Raises ConfigError as :func:`make_planner`."""
     planner = make_planner(config)
     plan, platform = config.tables["plan"], config.tables["platform"]
-    return lambda: ShipContext(planner, plan, platform)
+    motion = tracking.ShipMotion(config.tables["motion"])
+    return lambda: ShipContext(planner, plan, platform, motion)
 
 
 def check(config: Any) -> None:
@@ -233,44 +236,8 @@ async def _acquire(c: Ship) -> None:
         c.emit_progress(attempts=attempts, targets=n)
 
 
-_pose_delta = pose_error
-
-
 async def _localise(c: Ship) -> None:
-    loc = c.rig.get("localiser", dev.Localiser)
-    window: list[dev.PoseEstimate] = []
-    t_first: float | None = None
-    while True:
-        frame, intr = await steps.fresh_frame(c)
-        try:
-            est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
-        except LocaliseError as exc:
-            raise CycleError(LOCALISE, f"target lost: {exc}") from None
-        c.view.localised(est)
-        if window:
-            dt, _ = _pose_delta(window[-1].T_camera_plate, est.T_camera_plate)
-            if dt > c.cfg.max_jump_m:
-                raise CycleError(LOCALISE, f"pose jumped {dt * 1e3:.1f} mm between frames "
-                                 f"(limit {c.cfg.max_jump_m * 1e3:.1f} mm)")
-        window.append(est)
-        window = [e for e in window if est.t - e.t <= c.cfg.steady_window_s]
-        t_first = est.t if t_first is None else t_first
-        span_t = est.t - t_first
-        worst_t = max(_pose_delta(e.T_camera_plate, est.T_camera_plate)[0] for e in window)
-        worst_r = max(_pose_delta(e.T_camera_plate, est.T_camera_plate)[1] for e in window)
-        c.emit_progress(frames=len(window), spread_mm=round(worst_t * 1e3, 3))
-        if (span_t >= c.cfg.steady_window_s and worst_t <= c.cfg.steady_translation_m
-                and worst_r <= c.cfg.steady_rotation_rad):
-            if c.record is not None:
-                T = est.T_camera_plate
-                c.record.plan["T_camera_plate"] = np.round(T, 6).tolist()
-                truth = await c.truth.camera_target(frame) if c.truth is not None else None
-                if truth is not None:  # simulation: how far the vision stage was off
-                    et, er = _pose_delta(np.asarray(truth), T)
-                    c.record.plan["vision_error_mm"] = round(et * 1e3, 4)
-                    c.record.plan["vision_error_deg"] = round(float(np.degrees(er)), 4)
-            c.context.pose = est
-            return
+    await tracking.localise(c)
 
 
 async def _targets_from(c: Ship, T_camera_plate: np.ndarray, state: str,
@@ -293,6 +260,7 @@ async def _plan(c: Ship) -> None:
     if est is None:
         raise CycleError(PLAN, "no localised pose")
     x.joint_plan = await _targets_from(c, est.T_camera_plate, PLAN)
+    tracking.check_reach(c, PLAN)
     if c.record is not None:
         T = x.joint_plan["T_place"]
         c.record.plan["place_xyz_m"] = np.round(T[:3, 3], 5).tolist()
@@ -304,43 +272,15 @@ async def _approach(c: Ship) -> None:
 
 
 async def _place(c: Ship) -> None:
-    """To the near pose; re-localise; correct the last stretch; measure the final error."""
-    x = c.context
-    await move_arm(c, x.joint_plan["near"])
-    loc = c.rig.get("localiser", dev.Localiser)
-    frame, intr = await steps.fresh_frame(c)
-    try:
-        est = await c.rig.call(loc, functools.partial(loc.localise, frame, intr))
-    except LocaliseError as exc:
-        raise CycleError(PLACE, f"target lost before the last stretch: {exc}") from None
-    c.view.localised(est)
-    T_new = x.planner.targets(est.T_camera_plate).place
-    shift, _ = _pose_delta(x.joint_plan["T_place"], T_new)
-    if shift > x.plan.max_correction_m:
-        raise CycleError(PLACE, f"the place pose moved {shift * 1e3:.1f} mm since PLAN "
-                         f"(limit {x.plan.max_correction_m * 1e3:.1f} mm)")
-    q_place = await x.planner.solve_async(T_new, x.joint_plan["near"], "corrected place",
-                                          PLACE)
-    x.joint_plan.update(place=q_place, T_place=T_new)
-    await move_arm(c, q_place)
-    q = await steps.read_q(c)
-    err_m, err_rad = _pose_delta(x.planner.fk(q), T_new)
-    if c.record is not None:
-        c.record.plan.update(correction_mm=round(shift * 1e3, 3),
-                             arm_error_mm=round(err_m * 1e3, 4),
-                             arm_error_deg=round(float(np.degrees(err_rad)), 4))
-        truth = await c.truth.placement_error() if c.truth is not None else None
-        if truth is not None:
-            c.record.plan.update(placement_error_mm=round(truth[0] * 1e3, 3),
-                                 placement_error_deg=round(float(np.degrees(truth[1])), 3))
+    await tracking.place(c)
 
 
 async def _release(c: Ship) -> None:
-    await steps.release(c)
+    await tracking.release(c)
 
 
 async def _retract(c: Ship) -> None:
-    await move_arm(c, c.context.joint_plan["preplace"])
+    await tracking.retract(c)
 
 
 async def _insert(c: Ship) -> None:
@@ -353,8 +293,10 @@ async def _insert(c: Ship) -> None:
         await steps.wait_drive(c, d, p.connect_positions_m[name])
     axis = c.rig.get("linear_axis", dev.LinearAxis)
     await c.rig.call(axis, axis.enable, motion=True)
+    tracking.check_envelope(c, INSERT)
     # closed loop on the displacement sensor: step the axis by the measured gap
     for _ in range(p.insert_steps):
+        tracking.check_envelope(c, INSERT)
         gap = await steps.read_gap(c)
         error = gap - p.seated_m
         c.emit_progress(gap_mm=round(gap * 1e3, 3))
@@ -384,6 +326,7 @@ async def _charging(c: Ship) -> None:
     ch = c.rig.get("charger", dev.Charger)
     await c.rig.call(ch, ch.start_charge, motion=True)
     while True:
+        tracking.check_envelope(c, CHARGING)
         gap = await steps.read_gap(c)
         if abs(gap - p.seated_m) > p.drift_limit_m:
             raise DeviceFault("displacement", f"plug drifted {abs(gap - p.seated_m) * 1e3:.2f} mm "
@@ -421,19 +364,12 @@ async def _withdraw(c: Ship) -> None:
 
 
 async def _retrieve(c: Ship) -> None:
-    """Take the plug back from the platform: re-localise (the ship moved), approach, grip."""
-    x = c.context
-    if await steps.holds_plug(c):
-        return  # the plug never left the gripper (abort during RELEASE)
-    est = await steps.localise_once(c, RETRIEVE)
-    x.joint_plan = await _targets_from(c, est.T_camera_plate, RETRIEVE)
-    await move_arm(c, x.joint_plan["preplace"])
-    await move_arm(c, x.joint_plan["place"])
-    await steps.grip(c)
+    await tracking.retrieve(c)
 
 
 async def _stow(c: Ship) -> None:
-    """Back off along the approach axis from wherever the arm is, then go home."""
+    """Stop following; back off along the approach axis from wherever the arm is; go home."""
+    await c.context.motion.stop_tracker()
     plan = c.context.plan
     await steps.stow(c, c.context.planner, plan.home_joints_rad, plan.preplace_distance_m,
                      plan.joint_tolerance_rad, STOW)
@@ -449,8 +385,11 @@ SHIP: Profile[ShipContext] = Profile(
     "ship", ACQUIRE, NEXT, UNDO, HANDLERS, UNDO_PATH,
     devices=("arm", "gripper", "camera", "localiser", "linear_axis", "displacement", "charger"),
     hints=HINTS,
-    tables={"plan": PlanSettings, "platform": PlatformSettings},
+    tables={"plan": PlanSettings, "platform": PlatformSettings,
+            "motion": tracking.MotionTable},
     required=("plan",),
     prepare=prepare,
     check=check,
+    admit=lambda x: x.motion.check_start(),
+    status=lambda x: {"motion": x.motion.status()},
 )
