@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Coroutine
+from pathlib import Path
 from typing import Any
 
 
@@ -24,3 +25,10 @@ async def first_of(*coros: Coroutine[Any, Any, Any]) -> None:
         await asyncio.gather(*tasks, return_exceptions=True)
     for t in done:
         t.result()
+
+
+def existing_ca_file(v: str | None) -> str | None:
+    """A settings validator's check of a ``ca_file`` key: None, or a file that exists."""
+    if v is not None and not Path(v).is_file():
+        raise ValueError(f"CA file {v} not found")
+    return v

@@ -37,14 +37,13 @@ import contextlib
 import json
 import logging
 import ssl
-from pathlib import Path
 from typing import Any, ClassVar, Literal
 from urllib.parse import urlsplit
 
 import aiomqtt
 from pydantic import Field, field_validator
 
-from rigd.net import first_of
+from rigd.net import existing_ca_file, first_of
 from rigd.services import Host, Service
 from rigd.settings import Settings
 
@@ -87,9 +86,7 @@ class MqttSettings(Settings):
     @field_validator("ca_file")
     @classmethod
     def _ca(cls, v: str | None) -> str | None:
-        if v is not None and not Path(v).is_file():
-            raise ValueError(f"CA file {v} not found")
-        return v
+        return existing_ca_file(v)
 
 
 #: Events of the bus and the topic each goes to (``progress`` events are not sent: the state

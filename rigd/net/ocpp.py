@@ -50,7 +50,6 @@ import datetime
 import logging
 import ssl
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any, ClassVar
 from urllib.parse import urlsplit
 
@@ -63,7 +62,7 @@ from websockets.asyncio.client import ClientConnection, connect
 
 from rigd import __version__
 from rigd.errors import CommandError, CsmsError, NetworkError
-from rigd.net import first_of
+from rigd.net import existing_ca_file, first_of
 from rigd.services import Host, Service
 from rigd.settings import Settings
 
@@ -133,9 +132,7 @@ class OcppSettings(Settings):
     @field_validator("ca_file")
     @classmethod
     def _ca(cls, v: str | None) -> str | None:
-        if v is not None and not Path(v).is_file():
-            raise ValueError(f"CA file {v} not found")
-        return v
+        return existing_ca_file(v)
 
 
 def now_iso() -> str:

@@ -29,6 +29,19 @@ MOSQUITTO = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
 MOSQUITTO_PASSWD = shutil.which("mosquitto_passwd") or "/usr/bin/mosquitto_passwd"
 
 
+async def until_arrived(arrived: asyncio.Event, pred: Any, timeout: float,
+                        seen: Any) -> None:
+    """Wait until ``pred()``, re-checking each time ``arrived`` is set; on timeout fail with
+    ``seen()`` (what had arrived)."""
+    try:
+        async with asyncio.timeout(timeout):
+            while not pred():
+                arrived.clear()
+                await arrived.wait()
+    except TimeoutError:
+        raise AssertionError(f"not within {timeout} s; {seen()}") from None
+
+
 def free_port() -> int:
     """A TCP port free on 127.0.0.1 now."""
     with socket.socket() as s:
@@ -171,14 +184,7 @@ class Watcher:
         return [json.loads(p) for p in self.on(topic)]
 
     async def until(self, pred: Any, timeout: float = 20.0) -> None:
-        try:
-            async with asyncio.timeout(timeout):
-                while not pred():
-                    self.arrived.clear()
-                    await self.arrived.wait()
-        except TimeoutError:
-            raise AssertionError(f"not within {timeout} s; messages: "
-                                 f"{self.messages[-20:]}") from None
+        await until_arrived(self.arrived, pred, timeout, lambda: f"messages: {self.messages[-20:]}")
 
     async def run(self) -> None:
         while True:
@@ -251,14 +257,8 @@ class Csms:
         return [p for _, a, p in self.received if a == action]
 
     async def until(self, pred: Any, timeout: float = 30.0) -> None:
-        try:
-            async with asyncio.timeout(timeout):
-                while not pred():
-                    self.arrived.clear()
-                    await self.arrived.wait()
-        except TimeoutError:
-            raise AssertionError(f"not within {timeout} s; received: "
-                                 f"{[(a, p) for _, a, p in self.received[-12:]]}") from None
+        await until_arrived(self.arrived, pred, timeout,
+                            lambda: f"received: {[(a, p) for _, a, p in self.received[-12:]]}")
 
     def _auth(self, conn: Any, request: Any) -> Any:
         if self.password is None:
