@@ -39,6 +39,7 @@ from rigd.calibration.camera import SIM_CAMERA_FILE, load_camera_info
 from rigd.calibration.plate import SIM_PLATE_FILE, Plate, load_plate
 from rigd.devices import CameraIntrinsics
 from rigd.errors import LocaliseError
+from rigd.geometry import pose_distance
 from rigd.mocks.render import HARD_CONDITIONS, WEATHERS, hard_scene, random_scene, render_scene
 from rigd.vision.detect import Detection
 from rigd.vision.localiser import Pipeline
@@ -81,13 +82,6 @@ def baseline(image: np.ndarray, intr: CameraIntrinsics, plate: Plate) -> np.ndar
     return T
 
 
-def pose_errors(T: np.ndarray, G: np.ndarray) -> tuple[float, float]:
-    """(translation error m, rotation error rad) of T against ground truth G."""
-    dt = float(np.linalg.norm(T[:3, 3] - G[:3, 3]))
-    dR = T[:3, :3].T @ G[:3, :3]
-    return dt, math.acos(float(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
-
-
 @dataclass
 class Tally:
     """Results of one method on a set of scenes."""
@@ -102,7 +96,7 @@ class Tally:
         self.n += 1
         if T is None:
             return
-        dt, dr = pose_errors(T, G)
+        dt, dr = pose_distance(T, G)
         if dt > WRONG_M:
             self.wrong += 1
             return

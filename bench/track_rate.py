@@ -42,6 +42,7 @@ from rigd.calibration.camera import SIM_CAMERA_FILE, load_camera_info  # noqa: E
 from rigd.calibration.plate import SIM_PLATE_FILE, load_plate  # noqa: E402
 from rigd.devices import CameraIntrinsics  # noqa: E402
 from rigd.errors import LocaliseError  # noqa: E402
+from rigd.geometry import pose_distance  # noqa: E402
 from rigd.mocks.render import (  # noqa: E402
     project_points,
     random_scene,
@@ -82,13 +83,6 @@ def exposure_blur(intr: CameraIntrinsics, T0: np.ndarray, t_s: float, phase: flo
     return float(np.hypot(*d)), float(math.atan2(d[1], d[0]))
 
 
-def pose_errors(T: np.ndarray, G: np.ndarray) -> tuple[float, float]:
-    """(translation error m, rotation error rad) of T against ground truth G."""
-    dt = float(np.linalg.norm(T[:3, 3] - G[:3, 3]))
-    dR = T[:3, :3].T @ G[:3, :3]
-    return dt, math.acos(float(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
-
-
 @dataclass
 class PathStats:
     """Times and errors of one path."""
@@ -114,7 +108,7 @@ class PathStats:
 
     def error(self, res: LocaliseResult | None, G: np.ndarray) -> None:
         if res is not None:
-            dt, dr = pose_errors(res.T_camera_plate, G)
+            dt, dr = pose_distance(res.T_camera_plate, G)
             self.err_m.append(dt)
             self.err_rad.append(dr)
 
