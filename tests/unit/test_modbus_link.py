@@ -51,7 +51,10 @@ def link_config(tmp: Path) -> cfgmod.Config:
     data["sim"]["emulators"] = {"platform_bus": {
         "kind": "modbus", "transport": "tcp", "link": LINK, "units": [
             {"unit_id": 1, "kind": "servo_drive", "axis": "feed", "lower_m": 0.0,
-             "upper_m": 0.2, "max_speed_m_s": 0.3, "watchdog_s": 0.3},
+             # the drive's communication watchdog must outlast the driver's own retry
+             # budget (a poll period + response_timeout_s × (retries + 1) ≈ 0.85 s here):
+             # at 0.3 s one lost packet of the 0.1 % the link drops tripped it mid-cycle
+             "upper_m": 0.2, "max_speed_m_s": 0.3, "watchdog_s": 1.0},
             {"unit_id": 9, "kind": "displacement", "measure_min_m": -0.005,
              "measure_max_m": 0.2}]}}
     return cfgmod.parse(data, "modbus-link-sim")
