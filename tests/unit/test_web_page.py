@@ -133,6 +133,13 @@ async def test_the_camera_view_and_plots(tmp_path: Path) -> None:
             await h.cmd("start")
             await h.until_idle()
             await h.last_outcome()
+            # the tracking watch may take one last frame as the cycle ends: wait until the
+            # view holds still (its frame count unchanged over 0.1 s)
+            last = -1
+            async with asyncio.timeout(10):
+                while (v := h.d.camera_view()) is None or v.frames != last:
+                    last = v.frames if v is not None else -1
+                    await asyncio.sleep(0.1)
             async with http.get(url + "/frame.jpg") as r1, http.get(url + "/frame.jpg") as r2:
                 a, b = await r1.read(), await r2.read()
                 key = r1.headers["X-Frame-Key"]
