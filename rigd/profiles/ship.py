@@ -283,14 +283,19 @@ async def _retract(c: Ship) -> None:
     await tracking.retract(c)
 
 
-async def _insert(c: Ship) -> None:
-    p = c.context.platform
+async def _drives_to(c: Ship, positions_m: Mapping[str, float]) -> None:
+    """Every servo drive of the platform to its position (all started, then all waited on)."""
+    speed = c.context.platform.drive_speed_m_s
     drives = c.rig.drives()
     for name, d in drives.items():
-        await c.rig.call(d, functools.partial(d.move_to, p.connect_positions_m[name],
-                                              p.drive_speed_m_s), motion=True)
+        await c.rig.call(d, functools.partial(d.move_to, positions_m[name], speed), motion=True)
     for name, d in drives.items():
-        await steps.wait_drive(c, d, p.connect_positions_m[name])
+        await steps.wait_drive(c, d, positions_m[name])
+
+
+async def _insert(c: Ship) -> None:
+    p = c.context.platform
+    await _drives_to(c, p.connect_positions_m)
     axis = c.rig.get("linear_axis", dev.LinearAxis)
     await c.rig.call(axis, axis.enable, motion=True)
     tracking.check_envelope(c, INSERT)
@@ -355,12 +360,7 @@ async def _withdraw(c: Ship) -> None:
                      motion=True)
     await steps.wait_drive(c, axis, p.axis_home_m)
     await c.rig.call(axis, axis.disable)
-    drives = c.rig.drives()
-    for name, d in drives.items():
-        await c.rig.call(d, functools.partial(d.move_to, p.home_positions_m[name],
-                                              p.drive_speed_m_s), motion=True)
-    for name, d in drives.items():
-        await steps.wait_drive(c, d, p.home_positions_m[name])
+    await _drives_to(c, p.home_positions_m)
 
 
 async def _retrieve(c: Ship) -> None:
