@@ -70,6 +70,11 @@ ROWS: dict[str, dict[str, Any]] = {
     "calm": {"sea": "calm"},
     # the target: heave ±50 mm at 6–10 s with roll and pitch ±1°
     "moderate": {"sea": "moderate"},
+    # the ends of the 6–10 s band, with the same roll and pitch
+    "moderate-6s": {"heave": _lin(0.050, 6.0), "roll": _ang(1.0, 10.0),
+                    "pitch": _ang(1.0, 6.0), "random_phases": True},
+    "moderate-10s": {"heave": _lin(0.050, 10.0), "roll": _ang(1.0, 10.0),
+                     "pitch": _ang(1.0, 6.0), "random_phases": True},
     "irregular": {"heave": [_lin(0.030, 6.0), _lin(0.020, 9.0), _lin(0.010, 5.0)],
                   "sway": [_lin(0.015, 11.0), _lin(0.005, 7.0)],
                   "surge": _lin(0.010, 13.0),
