@@ -45,7 +45,6 @@ def bench_config(tmp: Path, drivers: bool) -> Path:
     # the embedded sim (rendered frames, the real localiser, IK), a little faster; the devices
     # are in-process mocks, or with --drivers the real drivers on their emulators
     data["plan"].update(velocity_scale=1.0, acceleration_scale=1.0)
-    data["cycle"]["steady_window_s"] = 0.1
     data["sim"]["charge_time_s"] = 0.5
     if not drivers:
         data = with_mock_devices(data)

@@ -61,7 +61,6 @@ def free_port() -> int:
 def bench_config(tmp: Path, port: int) -> Path:
     data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
     data["plan"].update(velocity_scale=1.0, acceleration_scale=1.0)
-    data["cycle"]["steady_window_s"] = 0.1
     data["sim"]["charge_time_s"] = 0.5
     data = with_mock_devices(data)
     data["daemon"]["log_level"] = "error"

@@ -29,7 +29,7 @@ import math
 import time
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Generic, TypeVar
+from typing import Any, ClassVar, Generic, TypeVar
 
 import numpy as np
 from pydantic import Field, field_validator
@@ -68,20 +68,20 @@ STATES = (IDLE, ESTOPPED, FAULT, HELD)
 
 
 class CycleSettings(Settings):
-    """``[cycle]``: the profile, the cycle's pace and bounds (the steady and jump bounds are the
-    ship profile's LOCALISE; ``timeouts_s`` keys are checked against the profile's states)."""
+    """``[cycle]``: the profile, the cycle's pace and bounds (``timeouts_s`` keys are checked
+    against the profile's states)."""
+
+    retired: ClassVar[dict[str, str]] = dict.fromkeys(
+        ("steady_window_s", "steady_translation_m", "steady_rotation_rad", "max_jump_m"),
+        "LOCALISE no longer waits for a steady pose; it ends when the motion estimate is good "
+        "enough to plan on ([motion.tracking] plan_sigma_m/plan_sigma_rad, docs/DESIGN.md "
+        "\"Ship motion\")")
 
     #: The cycle profile: a name in ``rigd.profiles.PROFILES``, checked when the config is
     #: (which fills in ``rigd.profiles.DEFAULT`` when the key is absent).
     profile: str
     #: Period at which states poll their devices.
     poll_period_s: float = Field(default=0.02, gt=0, le=1.0)
-    #: LOCALISE: the pose must stay within these bounds over the window to count as steady.
-    steady_window_s: float = Field(default=0.5, ge=0, le=30)
-    steady_translation_m: float = Field(default=0.002, gt=0, le=0.1)
-    steady_rotation_rad: float = Field(default=0.01, gt=0, le=0.5)
-    #: LOCALISE: a jump larger than this between consecutive poses is a failure.
-    max_jump_m: float = Field(default=0.02, gt=0, le=1)
     #: A frame older than this is a failure of the vision states.
     max_frame_age_s: float = Field(default=0.5, gt=0, le=10)
     #: Longest time per state; a state that overruns fails.

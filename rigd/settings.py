@@ -16,10 +16,10 @@ import re
 import types
 import typing
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
-from pydantic_core import InitErrorDetails
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from rigd.errors import ConfigError
 
@@ -44,16 +44,28 @@ def _kinds(annotation: Any) -> set[str]:
 
 
 class Settings(BaseModel):
-    """A frozen settings table with no unknown keys and no string-to-number coercion."""
+    """A frozen settings table with no unknown keys and no string-to-number coercion.
+
+    A key that an earlier rigd took and this one no longer uses goes in ``retired`` (key →
+    what replaced it): a config that still has it is refused with that sentence, not with a
+    bare "unknown key", so the station builder upgrading learns what to do instead.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
+
+    #: Keys an earlier rigd took and this one refuses: key → what replaced it.
+    retired: ClassVar[dict[str, str]] = {}
 
     @model_validator(mode="before")
     @classmethod
     def _no_lax_scalars(cls, data: Any) -> Any:
         if not isinstance(data, dict):
             return data
-        errors: list[InitErrorDetails] = []
+        errors: list[InitErrorDetails] = [
+            {"type": PydanticCustomError("retired", "no longer used: {why}; remove it",
+                                         {"why": why}),
+             "loc": (key,), "input": data[key]}
+            for key, why in cls.retired.items() if key in data]
         for name, field in cls.model_fields.items():
             key = field.alias or name
             if key not in data:

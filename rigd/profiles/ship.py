@@ -22,7 +22,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from pydantic import Field
@@ -87,6 +87,11 @@ class PlanSettings(Settings):
     (``T_arm_base_camera @ T_camera_plate @ T_plate_place``) and solves them by IK.
     """
 
+    retired: ClassVar[dict[str, str]] = {
+        "max_correction_m": "PLACE tracks the seat instead of making one correction; the "
+                            "release gate ([motion.tracking] release_tolerance_m/_rad) bounds "
+                            "the error"}
+
     #: Arm chain (rigd.kinematics TOML), relative to the config file or shipped in rigd.configs.
     arm_file: str
     #: Hand–eye calibration (``T_arm_base_camera``), relative to the config file or shipped in
@@ -99,10 +104,9 @@ class PlanSettings(Settings):
     place_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
     #: Pre-place: this far back along the approach axis from the place pose.
     preplace_distance_m: float = Field(default=0.08, gt=0, le=1.0)
-    #: PLACE stops this far short, re-localises and corrects the last stretch.
+    #: PLAN checks that the arm reaches the tool pose this far short of the place pose (the
+    #: last stretch of the tracking approach).
     correction_distance_m: float = Field(default=0.015, ge=0, le=0.5)
-    #: A correction larger than this is a failure (the plate jumped).
-    max_correction_m: float = Field(default=0.02, gt=0, le=0.5)
     #: Fractions of the joints' velocity and acceleration limits used on moves.
     velocity_scale: float = Field(default=0.5, gt=0, le=1.0)
     acceleration_scale: float = Field(default=0.5, gt=0, le=1.0)

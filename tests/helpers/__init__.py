@@ -73,10 +73,9 @@ LIGHT: dict[str, Any] = {"camera": {"render": False},
                          "localiser": {"__replace__": True, "driver": "mock", "timeout_s": 1.0}}
 
 
-#: LIGHT plus a quick cycle (short charge, short steady window), for tests that need cycles but
-#: do not test sim.toml itself.
-FAST: dict[str, Any] = {**LIGHT, "sim": {"charge_time_s": 0.3},
-                        "cycle": {"steady_window_s": 0.15}}
+#: LIGHT plus a quick cycle (short charge), for tests that need cycles but do not test sim.toml
+#: itself.
+FAST: dict[str, Any] = {**LIGHT, "sim": {"charge_time_s": 0.3}}
 
 
 def unflagged(data: Any) -> Any:

@@ -137,7 +137,6 @@ def fast_data(tmp: Path, **sim: Any) -> dict[str, Any]:
     data["daemon"].update(socket_path=str(tmp / "rigd.sock"), state_dir=str(tmp))
     data["plan"].update(velocity_scale=1.0, acceleration_scale=1.0)
     data["arm"]["max_velocity_rad_s"] = [6.0] * 6
-    data["cycle"]["steady_window_s"] = 0.1
     data["sim"]["charge_time_s"] = 0.3
     data["sim"].update(sim)
     data["platform"]["drive_speed_m_s"] = 2.0

@@ -18,8 +18,7 @@ CYCLE_STATES = tuple(SHIP.next)
 LONG_CHARGE: dict[str, Any] = {"camera": {"render": False},
                                "localiser": {"__replace__": True, "driver": "mock"},
                                "sim": {"charge_time_s": 600.0},
-                               "cycle": {"steady_window_s": 0.15,
-                                         "timeouts_s": {"CHARGING": 900.0}}}
+                               "cycle": {"timeouts_s": {"CHARGING": 900.0}}}
 
 
 async def _run_to(spawn_daemon: Any, connect: Any, config: Path, state_dir: Path,

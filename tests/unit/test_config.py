@@ -131,6 +131,17 @@ def test_unknown_key(load_bad: LoadBad, section: str, key: str) -> None:
     assert "unknown key" in msg
 
 
+@pytest.mark.parametrize("section,key,replaced_by", [
+    ("cycle", "steady_window_s", "plan_sigma_m"), ("cycle", "max_jump_m", "plan_sigma_m"),
+    ("plan", "max_correction_m", "release_tolerance_m")])
+def test_retired_key_names_what_replaced_it(load_bad: LoadBad, section: str, key: str,
+                                            replaced_by: str) -> None:
+    msg = load_bad({section: {key: 0.01}})
+    assert f"[{section}] {key}: no longer used" in msg
+    assert replaced_by in msg and "remove it" in msg
+    assert "unknown key" not in msg
+
+
 @pytest.mark.parametrize("section,key,value,expect", [
     ("server", "max_clients", 0, "greater than or equal to 1"),
     ("sim", "charge_time_s", -1.0, "greater than 0"),

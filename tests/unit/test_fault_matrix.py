@@ -48,7 +48,6 @@ def matrix_config(tmp: Path, column: str) -> cfgmod.Config:
     """All-mock sim.toml: fast motion, short timeouts, control period 20 ms."""
     data = fast_data(tmp)
     data["daemon"]["control_period_s"] = 0.02
-    data["cycle"]["steady_window_s"] = 0.05
     data["localiser"] = {"driver": "mock"}
     for section in ("arm", "gripper", "camera", "localiser", "linear_axis", "displacement",
                     "charger"):

@@ -30,7 +30,6 @@ def link_config(tmp: Path) -> cfgmod.Config:
     a Modbus TCP endpoint behind the emulated link."""
     data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
     data["daemon"].update(socket_path=str(tmp / "rigd.sock"), state_dir=str(tmp))
-    data["cycle"]["steady_window_s"] = 0.1
     data["sim"]["charge_time_s"] = 30.0
     data["platform"].update(drive_speed_m_s=0.1, axis_speed_m_s=0.5)
     feed, disp = dict(data["servo_drives"]["feed"]), dict(data["displacement"])
