@@ -142,32 +142,14 @@ async def main(n: int) -> None:
 # -- link loss --------------------------------------------------------------------------------
 def link_config(tmp: Path, link: dict[str, Any]) -> cfgmod.Config:
     """sim.toml, fast, every device a mock but the feed drive and the displacement sensor, on
-    Modbus TCP behind the emulated link (the same rig as tests/unit/test_modbus_link.py)."""
-    from rigd.mocks.sim import with_mock_devices
+    Modbus TCP behind the emulated link (``rigd.mocks.sim.platform_on_link``, the rig of
+    tests/unit/test_modbus_link.py), with a station's line timing (0.1 s × 2 attempts)."""
+    from rigd.mocks.sim import platform_on_link
 
     data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
     data["daemon"].update(socket_path=str(tmp / "rigd.sock"), state_dir=str(tmp))
-    data["sim"]["charge_time_s"] = 30.0
-    data["platform"].update(drive_speed_m_s=0.1, axis_speed_m_s=0.5)
-    keep = ("driver", "unit_id", "estop_category", "lower_m", "upper_m", "max_speed_m_s",
-            "range_min_m", "range_max_m", "frozen_after_s")
-    feed = {k: v for k, v in data["servo_drives"]["feed"].items() if k in keep}
-    disp = {k: v for k, v in data["displacement"].items() if k in keep}
-    data = with_mock_devices(data)
-    data["arm"]["max_velocity_rad_s"] = [6.0] * 6
-    data["linear_axis"]["max_speed_m_s"] = 0.5
-    data["camera"].update(render=False, fps=60.0)
-    data["localiser"] = {"driver": "mock", "timeout_s": 1.0}
-    line = {"transport": "tcp", "host": "sim:platform_bus", "timeout_s": 0.5,
-            "response_timeout_s": 0.1, "retries": 1, "max_age_s": 1.0}
-    data["servo_drives"] = {"feed": {**feed, **line}}
-    data["displacement"] = {**disp, **line}
-    data["sim"]["emulators"] = {"platform_bus": {
-        "kind": "modbus", "transport": "tcp", "link": link, "units": [
-            {"unit_id": 1, "kind": "servo_drive", "axis": "feed", "lower_m": 0.0,
-             "upper_m": 0.2, "max_speed_m_s": 0.3, "watchdog_s": 0.3},
-            {"unit_id": 9, "kind": "displacement", "measure_min_m": -0.005,
-             "measure_max_m": 0.2}]}}
+    data = platform_on_link(data, link, {"timeout_s": 0.5, "response_timeout_s": 0.1,
+                                         "retries": 1, "max_age_s": 1.0}, watchdog_s=0.3)
     return cfgmod.parse(data, "modbus-link-bench")
 
 

@@ -241,3 +241,38 @@ def with_mock_devices(data: dict[str, Any]) -> dict[str, Any]:
                                "range_min_m": disp.get("range_min_m", -0.005),
                                "range_max_m": disp.get("range_max_m", 0.2)}
     return out
+
+
+def platform_on_link(data: dict[str, Any], link: dict[str, Any], line: dict[str, Any],
+                     watchdog_s: float) -> dict[str, Any]:
+    """A copy of the ship's sim config, quick (mock localiser, frames without rendering, a
+    fast arm and platform, a 30 s charge), whose devices are all mocks except the platform's
+    Modbus devices: the feed drive (unit 1) and the displacement sensor (unit 9) on a Modbus
+    TCP emulator behind an emulated radio link (paper 000 reaches its platform wirelessly).
+
+    ``link`` is the emulator's ``link`` table (latency, jitter, loss, seed), ``line`` the
+    drivers' line settings (timeouts, retries, max_age_s) and ``watchdog_s`` the drive's
+    communication watchdog, which must outlast the driver's own retry budget (a poll period
+    + ``response_timeout_s`` × (``retries`` + 1)) or a single lost packet trips it. The rig of
+    tests/unit/test_modbus_link.py and ``bench/platform_bench.py --link-loss``."""
+    keep = ("driver", "unit_id", "estop_category", "lower_m", "upper_m", "max_speed_m_s",
+            "range_min_m", "range_max_m", "frozen_after_s")
+    feed = {k: v for k, v in data["servo_drives"]["feed"].items() if k in keep}
+    disp = {k: v for k, v in data["displacement"].items() if k in keep}
+    out = with_mock_devices(data)
+    out["sim"]["charge_time_s"] = 30.0
+    out["platform"] = {**data["platform"], "drive_speed_m_s": 0.1, "axis_speed_m_s": 0.5}
+    out["arm"]["max_velocity_rad_s"] = [6.0] * 6
+    out["linear_axis"]["max_speed_m_s"] = 0.5
+    out["camera"] = {**data["camera"], "render": False, "fps": 60.0}
+    out["localiser"] = {"driver": "mock", "timeout_s": 1.0}
+    tcp = {"transport": "tcp", "host": "sim:platform_bus", **line}
+    out["servo_drives"] = {"feed": {**feed, **tcp}}
+    out["displacement"] = {**disp, **tcp}
+    out["sim"]["emulators"] = {"platform_bus": {
+        "kind": "modbus", "transport": "tcp", "link": link, "units": [
+            {"unit_id": 1, "kind": "servo_drive", "axis": "feed", "lower_m": 0.0,
+             "upper_m": 0.2, "max_speed_m_s": 0.3, "watchdog_s": watchdog_s},
+            {"unit_id": 9, "kind": "displacement", "measure_min_m": -0.005,
+             "measure_max_m": 0.2}]}}
+    return out

@@ -17,7 +17,7 @@ import pytest
 from rigd import config as cfgmod
 from rigd.mocks.devices import MockDevice
 from rigd.mocks.modbus_emu import ALARM_COMM_LOSS, ModbusEmulator
-from rigd.mocks.sim import with_mock_devices
+from rigd.mocks.sim import platform_on_link
 from rigd.profiles import ship
 from tests.helpers.inproc import DaemonHandle, running
 
@@ -27,35 +27,14 @@ LINK = {"latency_s": 0.005, "jitter_s": 0.005, "loss": 0.001, "seed": 7}
 
 def link_config(tmp: Path) -> cfgmod.Config:
     """sim.toml, fast, every device a mock except the platform's Modbus devices, which are on
-    a Modbus TCP endpoint behind the emulated link."""
+    a Modbus TCP endpoint behind the emulated link (``rigd.mocks.sim.platform_on_link``)."""
     data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
     data["daemon"].update(socket_path=str(tmp / "rigd.sock"), state_dir=str(tmp))
-    data["sim"]["charge_time_s"] = 30.0
-    data["platform"].update(drive_speed_m_s=0.1, axis_speed_m_s=0.5)
-    feed, disp = dict(data["servo_drives"]["feed"]), dict(data["displacement"])
-    data = with_mock_devices(data)
-    data["arm"]["max_velocity_rad_s"] = [6.0] * 6
-    data["linear_axis"]["max_speed_m_s"] = 0.5
-    data["camera"].update(render=False, fps=60.0)
-    data["localiser"] = {"driver": "mock", "timeout_s": 1.0}
-    # wide: the emulator shares this process's CPU (the bench uses a station's 0.1 s × 2)
-    line = {"transport": "tcp", "host": "sim:platform_bus", "timeout_s": 1.0,
-            "response_timeout_s": 0.25, "retries": 2, "max_age_s": 2.0}
-    for key in ("serial_port", "baudrate", "parity", "transport", "timeout_s",
-                "response_timeout_s", "retries", "max_age_s"):
-        feed.pop(key, None)
-        disp.pop(key, None)
-    data["servo_drives"] = {"feed": {**feed, **line}}
-    data["displacement"] = {**disp, **line}
-    data["sim"]["emulators"] = {"platform_bus": {
-        "kind": "modbus", "transport": "tcp", "link": LINK, "units": [
-            {"unit_id": 1, "kind": "servo_drive", "axis": "feed", "lower_m": 0.0,
-             # the drive's communication watchdog must outlast the driver's own retry
-             # budget (a poll period + response_timeout_s × (retries + 1) ≈ 0.85 s here):
-             # at 0.3 s one lost packet of the 0.1 % the link drops tripped it mid-cycle
-             "upper_m": 0.2, "max_speed_m_s": 0.3, "watchdog_s": 1.0},
-            {"unit_id": 9, "kind": "displacement", "measure_min_m": -0.005,
-             "measure_max_m": 0.2}]}}
+    # wide: the emulator shares this process's CPU (the bench uses a station's 0.1 s × 2);
+    # the drive's watchdog outlasts the driver's retry budget (a poll period + 0.25 s × 3
+    # ≈ 0.85 s here): at 0.3 s one lost packet of the 0.1 % the link drops tripped it
+    data = platform_on_link(data, LINK, {"timeout_s": 1.0, "response_timeout_s": 0.25,
+                                         "retries": 2, "max_age_s": 2.0}, watchdog_s=1.0)
     return cfgmod.parse(data, "modbus-link-sim")
 
 
