@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import json
 import logging
 import os
 import re
@@ -88,6 +89,10 @@ def add_arguments(ap: argparse.ArgumentParser, cycles: int) -> None:
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--cycle-timeout-s", type=float, default=180.0,
                     help="past this a cycle is e-stopped and counted hung")
+    ap.add_argument("--dump", type=Path, metavar="FILE",
+                    help="append every cycle that did not complete to FILE as a JSON line: "
+                         "row, cycle, outcome, reason, its whole history entry (the gate's "
+                         "figures, the motion estimate) and the release truth")
     ap.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
                     help="a config key (VALUE in TOML), after the bench's own, e.g. "
                          "sim.place_tolerance_m=0.001 or charger.fault_kind='\"error\"'")
@@ -133,8 +138,9 @@ class CycleRunner:
 
     def __init__(self, make_config: Callable[[Path, int], cfgmod.Config],
                  cycle_timeout_s: float = 180.0, label: str = "",
-                 start_timeout_s: float = 60.0) -> None:
+                 start_timeout_s: float = 60.0, dump: Path | None = None) -> None:
         self.make_config = make_config
+        self.dump = dump
         self.cycle_timeout_s = cycle_timeout_s
         self.start_timeout_s = start_timeout_s
         self.label = label
@@ -222,6 +228,8 @@ class CycleRunner:
                 d = self._daemon or await self._start_daemon()
                 res = await self._one(d)
                 self.results.append(res)
+                if self.dump is not None and res.outcome != "completed":
+                    self._dump(i + 1, res)
                 if progress:
                     print(self._line(i + 1, n, res), file=sys.stderr, flush=True)
                 await self._after(d, res)
@@ -286,6 +294,14 @@ class CycleRunner:
                                    f"{res.outcome}")
         elif not d.world.plug_in_gripper():
             await self._end_daemon(f"plug {d.world.plug} after {res.outcome}")
+
+    def _dump(self, i: int, r: CycleResult) -> None:
+        assert self.dump is not None
+        doc = {"row": self.label, "cycle": i, "attempt": self.attempts, "outcome": r.outcome,
+               "reason": r.reason, "wall_s": round(r.wall_s, 3), "history": r.history,
+               "releases": [x.as_dict() for x in r.releases]}
+        with self.dump.open("a") as f:
+            f.write(json.dumps(doc, default=str) + "\n")
 
     def _line(self, i: int, n: int, r: CycleResult) -> str:
         p = r.placed

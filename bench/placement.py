@@ -84,7 +84,7 @@ async def run(args: argparse.Namespace) -> int:
         return sim_config(tmp, args, {"seed": args.seed + 97 * (attempt - 1)}, motion)
 
     t0 = time.monotonic()
-    runner = CycleRunner(make, args.cycle_timeout_s, label="placement")
+    runner = CycleRunner(make, args.cycle_timeout_s, label="placement", dump=args.dump)
     try:
         async with runner:
             await runner.cycles(args.cycles)

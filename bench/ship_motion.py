@@ -150,7 +150,8 @@ async def sweep(args: argparse.Namespace) -> int:
                      ) -> cfgmod.Config:
                 return sim_config(tmp, args, {"seed": args.seed + 97 * (attempt - 1)}, motion)
 
-            async with CycleRunner(make, args.cycle_timeout_s, label=name) as runner:
+            async with CycleRunner(make, args.cycle_timeout_s, label=name,
+                                    dump=args.dump) as runner:
                 done[name] = runner.results
                 await runner.cycles(args.cycles)
     finally:

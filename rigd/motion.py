@@ -12,7 +12,10 @@ names:
 ``sine``  the ``ca`` filter until the history spans ``sine_min_span_s``, then a least-squares
           fit of an offset, a drift and one or two sinusoids whose periods are searched on a
           grid in ``[sine_period_min_s, sine_period_max_s]``; the prediction's sigma comes
-          from the fit's residual and its covariance.
+          from the fit's residual and its covariance. The fit predicts only while it has
+          out-predicted the filter on the last ``sine_check_poses`` poses (each predicted
+          by both before it was folded in): a fit can match its history and extrapolate
+          badly.
 
 ``bench/motion_estimator.py`` measures the three (and "hold the last pose") on the same
 synthetic seas; the default ``sine`` is the one it chose (see DESIGN.md, "Ship motion").
@@ -67,6 +70,11 @@ class EstimatorSettings(Settings):
     #: not trusted and the Kalman filter predicts instead.
     sine_refit_s: float = Field(default=1.0, gt=0, le=600)
     sine_max_rms_ratio: float = Field(default=2.0, gt=0, le=100)
+    #: ``sine``: the fit predicts only once it has out-predicted the filter: over the last
+    #: ``sine_check_poses`` poses (each predicted by both before it was folded in), the
+    #: fit's RMS error, translation and rotation, must be within the filter's. A fit can
+    #: match its history and still extrapolate badly (a short span, a period mistaken).
+    sine_check_poses: int = Field(default=20, ge=2, le=10000)
     #: Poses before an estimate may be called good enough to plan on.
     min_samples: int = Field(default=6, ge=2, le=10000)
 
@@ -269,6 +277,12 @@ class MotionEstimator:
         self._fit_n = -1
         self._periods: list[list[float]] | None = None
         self._periods_t = 0.0
+        #: One-pose-ahead squared errors (translation m², rotation rad²) of the sine fit
+        #: and of the filter, for the check that chooses between them.
+        self._check: deque[tuple[float, float, float, float]] = deque(
+            maxlen=self.s.sine_check_poses)
+        self._peak: tuple[float, float] | None = None
+        self._peak_n = -1
 
     # -- input ----------------------------------------------------------------------------
     def vector(self, T: FloatArray) -> FloatArray:
@@ -308,9 +322,20 @@ class MotionEstimator:
                 return True
             return False
         self._in_a_row = 0
+        self._score(t, z, X)
         self.kf.update(t, z, X, P)
         self._keep(t, z)
         return True
+
+    def _score(self, t: float, z: FloatArray, X: FloatArray) -> None:
+        """Record how far the sine fit (as it stood) and the filter predicted ``z``."""
+        fits = self._fit_now()
+        if fits is None:
+            return
+        xs = np.array([f.at(t)[0] for f in fits])
+        es, ek = xs - z, X[:, 0] - z
+        self._check.append((float(es[:3] @ es[:3]), float(es[3:] @ es[3:]),
+                            float(ek[:3] @ ek[:3]), float(ek[3:] @ ek[3:])))
 
     def _restart(self, t: float, z: FloatArray) -> None:
         self.kf.reset(t, z)
@@ -318,6 +343,7 @@ class MotionEstimator:
         self._in_a_row = 0
         self._fits = None
         self._periods = None
+        self._check.clear()
         self._keep(t, z)
 
     def _keep(self, t: float, z: FloatArray) -> None:
@@ -342,9 +368,23 @@ class MotionEstimator:
         """Time covered by the kept history (s)."""
         return self.history[-1][0] - self.history[0][0] if len(self.history) > 1 else 0.0
 
+    def sine_trusted(self) -> bool:
+        """Whether the sine fit has out-predicted the filter over the last
+        ``sine_check_poses`` poses (translation and rotation RMS within the filter's)."""
+        if len(self._check) < self.s.sine_check_poses:
+            return False
+        m = np.mean(np.array(self._check), axis=0)
+        return bool(m[0] <= m[2] and m[1] <= m[3])
+
     def _sine(self) -> list[SineFit] | None:
+        """The sinusoid fits when they predict: fitted, and trusted (:meth:`sine_trusted`);
+        else None (the Kalman filter predicts)."""
+        fits = self._fit_now()
+        return fits if fits is not None and self.sine_trusted() else None
+
+    def _fit_now(self) -> list[SineFit] | None:
         """The sinusoid fits, or None (not the ``sine`` model, too short a history, or a fit
-        whose residual the measurement noise does not explain: the Kalman filter predicts)."""
+        whose residual the measurement noise does not explain)."""
         s = self.s
         if s.model != "sine" or self.span_s < s.sine_min_span_s:
             return None
@@ -397,6 +437,44 @@ class MotionEstimator:
         half = self.amplitudes()
         return float(half[:3].max()), float(half[3:].max())
 
+    def peak_rates(self, baseline_s: float = 0.8, min_samples: int = 5
+                   ) -> tuple[float, float] | None:
+        """The largest plate speed (m/s) and angular rate (rad/s) seen over the history: the
+        slope of a straight line fitted to the poses within ±``baseline_s``/2 of each pose
+        (at least ``min_samples`` of them over at least half the baseline), so a single
+        noisy pose or a filter's transient does not count as motion. None until some window
+        qualifies (too few poses: the speed is not known, not zero)."""
+        if self._peak_n == self.accepted:
+            return self._peak
+        self._peak_n = self.accepted
+        self._peak = None
+        n = len(self.history)
+        if n < min_samples:
+            return None
+        t = np.array([h[0] for h in self.history])
+        t = t - t[-1]
+        Z = np.array([h[1] for h in self.history])
+        lo = np.searchsorted(t, t - baseline_s / 2, side="left")
+        hi = np.searchsorted(t, t + baseline_s / 2, side="right")
+        # prefix sums of 1, t, t², z, t·z: each window's least-squares slope in O(1)
+        c1 = np.arange(n + 1, dtype=np.float64)
+        ct = np.concatenate([[0.0], np.cumsum(t)])
+        ctt = np.concatenate([[0.0], np.cumsum(t * t)])
+        cz = np.vstack([np.zeros(6), np.cumsum(Z, axis=0)])
+        ctz = np.vstack([np.zeros(6), np.cumsum(t[:, None] * Z, axis=0)])
+        k = c1[hi] - c1[lo]
+        st, stt = ct[hi] - ct[lo], ctt[hi] - ctt[lo]
+        sz, stz = cz[hi] - cz[lo], ctz[hi] - ctz[lo]
+        den = k * stt - st * st
+        span = t[np.minimum(hi, n) - 1] - t[lo]
+        ok = (k >= min_samples) & (span >= baseline_s / 2) & (den > 0)
+        if not np.any(ok):
+            return None
+        slope = (k[ok, None] * stz[ok] - st[ok, None] * sz[ok]) / den[ok, None]
+        self._peak = (float(np.linalg.norm(slope[:, :3], axis=1).max()),
+                      float(np.linalg.norm(slope[:, 3:], axis=1).max()))
+        return self._peak
+
     def periods(self) -> list[list[float]] | None:
         """``sine`` (once fitted): the periods found for each degree of freedom (s)."""
         fits = self._sine()
@@ -410,6 +488,7 @@ class MotionEstimator:
             return {"model": self.s.model, "poses": 0}
         p = self.predict(t)
         amp_m, amp_rad = self.amplitude()
+        peak = self.peak_rates()
         assert self.t_last is not None
         return {"model": self.s.model, "poses": self.accepted, "rejected": self.rejected,
                 "restarts": self.restarts, "age_s": round(t - self.t_last, 3),
@@ -418,6 +497,8 @@ class MotionEstimator:
                 "rot_deg": [round(math.degrees(float(a)), 3) for a in p.x[3:]],
                 "speed_mm_s": round(p.speed_m_s * 1e3, 2),
                 "rate_deg_s": round(math.degrees(p.rate_rad_s), 3),
+                "peak_speed_mm_s": None if peak is None else round(peak[0] * 1e3, 2),
+                "peak_rate_deg_s": None if peak is None else round(math.degrees(peak[1]), 3),
                 "amplitude_mm": round(amp_m * 1e3, 2),
                 "amplitudes": [round(float(a) * 1e3, 2) for a in self.amplitudes()[:3]]
                 + [round(math.degrees(float(a)), 3) for a in self.amplitudes()[3:]],

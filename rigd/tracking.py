@@ -105,6 +105,18 @@ class TrackingSettings(Settings):
     release_speed_m_s: float = Field(default=0.02, gt=0, le=1.0)
     release_latency_s: float = Field(default=0.03, ge=0, le=1.0)
     sigma_factor: float = Field(default=3.0, ge=0, le=10)
+    #: The gate's figures count only this long after the joints they were computed from were
+    #: read (s): after a stall of the loop (a busy core) the arm may have stopped at its last
+    #: goal while the seat moved on, so the gripper waits for a fresh tick.
+    gate_max_age_s: float = Field(default=0.06, gt=0, le=1.0)
+    #: ... and only while the camera agrees with the prediction the arm follows: at least
+    #: ``agree_poses`` poses within the last ``agree_window_s``, each within
+    #: ``agree_error_m``/``_rad`` of where the estimator had predicted it (the arm follows a
+    #: prediction; this is what checks the prediction against what the camera sees now).
+    agree_window_s: float = Field(default=0.5, gt=0, le=10)
+    agree_poses: int = Field(default=2, ge=1, le=100)
+    agree_error_m: float = Field(default=0.0025, gt=0, le=0.05)
+    agree_error_rad: float = Field(default=0.0175, gt=0, le=0.5)
     #: Longest wait for the gate before the state gives up (s).
     align_timeout_s: float = Field(default=12.0, gt=0, le=120)
     #: Jump guard of the servo loop: largest step of any joint between two goals (rad).
@@ -126,8 +138,8 @@ class TrackingSettings(Settings):
 
 
 class EnvelopeSettings(Settings):
-    """``[motion.envelope]``: the motion the arm can follow (amplitude over the estimator's
-    history, speed and rate now, and the seat's predicted reach with a margin)."""
+    """``[motion.envelope]``: the motion the arm can follow (amplitude and peak speed and rate
+    over the estimator's history, and the seat's predicted reach with a margin)."""
 
     #: (defaults: the issue's moderate sea — heave ±50 mm, roll and pitch ±1° about a centre
     #: metres away, up to ~90 mm of plate travel on one camera axis — is inside, ±2° is not)
@@ -158,16 +170,20 @@ def _deg(x: float) -> str:
     return f"{math.degrees(x):.3f}°"
 
 
-def envelope_violation(est: MotionEstimator, env: EnvelopeSettings, t: float) -> str | None:
+def envelope_violation(est: MotionEstimator, env: EnvelopeSettings) -> str | None:
     """What of the motion ``est`` measured exceeds the envelope, or None."""
     if not est.ready:
         return None
-    p = est.predict(t)
     amp_m, amp_rad = est.amplitude()
+    # speeds seen over the history (line fits over a baseline), not the filter's velocity
+    # now: a transient of a young filter, or a sparse run of poses on a busy core, is not
+    # motion, and must not refuse starts for estimate_max_age_s
+    peak = est.peak_rates()
+    speed, rate = peak if peak is not None else (0.0, 0.0)
     checks = ((amp_m, env.max_amplitude_m, "amplitude", "max_amplitude_m", _mm),
               (amp_rad, env.max_amplitude_rad, "angular amplitude", "max_amplitude_rad", _deg),
-              (p.speed_m_s, env.max_speed_m_s, "speed", "max_speed_m_s", lambda v: f"{_mm(v)}/s"),
-              (p.rate_rad_s, env.max_rate_rad_s, "angular rate", "max_rate_rad_s",
+              (speed, env.max_speed_m_s, "peak speed", "max_speed_m_s", lambda v: f"{_mm(v)}/s"),
+              (rate, env.max_rate_rad_s, "peak angular rate", "max_rate_rad_s",
                lambda v: f"{_deg(v)}/s"))
     for value, limit, what, key, fmt in checks:
         if value > limit:
@@ -188,6 +204,9 @@ class Watch:
         self.last_problem = ""
         self.t_start = time.monotonic()
         self.last_pose_t: float | None = None
+        #: (monotonic s, m, rad): how far each recent pose lay from the prediction made for
+        #: it before it was folded in (rejected outliers included).
+        self.residuals: deque[tuple[float, float, float]] = deque(maxlen=64)
         #: Simulation only: (truth, estimate) of the newest frame, for the vision error.
         self.truth: tuple[np.ndarray, np.ndarray] | None = None
         self.task: asyncio.Task[None] | None = None
@@ -227,7 +246,11 @@ class Watch:
                 c.view.localised(est)
                 if not self._alive(rec):
                     return
-                self.ctx.estimator.update(est.t, est.T_camera_plate)
+                estimator = self.ctx.estimator
+                if estimator.ready:
+                    m, rad = pose_error(estimator.predict(est.t).T, est.T_camera_plate)
+                    self.residuals.append((time.monotonic(), m, rad))
+                estimator.update(est.t, est.T_camera_plate)
                 self.last_pose_t = time.monotonic()
                 truth = await c.truth.camera_target(frame) if c.truth is not None else None
                 if truth is not None:
@@ -237,6 +260,14 @@ class Watch:
         except Exception as exc:  # a bug must surface in the state that waits on the watch
             log.exception("motion watch failed")
             self.error = exc
+
+    def agreement(self, window_s: float) -> tuple[int, float, float]:
+        """Poses within the last ``window_s`` and the largest of their residuals (m, rad)."""
+        since = time.monotonic() - window_s
+        recent = [(m, r) for t, m, r in self.residuals if t >= since]
+        if not recent:
+            return 0, math.inf, math.inf
+        return len(recent), max(m for m, _ in recent), max(r for _, r in recent)
 
     def _prior(self, last: dev.PoseEstimate | None, t: float) -> dev.PoseEstimate | None:
         """The last pose moved to where the estimator predicts the plate at ``t`` (the
@@ -281,6 +312,10 @@ class Tracker:
         self.v_rel = math.inf
         self.predicted_m = math.inf
         self.predicted_rad = math.inf
+        #: When the joints of the gate's figures were read (monotonic s).
+        self.gate_t = -math.inf
+        #: The camera's agreement with the prediction at the gate: poses, m, rad.
+        self.agree: tuple[int, float, float] = (0, math.inf, math.inf)
         self.ticks = 0
         self.rec: Any = None
         self._tool: deque[tuple[float, np.ndarray]] = deque(maxlen=8)
@@ -329,7 +364,7 @@ class Tracker:
         # beyond the envelope a forward state stops (its undo path follows); RETRIEVE is that
         # undo path: it still tries the catch (the plug back is the safe end) and ends held
         # only when it cannot
-        why = envelope_violation(ctx.estimator, ctx.cfg.envelope, time.monotonic())
+        why = envelope_violation(ctx.estimator, ctx.cfg.envelope)
         if why is not None and state != RETRIEVE:
             raise CycleError(state, why)
         planner = c.context.planner
@@ -368,6 +403,9 @@ class Tracker:
     def _gate(self, t: float, T_tool: np.ndarray, seat_now: np.ndarray) -> None:
         """The error predicted at the moment the gripper acts, and the relative speed."""
         ts = self.ctx.cfg.tracking
+        self.gate_t = t
+        w = self.ctx.watch
+        self.agree = w.agreement(ts.agree_window_s) if w is not None else (0, math.inf, math.inf)
         self._tool.append((t, T_tool[:3, 3].copy()))
         t0, p0 = self._tool[0]
         if t - t0 < 0.04:
@@ -390,9 +428,14 @@ class Tracker:
     @property
     def aligned(self) -> bool:
         """The release (or grip) gate: at the seat, settled, predicted error and relative
-        speed within the alignment device's tolerance."""
+        speed within the alignment device's tolerance, on a fresh tick, with the camera
+        agreeing with the prediction."""
         ts = self.ctx.cfg.tracking
+        n, agree_m, agree_rad = self.agree
         return (self.goal_offset == 0.0 and self.offset == 0.0
+                and time.monotonic() - self.gate_t <= ts.gate_max_age_s
+                and n >= ts.agree_poses and agree_m <= ts.agree_error_m
+                and agree_rad <= ts.agree_error_rad
                 and self.err[0] <= ts.settle_error_m and self.err[1] <= ts.settle_error_rad
                 and self.predicted_m <= ts.release_tolerance_m
                 and self.predicted_rad <= ts.release_tolerance_rad
@@ -403,12 +446,20 @@ class Tracker:
         if self.error is not None:
             raise self.error
 
-    def report(self) -> dict[str, float]:
-        """The gate's figures (mm, deg, mm/s) for the journal."""
-        return {"tracking_error_mm": round(self.err[0] * 1e3, 4),
-                "tracking_error_deg": round(math.degrees(self.err[1]), 4),
-                "predicted_error_mm": round(self.predicted_m * 1e3, 4),
-                "relative_speed_mm_s": round(self.v_rel * 1e3, 3)}
+    def report(self) -> dict[str, float | None]:
+        """The gate's figures (mm, deg, mm/s, ms) for the journal and progress events; a
+        figure not known yet (before the first tick) is None, never an infinity JSON
+        cannot carry."""
+        def fig(x: float, scale: float, digits: int) -> float | None:
+            return round(x * scale, digits) if math.isfinite(x) else None
+
+        return {"tracking_error_mm": fig(self.err[0], 1e3, 4),
+                "tracking_error_deg": fig(math.degrees(self.err[1]), 1.0, 4),
+                "predicted_error_mm": fig(self.predicted_m, 1e3, 4),
+                "relative_speed_mm_s": fig(self.v_rel, 1e3, 3),
+                "vision_poses": self.agree[0],
+                "vision_residual_mm": fig(self.agree[1], 1e3, 4),
+                "gate_age_ms": fig(time.monotonic() - self.gate_t, 1e3, 2)}
 
     async def stop(self) -> None:
         """End the loop and wait for it (the arm stops at its last goal)."""
@@ -501,7 +552,7 @@ class ShipMotion:
             now = time.monotonic()
             self.latest = self.estimator.summary(now)
             self.latest_t = now
-            self.latest_violation = envelope_violation(self.estimator, self.cfg.envelope, now)
+            self.latest_violation = envelope_violation(self.estimator, self.cfg.envelope)
 
     def status(self) -> dict[str, Any] | None:
         """The estimate as ``status`` shows it (with its age), or None before any."""
@@ -580,7 +631,9 @@ async def localise(c: Cycle) -> None:
         ctx.watch_check(LOCALISE)
         est = ctx.estimator
         now = time.monotonic()
-        if est.good_enough(now + ts.plan_horizon_s, ts.plan_sigma_m, ts.plan_sigma_rad):
+        # good enough to plan on, and enough poses to judge the envelope's speeds by
+        if (est.good_enough(now + ts.plan_horizon_s, ts.plan_sigma_m, ts.plan_sigma_rad)
+                and est.peak_rates() is not None):
             break
         p = est.predict(now + ts.plan_horizon_s) if est.ready else None
         if now - t0 > ts.plan_timeout_s:

@@ -125,3 +125,62 @@ def test_malformed_pose_is_refused() -> None:
         est.update(0.0, np.eye(3))
     with pytest.raises(ValueError, match="no plate pose"):
         est.predict(0.0)
+
+
+def test_a_sine_fit_predicts_only_once_it_out_predicts_the_filter() -> None:
+    """A fit that matches its history can still extrapolate badly: here the swell's period
+    halves. The fit made on the old sea loses the check (each pose predicted by both before
+    it is folded in) and the prediction is then the filter's own, exactly; on the regular
+    sea before, the fit had won the check."""
+    rng = np.random.default_rng(6)
+    sine = MotionEstimator(EstimatorSettings(model="sine", sine_check_poses=15))
+    ca = MotionEstimator(EstimatorSettings(model="ca"))
+
+    def changed(u: float) -> tuple[float, float]:  # from 12 s on, the period halves
+        return (sea(u) if u < 12.0 else
+                (0.05 * math.sin(2 * math.pi * (u - 12.0) / 3.5 + 2 * math.pi * 12.0 / 7.0
+                                 + 0.4), 0.0))
+
+    trusted, same = [], []
+    t = 0.0
+    while t < 16.0:
+        z, r = changed(t)
+        T = pose(z, r)
+        T[:3, 3] += rng.normal(0, 0.0002, 3)
+        sine.update(t, T)
+        ca.update(t, T)
+        if t > 11.0:
+            ok = sine.sine_trusted()
+            trusted.append((t, ok))
+            if not ok:
+                same.append(np.allclose(sine.predict(t + 0.1).x, ca.predict(t + 0.1).x))
+        t += 1 / FPS
+    assert any(ok for u, ok in trusted if u < 12.0)  # the regular sea: the fit was trusted
+    assert not all(ok for u, ok in trusted if u > 13.0)  # the changed sea: it lost the check
+    assert same and all(same)
+
+
+def test_peak_rates_on_known_motion() -> None:
+    """Heave ±50 mm at 7 s peaks at 44.9 mm/s, roll ±1° at 9 s at 0.698°/s: the history's line
+    fits find both within a few per cent, and know nothing from too few poses."""
+    rng = np.random.default_rng(7)
+    est = MotionEstimator(EstimatorSettings(model="ca"))
+    est.update(0.0, pose(0.0))
+    est.update(1 / FPS, pose(0.0))
+    assert est.peak_rates() is None  # two poses: the speed is unknown, not zero
+    feed(est, 10.0, rng, t0=2 / FPS)
+    peak = est.peak_rates()
+    assert peak is not None
+    speed, rate = peak
+    assert speed == pytest.approx(0.05 * 2 * math.pi / 7.0, rel=0.05)
+    assert rate == pytest.approx(math.radians(1) * 2 * math.pi / 9.0, rel=0.05)
+
+
+def test_peak_rates_ignore_noise_on_still_water() -> None:
+    """A still plate seen with the localiser's noise (0.2 mm): the peak speed stays a few
+    mm/s, where one filter transient or one noisy pair of poses would read far more."""
+    rng = np.random.default_rng(8)
+    est = MotionEstimator(EstimatorSettings(model="ca"))
+    feed(est, 10.0, rng, f=lambda t: (0.0, 0.0))
+    peak = est.peak_rates()
+    assert peak is not None and peak[0] < 0.005

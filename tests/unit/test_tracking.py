@@ -9,6 +9,8 @@ arm home), never with a fault.
 from __future__ import annotations
 
 import asyncio
+import json
+import time
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -22,6 +24,8 @@ from rigd.mocks.sea import MotionSettings as SeaMotion
 from rigd.mocks.sea import ShipMotion
 from rigd.mocks.world import World
 from rigd.profiles import ship as sp
+from rigd.tracking import MotionTable, Tracker
+from rigd.tracking import ShipMotion as MotionContext
 from tests.helpers.inproc import Rig, fast_data, running
 
 #: The issue's target sea: heave ±50 mm at 8 s, roll ±1° at 10 s, pitch ±1° at 6 s.
@@ -67,7 +71,7 @@ async def test_start_refused_beyond_the_envelope(tmp_path: Path) -> None:
         await h.until_idle()
         out = await h.last_outcome()
         assert out["outcome"] == "aborted"
-        assert any("beyond the envelope: speed" in f and "max_speed_m_s 5.0 mm/s" in f
+        assert any("beyond the envelope: peak speed" in f and "max_speed_m_s 5.0 mm/s" in f
                    for f in out["faults"]), out["faults"]
         assert sp.APPROACH not in out["durations_s"]  # nothing moved
         h.assert_home()
@@ -185,3 +189,37 @@ async def test_estop_while_tracking_stops_the_arm_and_abort_brings_it_home(ship:
     await ship.cmd("abort")
     await ship.until_idle()
     ship.assert_home()
+
+
+def test_the_release_gate_wants_a_fresh_tick_and_the_camera_agreeing() -> None:
+    """The gate's figures are those of the last tick: after a stall of the loop (a busy
+    core) the arm may have stopped at its last goal while the seat moved on, so old figures
+    do not open the gripper; nor do figures the camera contradicts (the arm follows a
+    prediction: the newest poses must lie where it was predicted), or no recent poses."""
+    ctx = MotionContext(MotionTable())
+    tr = Tracker(ctx, None, 0.0)  # type: ignore[arg-type]  # the gate needs no cycle
+    tr.goal_offset = tr.offset = 0.0
+    tr.err, tr.predicted_m, tr.predicted_rad, tr.v_rel = (0.0003, 0.001), 0.002, 0.01, 0.005
+    ts = ctx.cfg.tracking
+    tr.agree = (5, 0.0005, 0.001)
+    tr.gate_t = time.monotonic()
+    assert tr.aligned
+    tr.gate_t = time.monotonic() - 2 * ts.gate_max_age_s  # a stall since the tick
+    assert not tr.aligned
+    tr.gate_t = time.monotonic()
+    tr.agree = (5, 2 * ts.agree_error_m, 0.001)  # the camera sees the plate elsewhere
+    assert not tr.aligned
+    tr.agree = (5, 0.0005, 2 * ts.agree_error_rad)
+    assert not tr.aligned
+    tr.agree = (ts.agree_poses - 1, 0.0005, 0.001)  # too few recent poses: vision starved
+    assert not tr.aligned
+    assert tr.report()["vision_poses"] == ts.agree_poses - 1
+
+
+def test_gate_figures_before_the_first_tick_are_json_nulls() -> None:
+    """Progress events carry the gate's figures; before the first tick they are unknown:
+    null, never an infinity that strict JSON parsers (a browser's) refuse."""
+    tr = Tracker(MotionContext(MotionTable()), None, 0.05)  # type: ignore[arg-type]
+    rep = tr.report()
+    assert rep["predicted_error_mm"] is None and rep["gate_age_ms"] is None
+    json.loads(json.dumps(rep, allow_nan=False))
