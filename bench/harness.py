@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from rigd import config as cfgmod
+from rigd.cli_common import LIBRARY_LOGGERS
 from rigd.daemon import Daemon
 from rigd.errors import CommandError
 from rigd.mocks.sim import with_mock_devices
@@ -371,8 +372,11 @@ def reasons(results: list[CycleResult], limit: int = 3) -> list[str]:
 
 def run_bench(main: Callable[[], Any]) -> int:
     """Run a bench's async ``main``; an Interrupted run exits 128 + the signal number. The
-    daemon's own warnings (a state that failed and went home) are counted, not logged."""
+    daemon's own warnings (a state that failed and went home) are counted, not logged, and
+    the device libraries' logs are off."""
     logging.getLogger("rigd").setLevel(logging.ERROR)  # Python's last resort prints the rest
+    for name in LIBRARY_LOGGERS:  # pymodbus's frame dumps: not even formatted (as rigd run)
+        logging.getLogger(name).setLevel(logging.CRITICAL + 1)
     try:
         return int(asyncio.run(main()) or 0)
     except Interrupted as exc:

@@ -215,6 +215,25 @@ def check(config: Any) -> None:
         if joints and len(plan.home_joints_rad) != len(joints):
             raise ConfigError(f"{path}: [plan] home_joints_rad: expected {len(joints)} values, "
                               "one per arm joint")
+    _check_state_timeouts(config)
+
+
+def _check_state_timeouts(config: Any) -> None:
+    """A tracking state waits for its gate up to ``[motion.tracking]`` bounds and then fails
+    safely (its undo path); its state timeout, past which the rig latches FAULT, must outlast
+    those waits, or a gate that is slow to open becomes a fault. Raises ConfigError."""
+    ts = config.tables["motion"].tracking
+    waits = {LOCALISE: (ts.plan_timeout_s, "plan_timeout_s"),
+             PLACE: (ts.align_timeout_s, "align_timeout_s"),
+             RELEASE: (ts.align_timeout_s + ts.gripper_timeout_s,
+                       "align_timeout_s + gripper_timeout_s"),
+             RETRACT: (ts.align_timeout_s, "align_timeout_s")}
+    for state, (wait, keys) in waits.items():
+        have = config.cycle.timeout(state)
+        if have <= wait:
+            raise ConfigError(f"{config.path}: [cycle.timeouts_s] {state} = {have:g} s must "
+                              f"exceed [motion.tracking] {keys} ({wait:g} s): past it the "
+                              f"state latches FAULT where a gate not met in time ends safely")
 
 
 async def move_arm(c: Ship, joints: tuple[float, ...] | np.ndarray) -> None:

@@ -249,3 +249,16 @@ def test_every_arm_backend_takes_the_family_settings_base() -> None:
     assert arms
     for driver in arms:
         assert issubclass(dev.backend_class("arm", driver).Settings, dev.ArmSettings), driver
+
+
+@pytest.mark.parametrize("state,value,names", [
+    ("RELEASE", 3.0, "align_timeout_s + gripper_timeout_s"),
+    ("PLACE", 12.0, "align_timeout_s"), ("LOCALISE", 4.0, "plan_timeout_s")])
+def test_a_tracking_state_timeout_must_outlast_its_gate_wait(load_bad: LoadBad, state: str,
+                                                             value: float, names: str) -> None:
+    """A gate not met in time ends the state safely (its undo path); the state's own timeout
+    latches FAULT, so it must be the longer (sim.toml had RELEASE 3 s against a 12 s gate
+    wait: a slow gate under motion latched FAULT)."""
+    msg = load_bad({"cycle": {"timeouts_s": {state: value}}})
+    assert f"[cycle.timeouts_s] {state} = {value:g} s must exceed" in msg
+    assert f"[motion.tracking] {names}" in msg
