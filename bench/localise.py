@@ -15,6 +15,14 @@ Then ``--hard`` scenes per harbour-light condition (:func:`rigd.mocks.render.har
 motion blur 3–8 px, ``sun`` a 3–6× illumination gradient, ``far`` 2–3 m, tilt ≤ 60°, clear
 or fog), each its own row (``--hard 0`` skips them).
 
+``--rows`` runs only the named rows (every scene is still drawn, so a row's scenes are the
+same as in a full run of that seed). ``--why`` adds, per row, a histogram of why a scene was
+not found: how many targets the coarse stage saw near their true places (``coarse k/4``), then
+the stage that refused it (``match``, ``fine: …`` naming the fault, ``σ gate`` with the σ
+values, ``χ² gate``, the plausibility checks; ``3 → …`` the three-target fallback's reason);
+and the honesty of σ: the ratio of the actual translation error to the pose's σ (percentiles,
+among the poses found, and among those the σ gate refused, posed again with the gates open).
+
 It prints, per weather, per condition and overall, the detection rate, the translation error
 of the plate origin (median, p95, max; mm), the rotation error (median, p95, max; degrees)
 and the median time of each stage (ms). A pose more than 10 mm off counts as a wrong
@@ -22,12 +30,14 @@ detection (not in the error statistics). Timing is wall-clock on this machine: r
 medians, not single frames.
 
     python bench/localise.py --scenes 240 --hard 60 --seed 1
+    python bench/localise.py --scenes 0 --hard 50 --rows glare sun --why
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -40,10 +50,18 @@ from rigd.calibration.plate import SIM_PLATE_FILE, Plate, load_plate
 from rigd.devices import CameraIntrinsics
 from rigd.errors import LocaliseError
 from rigd.geometry import pose_distance
-from rigd.mocks.render import HARD_CONDITIONS, WEATHERS, hard_scene, random_scene, render_scene
+from rigd.mocks.render import (
+    HARD_CONDITIONS,
+    WEATHERS,
+    RenderedView,
+    hard_scene,
+    project_points,
+    random_scene,
+    render_scene,
+)
 from rigd.vision.detect import Detection
-from rigd.vision.localiser import Pipeline
-from rigd.vision.pose import canonical_symmetry, match_targets, to_T
+from rigd.vision.localiser import LocaliseResult, Pipeline
+from rigd.vision.pose import PoseLimits, canonical_symmetry, match_targets, to_T
 from rigd.vision.subpixel import undistort_px
 
 WRONG_M = 0.010
@@ -80,6 +98,109 @@ def baseline(image: np.ndarray, intr: CameraIntrinsics, plate: Plate) -> np.ndar
         raise LocaliseError("baseline IPPE failed")
     T, _ = canonical_symmetry(to_T(rvec, tvec), plate, K)
     return T
+
+
+def coarse_seen(dets: list[Detection], view: RenderedView, intr: CameraIntrinsics,
+                plate: Plate) -> int:
+    """How many of the plate's targets have a detection within half a target radius of the
+    image of their true centre."""
+    uv = project_points(intr, view.T_camera_plate, plate.points_m)
+    r_px = float(intr.K[0, 0]) * plate.radius_m / float(view.T_camera_plate[2, 3])
+    if not dets:
+        return 0
+    c = np.array([d.centre for d in dets])
+    return int(sum(np.min(np.hypot(*(c - p).T)) < 0.5 * r_px for p in uv))
+
+
+def reason_kind(msg: str) -> str:
+    """The stage and fault a LocaliseError message names, figures stripped."""
+    m = re.search(r"nor did three of them and the plate: (.*)\)$", msg, re.S)
+    if m:
+        return "3 → " + reason_kind(m.group(1))
+    if "pose uncertainty" in msg:
+        return "σ gate " + ("rot" if "°" in msg else "trans")
+    if "χ²" in msg:
+        return "χ² gate"
+    m = re.match(r"target \d+: (.*)", msg, re.S)
+    if m:
+        return "fine: " + reason_kind(m.group(1))
+    if "reprojection RMS" in msg:
+        return "rms gate"
+    if "no blob" in msg:
+        return "no blob in window"
+    if "target at" in msg:
+        msg = re.sub(r"target at \([^)]*\)", "target at", msg)
+    return re.sub(r"\s+", " ", re.sub(r"[-+]?\d[\d.×]*", "#", msg)).strip()[:48]
+
+
+@dataclass
+class Why:
+    """Why the scenes of one row were not found, and how honest the σ was."""
+
+    reasons: dict[str, int] = field(default_factory=dict)
+    #: σ of refused poses (mm) by reason
+    sigmas_mm: dict[str, list[float]] = field(default_factory=dict)
+    #: actual error / σ (translation), among ok poses and among σ-refused poses
+    ratio_ok: list[float] = field(default_factory=list)
+    ratio_refused: list[float] = field(default_factory=list)
+    err_refused_mm: list[float] = field(default_factory=list)
+
+    def add(self, key: str) -> None:
+        self.reasons[key] = self.reasons.get(key, 0) + 1
+
+
+def diagnose(why: Why, msg: str, view: RenderedView, intr: CameraIntrinsics, plate: Plate,
+             pipe: Pipeline, open_pipe: Pipeline) -> None:
+    """Record why ``view`` was not found (the message ``msg``); a σ-refused pose is posed
+    again by ``open_pipe`` (gates open) to compare its σ with its actual error."""
+    seen = coarse_seen(pipe.detector.detect(view.image), view, intr, plate)
+    kind = reason_kind(msg)
+    key = f"coarse {seen}/{plate.n_targets}: {kind}"
+    why.add(key)
+    m = re.search(r"σ ([\d.]+) mm exceeds", msg)
+    if m:
+        why.sigmas_mm.setdefault(key, []).append(float(m.group(1)))
+    if "σ gate" in kind:
+        try:
+            res = open_pipe.run(view.image, intr)
+        except LocaliseError:
+            return
+        if res.uncertainty is not None:
+            dt, _ = pose_distance(res.T_camera_plate, view.T_camera_plate)
+            why.ratio_refused.append(dt / res.uncertainty.sigma_t_m)
+            why.err_refused_mm.append(dt * 1e3)
+
+
+def note_ok(why: Why, res: LocaliseResult, G: np.ndarray) -> None:
+    """Record a found pose's error/σ."""
+    if res.uncertainty is not None and res.uncertainty.sigma_t_m > 0:
+        dt, _ = pose_distance(res.T_camera_plate, G)
+        why.ratio_ok.append(dt / res.uncertainty.sigma_t_m)
+
+
+def pct(x: list[float]) -> str:
+    """p50 / p95 / max of ``x`` (or -)."""
+    if not x:
+        return "-"
+    a = np.asarray(x)
+    return f"{np.median(a):.2f} / {np.percentile(a, 95):.2f} / {a.max():.2f}"
+
+
+def print_why(whys: dict[str, Why], tallies: dict[str, Tally]) -> None:
+    """The why-not-found table, per row."""
+    print("\nwhy not found (coarse k/N: targets the coarse stage saw near their true place):")
+    for row, why in whys.items():
+        t = tallies[row]
+        if t.n == 0:
+            continue
+        print(f"  {row} ({t.n - t.found - t.wrong} of {t.n} not found, {t.wrong} wrong):")
+        for key, n in sorted(why.reasons.items(), key=lambda kv: -kv[1]):
+            sig = why.sigmas_mm.get(key)
+            extra = f"   σ mm p50/p95/max {pct(sig)}" if sig else ""
+            print(f"    {n:4d}  {key}{extra}")
+        print(f"    error/σ (translation) p50/p95/max: found {pct(why.ratio_ok)}; "
+              f"σ-refused {pct(why.ratio_refused)} (their errors mm "
+              f"{pct(why.err_refused_mm)})")
 
 
 @dataclass
@@ -131,11 +252,19 @@ def main(argv: list[str] | None = None) -> int:
                     help="scenes per harbour-light condition (0: none)")
     ap.add_argument("--edge-refine", action="store_true",
                     help="rigd with the optional edge refinement stage")
+    ap.add_argument("--rows", nargs="+", metavar="ROW",
+                    help="run only these weathers / hard conditions (the others' scenes are "
+                         "drawn but not run, so each row sees its scenes of a full run)")
+    ap.add_argument("--why", action="store_true",
+                    help="print why scenes were not found, and error/σ, per row")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     intr = load_camera_info(SIM_CAMERA_FILE)
     plate = load_plate(SIM_PLATE_FILE)
     pipe = Pipeline(plate, edge_refine=args.edge_refine)
+    open_pipe = Pipeline(plate, edge_refine=args.edge_refine,
+                         limits=PoseLimits(max_sigma_t_m=math.inf, max_sigma_r_rad=math.inf))
+    whys: dict[str, Why] = {}
     rng = np.random.default_rng(args.seed)
     rows = (*WEATHERS, "all", *HARD_CONDITIONS, "hard")
     ours: dict[str, Tally] = {w: Tally() for w in rows}
@@ -149,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
     for row, group in scenes:
         spec = (random_scene(rng, intr, plate, weather=row) if group == "all"
                 else hard_scene(rng, intr, plate, row))
+        if args.rows and row not in args.rows:
+            continue
+        why = whys.setdefault(row, Why())
         view = render_scene(intr, plate, replace(spec, fresh_noise=True))
         G = view.T_camera_plate
         T: np.ndarray | None
@@ -160,10 +292,14 @@ def main(argv: list[str] | None = None) -> int:
                     timing.setdefault(k, []).append(v)
             else:
                 hard_ms.append(res.timing_ms["total"])
+            if args.why:
+                note_ok(why, res, G)
         except LocaliseError as exc:
             T = None
             key = f"{row}: " + str(exc).split("(")[0][:60].strip()
             fails[key] = fails.get(key, 0) + 1
+            if args.why:
+                diagnose(why, str(exc), view, intr, plate, pipe, open_pipe)
         t0 = time.perf_counter()
         Tb: np.ndarray | None
         try:
@@ -193,10 +329,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{w:9} {ours[w].n:4d} | {o[0]:>9} {o[1]:>20} {o[2]:>18} | "
               f"{b[0]:>9} {b[1]:>20} {b[2]:>18}")
     (ot, orr), (bt, br) = ours["all"].p95(), base["all"].p95()
-    print(f"\np95 ratio baseline/rigd: translation {bt / ot:.2f}×, rotation {br / orr:.2f}×")
-    print(f"targets: p95 ≤ 0.4 mm ({'met' if ot <= 0.4 else 'NOT met'}: {ot:.3f}), "
-          f"≤ 0.15° ({'met' if orr <= 0.15 else 'NOT met'}: {orr:.3f}), "
-          f"≥ 3× baseline ({'met' if bt / ot >= 3 and br / orr >= 3 else 'NOT met'})")
+    if ours["all"].n:
+        print(f"\np95 ratio baseline/rigd: translation {bt / ot:.2f}×, rotation {br / orr:.2f}×")
+        print(f"targets: p95 ≤ 0.4 mm ({'met' if ot <= 0.4 else 'NOT met'}: {ot:.3f}), "
+              f"≤ 0.15° ({'met' if orr <= 0.15 else 'NOT met'}: {orr:.3f}), "
+              f"≥ 3× baseline ({'met' if bt / ot >= 3 and br / orr >= 3 else 'NOT met'})")
     print("\nmedian time per frame (ms, one thread):")
     for k in ("coarse", "match", "fine", "pose", "total", "baseline"):
         if k in timing:
@@ -213,7 +350,9 @@ def main(argv: list[str] | None = None) -> int:
                       for c in HARD_CONDITIONS if ours[c].n)
         print(f"hard rows: found ≥ 98 %, p95 ≤ 0.8 mm / 0.3°, max ≤ 2 mm, none wrong: "
               f"{'met' if hard_ok else 'NOT met'}")
-    if fails:
+    if args.why:
+        print_why(whys, ours)
+    elif fails:
         print("\nrigd failures:", ", ".join(f"{k.strip()} ×{v}" for k, v in fails.items()))
     return 0
 
