@@ -268,13 +268,18 @@ class Pipeline:
         D = np.asarray(intrinsics.D, np.float64)
         rough = undistort_px(np.array([d.centre for d in dets]), K, D)
         dia = np.array([d.diameter_px for d in dets])
-        last = ""
+        last, stage = "", -1
         for T in poses_from_three(rough, dia, self.plate, K):
+            T, _ = canonical_symmetry(T, self.plate, K)  # the windows in the result's order
             margin = max(8.0, 0.5 * float(np.median(dia)))
             try:
                 res = self.track(image, intrinsics, T, margin, iterations=6)
             except LocaliseError as exc:
-                last = str(exc)
+                # report the candidate that came furthest (a gate rather than a wrong guess)
+                msg = str(exc)
+                reached = 2 if "pose uncertainty" in msg else 1 if "χ²" in msg else 0
+                if reached > stage:
+                    last, stage = msg, reached
                 continue
             return replace(res, path="full", detections=dets)
         last = last or "no three fit the layout"
@@ -301,9 +306,17 @@ class Pipeline:
         measured = np.array([f.centre_px for f in fits])
         if missing is None:
             sol = refine_lm(self.plate.points_m, measured, K, T_prior)
-            T, centres, rms, fits, unc = self._pose(sol, measured, fits, K, edges=False)
+            try:
+                T, centres, rms, fits, unc = self._pose(sol, measured, fits, K, edges=False)
+            except LocaliseError as exc:
+                # one target glare touched does not fit the other three: pose without it
+                glared = [i for i, f in enumerate(fits) if f.saturated_frac > 0]
+                if "χ²" not in str(exc) or len(glared) != 1:
+                    raise
+                T, centres, rms, fits, unc = self._pose_three(T_prior, fits, glared[0], K,
+                                                              grey, D)
         else:
-            T, centres, rms, fits, unc = self._pose_three(T_prior, fits, missing, K)
+            T, centres, rms, fits, unc = self._pose_three(T_prior, fits, missing, K, grey, D)
         check_in_windows(K, T, self.plate, windows, margin_px)
         t3 = time.perf_counter()
         return LocaliseResult(
@@ -364,12 +377,20 @@ class Pipeline:
         return fits, missing
 
     def _pose_three(self, T0: np.ndarray, fits: list[TargetFit], missing: int,
-                    K: np.ndarray,
+                    K: np.ndarray, grey: np.ndarray, D: np.ndarray,
                     ) -> tuple[np.ndarray, np.ndarray, float, list[TargetFit], PoseUncertainty]:
-        """:meth:`_pose` on the three targets other than ``missing`` (plate order): exactly
-        determined by their centres, so only the pose's uncertainty, its plausibility and
-        the ellipses' sizes check it. The missing target's centre is reported where the
-        pose puts it. Raises LocaliseError."""
+        """The pose when target ``missing`` (plate order) was left out as washed out.
+
+        First the clean arc of the missing target: its shape is what the other three's pose
+        predicts, so its centre alone is fitted on what glare left of its edge
+        (:func:`~rigd.vision.subpixel.fit_photometric` ``fixed_shape``), and the four centres
+        pass every check of :meth:`_pose` (the χ² check among them: a centre glare pulled
+        does not fit the other three; the arc's covariance is the centre's given the shape,
+        so a short arc widens σ where it fixes the centre least). Failing that,
+        :meth:`_pose` on the three: exactly determined by their centres, so only the pose's
+        uncertainty (twice as strict), its plausibility and the ellipses' sizes and shapes
+        check it, and the missing target's centre is reported where the pose puts it.
+        Raises LocaliseError."""
         keep = [i for i in range(self.plate.n_targets) if i != missing]
         if any(fits[i].saturated_frac > 0 for i in keep):
             raise LocaliseError(f"target {missing} is washed out and glare touches another: "
@@ -381,6 +402,9 @@ class Pipeline:
         for _ in range(max(self.bias_iterations, 1)):
             centres3 = measured - centre_bias_px(K, sol.T, obj[:, :2], self.plate.radius_m)
             sol = refine_lm(obj, centres3, K, sol.T)
+        arc = self._arc_pose(sol.T, fits, missing, K, grey, D)
+        if arc is not None:
+            return arc
         unc = pose_uncertainty(obj, sol.T, K, centres3, [fits[i].cov_px2 for i in keep])
         centres = project_ideal(K, sol.T, self.plate.points_m)
         centres[keep] = centres3
@@ -397,9 +421,30 @@ class Pipeline:
         self._check_shapes(T, [fits[k] for k in range(len(fits)) if perm[k] != missing], K,
                            [k for k in range(len(fits)) if perm[k] != missing])
         # exactly determined: nothing shows a biased centre, so twice as strict
-        check_certain(unc, replace(self.limits, max_sigma_t_m=self.limits.max_sigma_t_m / 2,
-                                   max_sigma_r_rad=self.limits.max_sigma_r_rad / 2))
+        check_certain(unc, self._strict_limits())
         return T, centres, sol.rms_px, fits, unc
+
+    def _arc_pose(self, T3: np.ndarray, fits: list[TargetFit], missing: int, K: np.ndarray,
+                  grey: np.ndarray, D: np.ndarray,
+                  ) -> tuple[np.ndarray, np.ndarray, float, list[TargetFit],
+                             PoseUncertainty] | None:
+        """:meth:`_pose` on all four targets, the washed-out ``missing`` one fitted on its
+        clean arc with the shape the three-target pose ``T3`` predicts; None when that arc
+        gives no fit or the four fail a check (the caller then poses the three)."""
+        C, _ = imaged_circle(K, T3, self.plate.targets_m[missing], self.plate.radius_m)
+        try:
+            pf = fit_photometric(grey, C / np.linalg.norm(C), K, D, fixed_shape=True)
+        except LocaliseError:
+            return None
+        fits = list(fits)
+        fits[missing] = replace(fits[missing], centre_px=pf.centre_px, ellipse=pf.ellipse,
+                                cov_px2=pf.cov_px2, saturated_frac=pf.saturated_frac)
+        measured = np.array([f.centre_px for f in fits])
+        sol = refine_lm(self.plate.points_m, measured, K, T3)
+        try:
+            return self._pose(sol, measured, fits, K, edges=False)
+        except LocaliseError:
+            return None
 
     def _check_shapes(self, T: np.ndarray, fits: list[TargetFit], K: np.ndarray,
                       which: list[int]) -> None:
@@ -458,6 +503,12 @@ class Pipeline:
         unc = pose_uncertainty(obj, T, K, centres, [f.cov_px2 for f in fits])
         check_certain(unc, self.limits)
         return T, centres, rms, fits, unc
+
+    def _strict_limits(self) -> PoseLimits:
+        """The limits with the σ bounds halved: for a pose exactly determined by three
+        centres, where nothing could show one of them biased."""
+        return replace(self.limits, max_sigma_t_m=self.limits.max_sigma_t_m / 2,
+                       max_sigma_r_rad=self.limits.max_sigma_r_rad / 2)
 
     def _check_sizes(self, T: np.ndarray, fits: list[TargetFit], K: np.ndarray) -> None:
         """Each fitted ellipse must be about as large as the pose says the target appears."""

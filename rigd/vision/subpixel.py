@@ -34,6 +34,13 @@ from rigd.errors import LocaliseError
 #: target's edge band that may be so before the target is left out.
 SATURATED_GREY = 250
 MAX_SATURATED_FRAC = 0.35
+#: ... and how much of it may be lost when the ellipse's shape is known (a washed-out target
+#: whose shape the other three targets' pose predicts: only its centre is fitted, on the
+#: clean arc that is left; see :func:`fit_photometric` ``fixed_shape``).
+MAX_SATURATED_FRAC_ARC = 0.75
+#: The photometric parameters held at their start when the shape is fixed: the ellipse's
+#: shape (A) and the blur's anisotropy.
+SHAPE_PARAMS = (2, 3, 4, 10, 11)
 #: Parameters of the photometric model (see _photometric_solve).
 NPARAM = 12
 #: Zernike mask size (pixels); the unit disc of the moments has radius ZERNIKE_N / 2 pixels.
@@ -474,7 +481,8 @@ def _conic_to_centre_form(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def fit_photometric(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.ndarray, *,
                     blur0_px: float = 1.0, iterations: int = 6, band_sigmas: float = 3.5,
-                    robust: float = 4.685, tukey_from: int = 3) -> PhotometricFit:
+                    robust: float = 4.685, tukey_from: int = 3,
+                    fixed_shape: bool = False) -> PhotometricFit:
     """Maximum-likelihood refinement of one target's ellipse on the grey values themselves.
 
     Every pixel within ``band_sigmas`` blur σ of the ellipse ``C0`` (ideal px of ``K``) is
@@ -490,9 +498,17 @@ def fit_photometric(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.ndarr
     Unlike sub-pixel edge points, this uses every pixel of the edge profile with its proper
     weight, and the profile's width is estimated rather than assumed, so it needs no
     blur-factor correction; the Sampson distance's distortion of the profile is point-symmetric
-    about the centre and so leaves the centre unbiased. Raises LocaliseError if the fit fails.
+    about the centre and so leaves the centre unbiased.
+
+    ``fixed_shape`` holds the ellipse's shape and size at ``C0``'s (and the blur isotropic)
+    and fits its centre only: for a target glare has partly washed out, whose shape a pose
+    predicts. Its clean arc then fixes the centre, up to MAX_SATURATED_FRAC_ARC of the edge
+    lost, and the covariance is that of the centre given the shape (what that arc gives).
+    Raises LocaliseError if the fit fails.
     """
-    band = _photometric_band(grey, np.asarray(C0, np.float64), K, D, blur0_px, band_sigmas)
+    band = _photometric_band(grey, np.asarray(C0, np.float64), K, D, blur0_px, band_sigmas,
+                             MAX_SATURATED_FRAC_ARC if fixed_shape else MAX_SATURATED_FRAC)
+    band.fixed = SHAPE_PARAMS if fixed_shape else ()
     return _photometric_solve([band], iterations, robust, tukey_from, [""])[0]
 
 
@@ -529,10 +545,13 @@ class _Band:
     vals: np.ndarray
     params: np.ndarray
     saturated_frac: float = 0.0
+    #: Parameters held at their start (indices into ``params``).
+    fixed: tuple[int, ...] = ()
 
 
 def _photometric_band(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.ndarray,
-                      blur0_px: float, band_sigmas: float) -> _Band:
+                      blur0_px: float, band_sigmas: float,
+                      max_saturated_frac: float = MAX_SATURATED_FRAC) -> _Band:
     """The pixels within ``band_sigmas`` blur σ of ``C0`` and the fit's starting point."""
     h, w = grey.shape[:2]
     c, A = _conic_to_centre_form(C0)
@@ -588,15 +607,18 @@ def _photometric_band(grey: np.ndarray, C0: np.ndarray, K: np.ndarray, D: np.nda
         ph = hot[p[:, 1] - y0, p[:, 0] - x0]
         ring = (ds > 1.5)
         # a highlight's unsaturated rim spoils about half its saturated radius again; a plate
-        # saturated all round (most of the light ring) has no rim to fear
-        clipped_plate = ring.any() and float(ph[ring].mean()) > 0.8
+        # saturated all round (most of the light ring), or with the target's dark side
+        # nowhere saturated (a low sun clipping the plate on one side: glare on the edge
+        # always saturates the dark side too), has no rim to fear
+        clipped_plate = ring.any() and (float(ph[ring].mean()) > 0.8
+                                        or not ph[ds < -0.5].any())
         reach = 1.5 if clipped_plate else 2.0 + 0.6 * math.sqrt(float(hot.sum()) / math.pi)
         dist = cv2.distanceTransform((~hot).astype(np.uint8), cv2.DIST_L2, 3)
         near = dist[p[:, 1] - y0, p[:, 0] - x0] <= reach
         keep = ~(near & (ds < 0)) if clipped_plate else ~near
         core = (ds >= -2.0) & (ds <= -1.0)
         sat_frac = 1.0 - float(keep[core].mean()) if core.any() else 1.0
-        if sat_frac > MAX_SATURATED_FRAC:
+        if sat_frac > max_saturated_frac:
             raise LocaliseError(f"{100 * sat_frac:.0f} % of the target's edge is saturated "
                                 "(glare?)")
         sel[np.flatnonzero(sel)[~keep]] = False
@@ -705,9 +727,16 @@ def _photometric_solve(bands: list[_Band], iterations: int, robust: float, tukey
             if not active[k]:
                 continue
             H = Jw[:, sg] @ J[:, sg].T
+            g = Jw[:, sg] @ res[sg]
+            fx = list(bands[k].fixed)
+            if fx:  # held parameters: no step, and the covariance is given them
+                H[fx, :] = 0.0
+                H[:, fx] = 0.0
+                H[fx, fx] = 1.0
+                g[fx] = 0.0
             Hs[k] = H
             try:
-                step = np.linalg.solve(H + np.diag(np.diag(H)) * 1e-9, Jw[:, sg] @ res[sg])
+                step = np.linalg.solve(H + np.diag(np.diag(H)) * 1e-9, g)
             except np.linalg.LinAlgError as exc:
                 raise LocaliseError(f"{labels[k]}photometric fit is singular "
                                     f"({len(bands[k].vals)} pixels)") from exc

@@ -29,7 +29,7 @@ import numpy as np
 
 from rigd.calibration.plate import Plate
 from rigd.errors import LocaliseError
-from rigd.vision.pose import project_ideal
+from rigd.vision.pose import project_ideal, solve_ippe
 from rigd.vision.subpixel import (
     SATURATED_GREY,
     Ellipse,
@@ -142,21 +142,25 @@ def check_in_windows(K: np.ndarray, T: np.ndarray, plate: Plate, windows: list[W
 def poses_from_three(centres_px: np.ndarray, diameters_px: np.ndarray, plate: Plate,
                      K: np.ndarray, *, max_candidates: int = 4) -> list[np.ndarray]:
     """Rough plate poses (4×4, best first) from detections of which only some are targets
-    (ideal-pixel centres M×2, best first, and major axes in px): every three whose sizes and
-    spacing fit the layout, each back-projected to the depth its size gives (the major axis
-    is foreshortening-free) and fitted rigidly (Kabsch) to every assignment of three plate
-    targets in the image's angular order. For when one target is washed out: the fourth is
-    then looked for where these poses put it (:func:`predict_windows`)."""
+    (ideal-pixel centres M×2, best first, and major axes in px): every three whose sizes
+    and spacing (at their mean depth, from their sizes: the major axis is
+    foreshortening-free) fit the layout, for every assignment of three plate targets in the
+    image's angular order, complete the fourth through the affine map the three define (the
+    plate is small against its range, so perspective moves it by a pixel or two) and pose
+    the four by IPPE; ranked by how well the pose predicts the three detections' sizes. For when one
+    target is washed out: the fourth is then looked for where these poses put it
+    (:func:`predict_windows`)."""
     m = min(len(centres_px), 10)
     if m < 3:
         return []
     f = float(K[0, 0])
     Ki = np.linalg.inv(K)
     pts = np.asarray(plate.points_m, np.float64)
+    xy1 = np.hstack([pts[:, :2], np.ones((len(pts), 1))])
+    c_all = np.asarray(centres_px[:m], np.float64)
     dia = np.maximum(np.asarray(diameters_px[:m], np.float64), 1e-6)
     z = f * plate.target_diameter_m / dia
-    rays = np.hstack([np.asarray(centres_px[:m], np.float64), np.ones((m, 1))]) @ Ki.T
-    X = rays * z[:, None]
+    X = (np.hstack([c_all, np.ones((m, 1))]) @ Ki.T) * z[:, None]
     spacing = np.linalg.norm(pts[:, None, :2] - pts[None, :, :2], axis=2)
     lo, hi = float(spacing[spacing > 0].min()), float(spacing.max())
     found: list[tuple[float, np.ndarray]] = []
@@ -168,38 +172,55 @@ def poses_from_three(centres_px: np.ndarray, diameters_px: np.ndarray, plate: Pl
                 idx = np.array([i, j, k])
                 if dia[idx].max() / dia[idx].min() > 1.6:
                     continue
-                d3 = np.linalg.norm(X[idx][:, None] - X[idx][None], axis=2)
+                # spacing at the three's mean depth: a size a few % off moves one depth by
+                # more than the plate is wide
+                Xm = X[idx] / z[idx, None] * float(np.mean(z[idx]))
+                d3 = np.linalg.norm(Xm[:, None] - Xm[None], axis=2)
                 if d3[d3 > 0].min() < 0.5 * lo or d3.max() > 1.5 * hi:
                     continue
-                c = rays[idx, :2] / rays[idx, 2:3]
+                c = c_all[idx]
                 img_order = idx[np.argsort(np.arctan2(c[:, 1] - c[:, 1].mean(),
                                                       c[:, 0] - c[:, 0].mean()))]
                 for miss in range(n):
                     model = [int(t) for t in order if t != miss]
                     for shift in range(3):
-                        dets = [img_order[(q + shift) % 3] for q in range(3)]
-                        T, res = _kabsch(pts[model], X[dets])
-                        found.append((res / float(np.mean(z[dets])), T))
+                        dets = [int(img_order[(q + shift) % 3]) for q in range(3)]
+                        found.extend(_completed(xy1, pts, model, dets, c_all, dia, K, plate))
     found.sort(key=lambda rt: rt[0])
     return [T for _, T in found[:max_candidates]]
 
 
-def _kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, float]:
-    """Rigid T (4×4) taking points P (N×3) onto Q (N×3), least squares, and its RMS (m)."""
-    pc, qc = P.mean(axis=0), Q.mean(axis=0)
-    U, _, Vt = np.linalg.svd((P - pc).T @ (Q - qc))
-    S = np.diag([1.0, 1.0, float(np.sign(np.linalg.det(Vt.T @ U.T)))])
-    R = Vt.T @ S @ U.T
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = qc - R @ pc
-    rms = float(np.sqrt(np.mean(np.sum((P @ R.T + T[:3, 3] - Q) ** 2, axis=1))))
-    return T, rms
+def _completed(xy1: np.ndarray, pts: np.ndarray, model: list[int], dets: list[int],
+               centres: np.ndarray, dia: np.ndarray, K: np.ndarray,
+               plate: Plate) -> list[tuple[float, np.ndarray]]:
+    """The poses (with their size misfit, the worst |log| ratio of a detection's diameter to
+    the predicted one) of plate targets ``model`` seen at detections ``dets``, the other
+    targets completed through the affine map the three define."""
+    try:
+        A = np.linalg.solve(xy1[model], centres[dets])
+    except np.linalg.LinAlgError:
+        return []
+    img = xy1 @ A
+    try:
+        sols = solve_ippe(pts, img, K, refine=False)
+    except LocaliseError:
+        return []
+    out = []
+    for s in sols:
+        zt = (pts[model] @ s.T[:3, :3].T + s.T[:3, 3])[:, 2]
+        if np.any(zt <= 0):
+            continue
+        pred = float(K[0, 0]) * plate.target_diameter_m / zt
+        out.append((float(np.max(np.abs(np.log(dia[dets] / pred)))), s.T))
+    return out
 
 
 #: Share of a window's predicted target (and its rim) that must be saturated for the target
-#: to count as washed out by glare, and so be left out rather than fail the pass.
-WASHED_OUT_FRAC = 0.15
+#: to count as washed out by glare, and so be left out rather than fail the pass (then the
+#: other three and its clean arc, if any, stand in for it; see Pipeline._pose_three). Small:
+#: a highlight centred on the edge of a small target wipes out its blob or half its edge
+#: while saturating only a few % of that area.
+WASHED_OUT_FRAC = 0.03
 
 
 def washed_out(grey: np.ndarray, win: Window) -> bool:

@@ -233,3 +233,83 @@ def test_three_targets_only_when_the_three_are_clean() -> None:
     grey = np.clip(grey + spot, 0, 255).astype(np.uint8)
     with pytest.raises(LocaliseError, match="three clean targets are needed"):
         Pipeline(PLATE).track(np.dstack([grey] * 3), INTR, T, 8.0)
+
+
+# --- a berth's glare: three targets complete the fourth, the washed-out arc measured ----
+
+from rigd.geometry import pose_distance  # noqa: E402
+from rigd.vision.pose import rot_z  # noqa: E402
+from rigd.vision.window import poses_from_three  # noqa: E402
+
+#: a berth: 1.8 m away, tilted 40°
+T_BERTH = plate_pose(1.8, math.radians(40), 0.2, 1.1, (60.0, -30.0))
+
+
+def test_three_detections_complete_the_fourth_through_the_plate() -> None:
+    """Three targets seen (and a distractor): the rough pose is close enough for the windows
+    (a few mm), though the sizes the depths come from are 6 % off."""
+    pts = PLATE.points_m
+    centres = project_ideal(K, T_BERTH, pts)
+    dia = []
+    for c in PLATE.targets_m:
+        C, _ = imaged_circle(K, T_BERTH, c, PLATE.radius_m)
+        dia.append(2 * subpixel.Ellipse(C).axes()[0])
+    seen = [0, 2, 3]
+    rough = np.vstack([centres[seen], [[200.0, 100.0]]])
+    sizes = np.array([dia[i] for i in seen] + [dia[0]]) * np.array([1.06, 0.94, 1.06, 1.0])
+    cands = poses_from_three(rough, sizes, PLATE, K)
+    best = min(min(pose_distance(Tc @ rot_z(a), T_BERTH)[0] for a in (0.0, math.pi))
+               for Tc in cands)
+    assert best < 0.008
+
+
+def _berth_glare(peak: float, radius_frac: float) -> tuple[np.ndarray, int]:
+    """A berth view (grey, BGR) with a highlight on target 2's edge → (image, target)."""
+    i = 2
+    c = PLATE.targets_m[i]
+    edge = project_points(INTR, T_BERTH, np.array([[c[0] + PLATE.radius_m, c[1], 0.0]]))[0]
+    r_px = float(K[0, 0]) * PLATE.radius_m / float(T_BERTH[2, 3])
+    spec = replace(PLAIN, T_camera_plate=T_BERTH, noise_grey=1.5, glare_grey=peak,
+                   glare_centre_px=(float(edge[0]), float(edge[1])),
+                   glare_radius_px=radius_frac * r_px)
+    return render_scene(INTR, PLATE, spec).image, i
+
+
+def test_a_half_washed_out_edge_fits_with_the_shape_known() -> None:
+    """Glare takes more of the edge than a free ellipse may lose; with the shape the pose
+    predicts, the clean arc still fixes the centre, and its covariance says how well."""
+    image, i = _berth_glare(400.0, 0.5)
+    grey = image[:, :, 1].copy()
+    C, _ = imaged_circle(K, T_BERTH, PLATE.targets_m[i], PLATE.radius_m)
+    truth = np.asarray(subpixel.Ellipse(C).centre)
+    with pytest.raises(LocaliseError, match="edge is saturated"):
+        fit_photometric(grey, C, K, D)
+    arc = fit_photometric(grey, C, K, D, fixed_shape=True)
+    assert subpixel.MAX_SATURATED_FRAC < arc.saturated_frac <= subpixel.MAX_SATURATED_FRAC_ARC
+    err = float(np.hypot(*(np.asarray(arc.centre_px) - truth)))
+    sd = math.sqrt(float(np.linalg.eigvalsh(arc.cov_px2)[-1]))
+    assert err < 0.15 and err < 5 * sd
+
+
+def test_glare_on_a_berth_target_is_found_with_four_centres() -> None:
+    """The full pipeline on the berth: the glared target is not detected, three detections
+    give the plate, and the fourth's clean arc is a fourth measurement (so χ² has something
+    to check): found, within a millimetre."""
+    image, _ = _berth_glare(400.0, 0.5)
+    res = Pipeline(PLATE).run(image, INTR)
+    dt, _ = pose_distance(res.T_camera_plate, T_BERTH)
+    assert dt < 1e-3 and res.uncertainty is not None and res.uncertainty.dof == 2
+    assert max(f.saturated_frac for f in res.fits) > subpixel.MAX_SATURATED_FRAC
+
+
+def test_a_plate_clipped_on_one_side_of_a_target_still_fits() -> None:
+    """A low sun bringing the plate to the sensor's top: about half the light side clips
+    (noise decides which pixels), the dark side nowhere. That is no glare: the clipped
+    pixels are censored, and the edge is fitted whole."""
+    spec = replace(PLAIN, noise_grey=2.0, brightness_grey=45.0, sun_gradient=1.3)
+    grey = render_scene(INTR, PLATE, spec).image[:, :, 1].copy()
+    C, _ = imaged_circle(K, T, PLATE.targets_m[0], PLATE.radius_m)
+    truth = np.asarray(subpixel.Ellipse(C).centre)
+    fit = fit_photometric(grey, C, K, D)
+    assert fit.saturated_frac < 0.05
+    assert float(np.hypot(*(np.asarray(fit.centre_px) - truth))) < 0.1
