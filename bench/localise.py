@@ -25,12 +25,16 @@ among the poses found, and among those the σ gate refused, posed again with the
 
 It prints, per weather, per condition and overall, the detection rate, the translation error
 of the plate origin (median, p95, max; mm), the rotation error (median, p95, max; degrees)
-and the median time of each stage (ms). A pose more than 10 mm off counts as a wrong
-detection (not in the error statistics). Timing is wall-clock on this machine: read
+and the median time of each stage (ms). A pose more than 10 mm or 5° off counts as a
+wrong detection (not in the error statistics). Timing is wall-clock on this machine: read
 medians, not single frames.
 
     python bench/localise.py --scenes 240 --hard 60 --seed 1
     python bench/localise.py --scenes 0 --hard 50 --rows glare sun --why
+    python bench/localise.py --scenes 0 --hard 50 --focal-scale 2   # a 2× longer lens
+
+``--focal-scale`` and ``--plate-scale`` try another station (lens, plate) on the same scenes
+(drawn at the same ranges and tilts).
 """
 
 from __future__ import annotations
@@ -65,6 +69,7 @@ from rigd.vision.pose import PoseLimits, canonical_symmetry, match_targets, to_T
 from rigd.vision.subpixel import undistort_px
 
 WRONG_M = 0.010
+WRONG_RAD = math.radians(5.0)
 
 
 def baseline(image: np.ndarray, intr: CameraIntrinsics, plate: Plate) -> np.ndarray:
@@ -218,7 +223,7 @@ class Tally:
         if T is None:
             return
         dt, dr = pose_distance(T, G)
-        if dt > WRONG_M:
+        if dt > WRONG_M or dr > WRONG_RAD:
             self.wrong += 1
             return
         self.found += 1
@@ -257,10 +262,24 @@ def main(argv: list[str] | None = None) -> int:
                          "drawn but not run, so each row sees its scenes of a full run)")
     ap.add_argument("--why", action="store_true",
                     help="print why scenes were not found, and error/σ, per row")
+    ap.add_argument("--focal-scale", type=float, default=1.0,
+                    help="another station: a lens this many times longer (fx, fy scaled; the "
+                         "same sensor, so a narrower view)")
+    ap.add_argument("--plate-scale", type=float, default=1.0,
+                    help="another station: the plate and its targets this many times larger")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     intr = load_camera_info(SIM_CAMERA_FILE)
     plate = load_plate(SIM_PLATE_FILE)
+    if args.focal_scale != 1.0:
+        K = np.asarray(intr.K, np.float64).copy()
+        K[0, 0] *= args.focal_scale
+        K[1, 1] *= args.focal_scale
+        intr = replace(intr, K=K)
+    if args.plate_scale != 1.0:
+        plate = replace(plate, target_diameter_m=plate.target_diameter_m * args.plate_scale,
+                        targets_m=tuple((x * args.plate_scale, y * args.plate_scale)
+                                        for x, y in plate.targets_m))
     pipe = Pipeline(plate, edge_refine=args.edge_refine)
     open_pipe = Pipeline(plate, edge_refine=args.edge_refine,
                          limits=PoseLimits(max_sigma_t_m=math.inf, max_sigma_r_rad=math.inf))
@@ -314,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.perf_counter() - t_start
 
     print(f"rigd localise benchmark: {args.scenes} scenes + {args.hard} per hard condition, "
-          f"seed {args.seed}, 1280×720, {elapsed:.0f} s")
+          f"seed {args.seed}, 1280×720, fx {float(intr.K[0, 0]):.0f} px, targets "
+          f"{1e3 * plate.target_diameter_m:.0f} mm, {elapsed:.0f} s")
     print("translation of the plate origin in mm, rotation in degrees: median p95 max\n")
     hdr = f"{'weather':9} {'n':>4} | {'rigd det':>9} {'trans mm':>20} {'rot deg':>18} | " \
           f"{'base det':>9} {'trans mm':>20} {'rot deg':>18}"

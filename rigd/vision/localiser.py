@@ -53,6 +53,7 @@ from rigd.vision.subpixel import Ellipse as _Ellipse
 from rigd.vision.subpixel import (
     TargetFit,
     centre_bias_px,
+    conic_distance,
     distort_px,
     fit_photometric,
     fit_photometric_many,
@@ -449,8 +450,10 @@ class Pipeline:
     def _check_shapes(self, T: np.ndarray, fits: list[TargetFit], K: np.ndarray,
                       which: list[int]) -> None:
         """Each fitted ellipse (of plate targets ``which``) must have the axes the pose
-        predicts within 5 % (what three targets alone leave to check). Raises
-        LocaliseError."""
+        predicts within 5 %, and lie on the predicted outline within 0.1 px + 2 % of its
+        semi-major axis (what three targets alone leave to check: three centres fit both
+        of the plane's tilts, and near face-on the two differ only in the ellipses'
+        orientation). Raises LocaliseError."""
         for i, f in zip(which, fits, strict=True):
             C, _ = imaged_circle(K, T, self.plate.targets_m[i], self.plate.radius_m)
             a_p, b_p, _ = _Ellipse(C).axes()
@@ -458,6 +461,11 @@ class Pipeline:
             if abs(a / a_p - 1) > 0.05 or abs(b / b_p - 1) > 0.05:
                 raise LocaliseError(f"target {i}: its ellipse ({a:.1f} × {b:.1f} px) is not "
                                     f"the pose's ({a_p:.1f} × {b_p:.1f} px)")
+            off = float(np.max(np.abs(conic_distance(C / np.linalg.norm(C),
+                                                     f.ellipse.points(36)))))
+            if off > 0.1 + 0.02 * a_p:
+                raise LocaliseError(f"target {i}: its ellipse lies up to {off:.2f} px off the "
+                                    f"outline the pose predicts (another tilt?)")
 
     def follow(self, image: np.ndarray, intrinsics: CameraIntrinsics,
                T_prior: np.ndarray | None, margin_px: float) -> LocaliseResult:

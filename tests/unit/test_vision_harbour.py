@@ -313,3 +313,31 @@ def test_a_plate_clipped_on_one_side_of_a_target_still_fits() -> None:
     fit = fit_photometric(grey, C, K, D)
     assert fit.saturated_frac < 0.05
     assert float(np.hypot(*(np.asarray(fit.centre_px) - truth))) < 0.1
+
+
+def test_three_targets_never_take_the_plane_s_other_tilt() -> None:
+    """A berth scene (of bench/localise.py --focal-scale 2, glare) where the three clean
+    centres fit a pose 48° off as well as the true one (near face-on, the two tilts differ
+    only in the ellipses' orientation): the outlines tell them apart, and no wrong
+    rotation is reported."""
+    K2 = K.copy()
+    K2[0, 0] *= 2
+    K2[1, 1] *= 2
+    intr2 = replace(INTR, K=K2)
+    G = np.array([[0.8884026761800241, -0.42051923961604565, -0.1841310784982101,
+                   0.2831478638093601],
+                  [0.4535405301399928, 0.8660528684933211, 0.2103649602353602,
+                   0.02294533372047697],
+                  [0.07100473559211036, -0.2703997006049252, 0.9601262049523809,
+                   1.8957465558512572], [0.0, 0.0, 0.0, 1.0]])
+    spec = SceneSpec(T_camera_plate=G, seed=1717981214, blur_px=1.18, noise_grey=2.09,
+                     brightness_grey=11.3, contrast=0.914, jpeg_quality=82, distractors=8,
+                     glare_grey=503.3, glare_centre_px=(844.17, 402.97),
+                     glare_radius_px=13.59, fresh_noise=True)
+    image = render_scene(intr2, PLATE, spec).image
+    try:
+        res = Pipeline(PLATE).run(image, intr2)
+    except LocaliseError:
+        return  # refused: a retry
+    _, dr = pose_distance(res.T_camera_plate, G)
+    assert math.degrees(dr) < 1.0
