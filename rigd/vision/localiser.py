@@ -307,15 +307,7 @@ class Pipeline:
         measured = np.array([f.centre_px for f in fits])
         if missing is None:
             sol = refine_lm(self.plate.points_m, measured, K, T_prior)
-            try:
-                T, centres, rms, fits, unc = self._pose(sol, measured, fits, K, edges=False)
-            except LocaliseError as exc:
-                # one target glare touched does not fit the other three: pose without it
-                glared = [i for i, f in enumerate(fits) if f.saturated_frac > 0]
-                if "χ²" not in str(exc) or len(glared) != 1:
-                    raise
-                T, centres, rms, fits, unc = self._pose_three(T_prior, fits, glared[0], K,
-                                                              grey, D)
+            T, centres, rms, fits, unc = self._pose(sol, measured, fits, K, edges=False)
         else:
             T, centres, rms, fits, unc = self._pose_three(T_prior, fits, missing, K, grey, D)
         check_in_windows(K, T, self.plate, windows, margin_px)
