@@ -406,6 +406,7 @@ class Pipeline:
         fits[missing] = replace(fits[missing], ellipse=_Ellipse(C / np.linalg.norm(C)),
                                 centre_px=(float(centres[missing, 0]),
                                            float(centres[missing, 1])))
+        self._check_tilt_resolved(sol.T, fits, keep, centres3, K)
         T, perm = canonical_symmetry(sol.T, self.plate, K)
         centres = centres[perm]
         fits = [fits[k] for k in perm]
@@ -439,6 +440,44 @@ class Pipeline:
         except LocaliseError:
             return None
 
+    def _outline_misfit(self, T: np.ndarray, fits: list[TargetFit], which: list[int],
+                        K: np.ndarray) -> float:
+        """The largest distance (px) of a fitted ellipse (of plate targets ``which``) from
+        the outline ``T`` predicts for it."""
+        off = 0.0
+        for i, f in zip(which, fits, strict=True):
+            C, _ = imaged_circle(K, T, self.plate.targets_m[i], self.plate.radius_m)
+            d = conic_distance(C / np.linalg.norm(C), f.ellipse.points(36))
+            off = max(off, float(np.max(np.abs(d))))
+        return off
+
+    def _check_tilt_resolved(self, T: np.ndarray, fits: list[TargetFit], keep: list[int],
+                             centres3: np.ndarray, K: np.ndarray) -> None:
+        """Three centres fit two poses, the plane tilted either way about the line of sight
+        (the planar ambiguity; near face-on the two are alike): the other one must explain
+        the three ellipses (plate order ``fits``, targets ``keep`` at ``centres3``) clearly
+        worse than ``T``, else the tilt is a guess. Raises LocaliseError."""
+        pts = self.plate.points_m
+        img = project_ideal(K, T, pts)
+        img[keep] = centres3
+        try:
+            sols = solve_ippe(pts, img, K, refine=False)
+        except LocaliseError:
+            return
+        R = T[:3, :3]
+        far = max(sols, key=lambda s: _angle(R, s.T[:3, :3]))
+        alt = refine_lm(pts[keep], centres3, K, far.T)
+        if _angle(R, alt.T[:3, :3]) < math.radians(0.5) or alt.rms_px > 0.1:
+            return  # the other tilt does not fit the three centres
+        kf = [fits[i] for i in keep]
+        mine, other = (self._outline_misfit(T, kf, keep, K),
+                       self._outline_misfit(alt.T, kf, keep, K))
+        if other < 2.0 * mine:
+            raise LocaliseError(
+                f"three targets leave the plate's tilt ambiguous (the other tilt, "
+                f"{math.degrees(_angle(R, alt.T[:3, :3])):.1f}° away, fits the ellipses within "
+                f"{other:.2f} px against {mine:.2f} px)")
+
     def _check_shapes(self, T: np.ndarray, fits: list[TargetFit], K: np.ndarray,
                       which: list[int]) -> None:
         """Each fitted ellipse (of plate targets ``which``) must have the axes the pose
@@ -453,8 +492,7 @@ class Pipeline:
             if abs(a / a_p - 1) > 0.05 or abs(b / b_p - 1) > 0.05:
                 raise LocaliseError(f"target {i}: its ellipse ({a:.1f} × {b:.1f} px) is not "
                                     f"the pose's ({a_p:.1f} × {b_p:.1f} px)")
-            off = float(np.max(np.abs(conic_distance(C / np.linalg.norm(C),
-                                                     f.ellipse.points(36)))))
+            off = self._outline_misfit(T, [f], [i], K)
             if off > 0.1 + 0.02 * a_p:
                 raise LocaliseError(f"target {i}: its ellipse lies up to {off:.2f} px off the "
                                     f"outline the pose predicts (another tilt?)")
@@ -521,6 +559,12 @@ class Pipeline:
                 raise LocaliseError(f"target {i} appears {2 * math.sqrt(a * b):.1f} px across "
                                     f"but the pose predicts {2 * math.sqrt(a_pred * b_pred):.1f}"
                                     " px (wrong blob?)")
+
+
+def _angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """The angle (rad) of the rotation between ``Ra`` and ``Rb``."""
+    c = (float(np.trace(Ra.T @ Rb)) - 1.0) / 2.0
+    return math.acos(min(max(c, -1.0), 1.0))
 
 
 class MonoLocaliserSettings(DeviceSettings):

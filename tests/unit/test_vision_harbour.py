@@ -88,7 +88,7 @@ def test_hard_scenes() -> None:
 
 # --- the localiser in harbour light -------------------------------------------------------
 
-from rigd.devices import Frame  # noqa: E402
+from rigd.devices import CameraIntrinsics, Frame  # noqa: E402
 from rigd.errors import LocaliseError  # noqa: E402
 from rigd.vision import subpixel  # noqa: E402
 from rigd.vision.localiser import MonoLocaliser, MonoLocaliserSettings, Pipeline  # noqa: E402
@@ -315,15 +315,28 @@ def test_a_plate_clipped_on_one_side_of_a_target_still_fits() -> None:
     assert float(np.hypot(*(np.asarray(fit.centre_px) - truth))) < 0.1
 
 
+def _longer_lens(scale: float) -> CameraIntrinsics:
+    K2 = K.copy()
+    K2[0, 0] *= scale
+    K2[1, 1] *= scale
+    return replace(INTR, K=K2)
+
+
+def _never_wrong(image: np.ndarray, intr: CameraIntrinsics, G: np.ndarray) -> None:
+    try:
+        res = Pipeline(PLATE).run(image, intr)
+    except LocaliseError:
+        return  # refused: a retry
+    dt, dr = pose_distance(res.T_camera_plate, G)
+    assert math.degrees(dr) < 1.0 and dt < 2e-3
+
+
 def test_three_targets_never_take_the_plane_s_other_tilt() -> None:
     """A berth scene (of bench/localise.py --focal-scale 2, glare) where the three clean
-    centres fit a pose 48° off as well as the true one (near face-on, the two tilts differ
-    only in the ellipses' orientation): the outlines tell them apart, and no wrong
-    rotation is reported."""
-    K2 = K.copy()
-    K2[0, 0] *= 2
-    K2[1, 1] *= 2
-    intr2 = replace(INTR, K=K2)
+    centres fit a pose 48° off as well as the true one (the two tilts about the line of
+    sight differ only in the ellipses' orientation): the outlines tell them apart, and no
+    wrong rotation is reported."""
+    intr2 = _longer_lens(2.0)
     G = np.array([[0.8884026761800241, -0.42051923961604565, -0.1841310784982101,
                    0.2831478638093601],
                   [0.4535405301399928, 0.8660528684933211, 0.2103649602353602,
@@ -334,10 +347,22 @@ def test_three_targets_never_take_the_plane_s_other_tilt() -> None:
                      brightness_grey=11.3, contrast=0.914, jpeg_quality=82, distractors=8,
                      glare_grey=503.3, glare_centre_px=(844.17, 402.97),
                      glare_radius_px=13.59, fresh_noise=True)
-    image = render_scene(intr2, PLATE, spec).image
-    try:
-        res = Pipeline(PLATE).run(image, intr2)
-    except LocaliseError:
-        return  # refused: a retry
-    _, dr = pose_distance(res.T_camera_plate, G)
-    assert math.degrees(dr) < 1.0
+    _never_wrong(render_scene(intr2, PLATE, spec).image, intr2, G)
+
+
+def test_three_targets_face_on_leave_the_tilt_to_a_guess_and_are_refused() -> None:
+    """Face-on (tilt 4°, --focal-scale 3, glare): the ellipses are near circles under
+    either tilt, and the outline check alone passed a pose 17° and 2.5 mm off; the other
+    tilt fitting the outlines about as well is a refusal."""
+    intr3 = _longer_lens(3.0)
+    G = np.array([[0.9933976444370439, -0.11455152930975494, -0.006250372767184687,
+                   0.015611617693225964],
+                  [0.11388334009471958, 0.9912470033602342, -0.0667829557464035,
+                   0.14365599132351548],
+                  [0.013845752987932444, 0.06563021759945652, 0.9977479489640884,
+                   2.331098301825108], [0.0, 0.0, 0.0, 1.0]])
+    spec = SceneSpec(T_camera_plate=G, seed=2017046590, blur_px=0.883, noise_grey=2.326,
+                     brightness_grey=-13.53, contrast=0.906, distractors=6,
+                     glare_grey=461.19, glare_centre_px=(604.82, 460.25),
+                     glare_radius_px=16.78, fresh_noise=True)
+    _never_wrong(render_scene(intr3, PLATE, spec).image, intr3, G)
