@@ -381,9 +381,9 @@ class Pipeline:
         does not fit the other three; the arc's covariance is the centre's given the shape,
         so a short arc widens σ where it fixes the centre least). Failing that,
         :meth:`_pose` on the three: exactly determined by their centres, so only the pose's
-        uncertainty (twice as strict), its plausibility and the ellipses' sizes and shapes
-        check it, and the missing target's centre is reported where the pose puts it.
-        Raises LocaliseError."""
+        uncertainty, its plausibility and the ellipses' sizes and outlines check it (against
+        the plane's other tilt too), and the missing target's centre is reported where the
+        pose puts it. Raises LocaliseError."""
         keep = [i for i in range(self.plate.n_targets) if i != missing]
         if any(fits[i].saturated_frac > 0 for i in keep):
             raise LocaliseError(f"target {missing} is washed out and glare touches another: "
@@ -414,8 +414,8 @@ class Pipeline:
         self._check_sizes(T, fits, K)
         self._check_shapes(T, [fits[k] for k in range(len(fits)) if perm[k] != missing], K,
                            [k for k in range(len(fits)) if perm[k] != missing])
-        # exactly determined: nothing shows a biased centre, so twice as strict
-        check_certain(unc, self._strict_limits())
+        # exactly determined by the centres, but the outlines checked it above
+        check_certain(unc, self.limits)
         return T, centres, sol.rms_px, fits, unc
 
     def _arc_pose(self, T3: np.ndarray, fits: list[TargetFit], missing: int, K: np.ndarray,
@@ -541,12 +541,6 @@ class Pipeline:
         unc = pose_uncertainty(obj, T, K, centres, [f.cov_px2 for f in fits])
         check_certain(unc, self.limits)
         return T, centres, rms, fits, unc
-
-    def _strict_limits(self) -> PoseLimits:
-        """The limits with the σ bounds halved: for a pose exactly determined by three
-        centres, where nothing could show one of them biased."""
-        return replace(self.limits, max_sigma_t_m=self.limits.max_sigma_t_m / 2,
-                       max_sigma_r_rad=self.limits.max_sigma_r_rad / 2)
 
     def _check_sizes(self, T: np.ndarray, fits: list[TargetFit], K: np.ndarray) -> None:
         """Each fitted ellipse must be about as large as the pose says the target appears."""

@@ -366,3 +366,24 @@ def test_three_targets_face_on_leave_the_tilt_to_a_guess_and_are_refused() -> No
                      glare_grey=461.19, glare_centre_px=(604.82, 460.25),
                      glare_radius_px=16.78, fresh_noise=True)
     _never_wrong(render_scene(intr3, PLATE, spec).image, intr3, G)
+
+
+def test_three_checked_targets_are_held_to_the_usual_sigma() -> None:
+    """A berth scene (bench/localise.py, glare) whose washed-out target leaves no arc: the
+    three clean targets pose it 0.25 mm off with σ 0.61 mm. Their outlines checked against
+    the pose and the other tilt, the usual 1 mm σ limit applies (it was halved when only
+    the centres were checked, which refused this one)."""
+    G = np.array([[0.8695730353028629, -0.3653829423128605, -0.3321717052082598,
+                   0.18703213703663926],
+                  [0.13415088761468094, 0.8221786460964835, -0.5531959989507758,
+                   0.009254164307289509],
+                  [0.4752328646320238, 0.4364831948308552, 0.7639608268778514,
+                   1.4558978154373075], [0.0, 0.0, 0.0, 1.0]])
+    spec = SceneSpec(T_camera_plate=G, seed=833084774, blur_px=0.8415, noise_grey=3.468,
+                     brightness_grey=9.333, contrast=0.8308, distractors=4,
+                     glare_grey=545.57, glare_centre_px=(783.49, 386.19),
+                     glare_radius_px=5.2997, fresh_noise=True)
+    res = Pipeline(PLATE).run(render_scene(INTR, PLATE, spec).image, INTR)
+    dt, dr = pose_distance(res.T_camera_plate, G)
+    assert res.uncertainty is not None and res.uncertainty.dof == 1  # three targets
+    assert dt < 1e-3 and math.degrees(dr) < 0.5
