@@ -33,8 +33,9 @@ medians, not single frames.
     python bench/localise.py --scenes 0 --hard 50 --rows glare sun --why
     python bench/localise.py --scenes 0 --hard 50 --focal-scale 2   # a 2× longer lens
 
-``--focal-scale`` and ``--plate-scale`` try another station (lens, plate) on the same scenes
-(drawn at the same ranges and tilts).
+``--focal-scale``, ``--plate-scale`` and ``--plate-margin`` try another station (lens, plate,
+the plate's border beyond its targets) on the same scenes (drawn at the same ranges and
+tilts).
 """
 
 from __future__ import annotations
@@ -267,6 +268,9 @@ def main(argv: list[str] | None = None) -> int:
                          "same sensor, so a narrower view)")
     ap.add_argument("--plate-scale", type=float, default=1.0,
                     help="another station: the plate and its targets this many times larger")
+    ap.add_argument("--plate-margin", type=float, default=None, metavar="D",
+                    help="another plate: its border D target diameters beyond the targets "
+                         "(rendered; default 0.6)")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     intr = load_camera_info(SIM_CAMERA_FILE)
@@ -299,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
                 else hard_scene(rng, intr, plate, row))
         if args.rows and row not in args.rows:
             continue
+        if args.plate_margin is not None:
+            spec = replace(spec, plate_margin_d=args.plate_margin)
         why = whys.setdefault(row, Why())
         view = render_scene(intr, plate, replace(spec, fresh_noise=True))
         G = view.T_camera_plate

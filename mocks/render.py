@@ -36,6 +36,8 @@ PLATE_GREY = 205.0
 TARGET_GREY = 30.0
 #: Depth (m) given to the background for fog.
 BACKGROUND_DEPTH_M = 4.0
+#: How far (target diameters) the plate extends beyond the targets' outer edges by default.
+PLATE_MARGIN_D = 0.6
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,8 @@ class SceneSpec:
     #: ``motion_blur_rad`` (from image +u).
     motion_blur_px: float = 0.0
     motion_blur_rad: float = 0.0
+    #: The plate's border beyond the targets' outer edges, in target diameters.
+    plate_margin_d: float = PLATE_MARGIN_D
 
 
 @dataclass(frozen=True)
@@ -154,12 +158,13 @@ def project_points(intr: CameraIntrinsics, T_camera_x: np.ndarray, pts_m: np.nda
     return np.stack([u, v], axis=1)
 
 
-def plate_outline_m(plate: Plate) -> tuple[float, float, float, float]:
+def plate_outline_m(plate: Plate, margin_d: float = PLATE_MARGIN_D,
+                    ) -> tuple[float, float, float, float]:
     """The plate's outer rectangle (x_min, y_min, x_max, y_max) in the plate frame, m.
 
-    The plate extends 0.6 target diameters beyond the targets' outer edges."""
+    The plate extends ``margin_d`` target diameters beyond the targets' outer edges."""
     x0, y0, x1, y1 = plate.extent_m
-    m = 0.6 * plate.target_diameter_m
+    m = margin_d * plate.target_diameter_m
     return (x0 - m, y0 - m, x1 + m, y1 + m)
 
 
@@ -224,11 +229,12 @@ def edge_subsamples(nmap: np.ndarray, xn: np.ndarray, yn: np.ndarray, ev: np.nda
 
 
 def _render_plate(img: np.ndarray, depth: np.ndarray, intr: CameraIntrinsics, plate: Plate,
-                  T: np.ndarray, rng: np.random.Generator, ss: int, flat_light: bool) -> None:
+                  T: np.ndarray, rng: np.random.Generator, ss: int, flat_light: bool,
+                  margin_d: float = PLATE_MARGIN_D) -> None:
     """Composite the plate into ``img`` (in place), supersampling pixels an edge crosses."""
     h, w = img.shape
     nmap = normalised_map(intr)
-    x0, y0, x1, y1 = plate_outline_m(plate)
+    x0, y0, x1, y1 = plate_outline_m(plate, margin_d)
     border3 = rect_outline(x0, y0, x1, y1, 40)
     pc = border3 @ T[:3, :3].T + T[:3, 3]
     if np.any(pc[:, 2] <= 1e-3):
@@ -417,9 +423,10 @@ def render_scene(intrinsics: CameraIntrinsics, plate: Plate, spec: SceneSpec) ->
     if spec.weather not in WEATHERS:
         raise ConfigError(f"render: unknown weather {spec.weather!r} (choices: "
                           f"{', '.join(WEATHERS)})")
-    if spec.supersample < 1 or spec.blur_px < 0 or spec.noise_grey < 0 or spec.contrast <= 0:
-        raise ConfigError("render: supersample >= 1, blur_px >= 0, noise_grey >= 0 and "
-                          "contrast > 0 are required")
+    if (spec.supersample < 1 or spec.blur_px < 0 or spec.noise_grey < 0 or spec.contrast <= 0
+            or spec.plate_margin_d < 0):
+        raise ConfigError("render: supersample >= 1, blur_px >= 0, noise_grey >= 0, "
+                          "contrast > 0 and plate_margin_d >= 0 are required")
     if spec.jpeg_quality is not None and not 1 <= spec.jpeg_quality <= 100:
         raise ConfigError(f"render: jpeg_quality must be 1..100, got {spec.jpeg_quality}")
     T = np.asarray(spec.T_camera_plate, np.float64)
@@ -431,7 +438,7 @@ def render_scene(intrinsics: CameraIntrinsics, plate: Plate, spec: SceneSpec) ->
     img = _background(rng, w, h, spec.clutter, spec.distractors, target_px)
     depth = np.full((h, w), BACKGROUND_DEPTH_M, np.float32)
     _render_plate(img, depth, intrinsics, plate, T, rng, spec.supersample,
-                  flat_light=spec.weather in ("overcast", "fog"))
+                  flat_light=spec.weather in ("overcast", "fog"), margin_d=spec.plate_margin_d)
     img = _weather(img, depth, spec.weather, rng)
     img = _harbour_light(img, spec)
     if spec.blur_px > 0:

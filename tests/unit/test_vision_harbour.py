@@ -71,6 +71,22 @@ def test_motion_blur_smears_along_its_direction() -> None:
     assert along < 0.6 * across  # the gradients along u, the motion, are the ones lost
 
 
+def test_plate_margin_widens_the_plate_border() -> None:
+    """A point 1.2 target diameters beyond the targets' outer edge is off the default plate
+    (0.6 diameters of border) and on a plate with a border of 2."""
+    _, y0, x1, y1 = PLATE.extent_m
+    pts = np.array([[x1 + 1.2 * PLATE.target_diameter_m, (y0 + y1) / 2, 0.0],
+                    [x1, (y0 + y1) / 2, 0.0]])  # beyond, and on the targets' edge line
+    (u, v), (pu, pv) = (tuple(round(c) for c in p) for p in project_points(INTR, T, pts))
+    flat = replace(PLAIN, noise_grey=0.0, weather="overcast")
+    narrow = render_scene(INTR, PLATE, flat).image[:, :, 1].astype(float)
+    wide = render_scene(INTR, PLATE, replace(flat, plate_margin_d=2.0)).image[:, :, 1]
+    plate_grey = float(narrow[pv, pu + 3])  # just beyond the target edge: plate
+    assert abs(float(wide[v, u]) - plate_grey) < 3 and abs(narrow[v, u] - plate_grey) > 5
+    with pytest.raises(ConfigError, match="plate_margin_d"):
+        render_scene(INTR, PLATE, replace(PLAIN, plate_margin_d=-1.0))
+
+
 def test_hard_scenes() -> None:
     rng = np.random.default_rng(1)
     for c in HARD_CONDITIONS:
