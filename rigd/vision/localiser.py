@@ -53,6 +53,7 @@ from rigd.vision.subpixel import Ellipse as _Ellipse
 from rigd.vision.subpixel import (
     TargetFit,
     centre_bias_px,
+    conic_distance,
     distort_px,
     fit_photometric,
     fit_photometric_many,
@@ -268,13 +269,18 @@ class Pipeline:
         D = np.asarray(intrinsics.D, np.float64)
         rough = undistort_px(np.array([d.centre for d in dets]), K, D)
         dia = np.array([d.diameter_px for d in dets])
-        last = ""
+        last, stage = "", -1
         for T in poses_from_three(rough, dia, self.plate, K):
+            T, _ = canonical_symmetry(T, self.plate, K)  # the windows in the result's order
             margin = max(8.0, 0.5 * float(np.median(dia)))
             try:
                 res = self.track(image, intrinsics, T, margin, iterations=6)
             except LocaliseError as exc:
-                last = str(exc)
+                # report the candidate that came furthest (a gate rather than a wrong guess)
+                msg = str(exc)
+                reached = 2 if "pose uncertainty" in msg else 1 if "χ²" in msg else 0
+                if reached > stage:
+                    last, stage = msg, reached
                 continue
             return replace(res, path="full", detections=dets)
         last = last or "no three fit the layout"
@@ -303,7 +309,7 @@ class Pipeline:
             sol = refine_lm(self.plate.points_m, measured, K, T_prior)
             T, centres, rms, fits, unc = self._pose(sol, measured, fits, K, edges=False)
         else:
-            T, centres, rms, fits, unc = self._pose_three(T_prior, fits, missing, K)
+            T, centres, rms, fits, unc = self._pose_three(T_prior, fits, missing, K, grey, D)
         check_in_windows(K, T, self.plate, windows, margin_px)
         t3 = time.perf_counter()
         return LocaliseResult(
@@ -364,11 +370,19 @@ class Pipeline:
         return fits, missing
 
     def _pose_three(self, T0: np.ndarray, fits: list[TargetFit], missing: int,
-                    K: np.ndarray,
+                    K: np.ndarray, grey: np.ndarray, D: np.ndarray,
                     ) -> tuple[np.ndarray, np.ndarray, float, list[TargetFit], PoseUncertainty]:
-        """:meth:`_pose` on the three targets other than ``missing`` (plate order): exactly
-        determined by their centres, so only the pose's uncertainty, its plausibility and
-        the ellipses' sizes check it. The missing target's centre is reported where the
+        """The pose when target ``missing`` (plate order) was left out as washed out.
+
+        First the clean arc of the missing target: its shape is what the other three's pose
+        predicts, so its centre alone is fitted on what glare left of its edge
+        (:func:`~rigd.vision.subpixel.fit_photometric` ``fixed_shape``), and the four centres
+        pass every check of :meth:`_pose` (the χ² check among them: a centre glare pulled
+        does not fit the other three; the arc's covariance is the centre's given the shape,
+        so a short arc widens σ where it fixes the centre least). Failing that,
+        :meth:`_pose` on the three: exactly determined by their centres, so only the pose's
+        uncertainty, its plausibility and the ellipses' sizes and outlines check it (against
+        the plane's other tilt too), and the missing target's centre is reported where the
         pose puts it. Raises LocaliseError."""
         keep = [i for i in range(self.plate.n_targets) if i != missing]
         if any(fits[i].saturated_frac > 0 for i in keep):
@@ -381,6 +395,9 @@ class Pipeline:
         for _ in range(max(self.bias_iterations, 1)):
             centres3 = measured - centre_bias_px(K, sol.T, obj[:, :2], self.plate.radius_m)
             sol = refine_lm(obj, centres3, K, sol.T)
+        arc = self._arc_pose(sol.T, fits, missing, K, grey, D)
+        if arc is not None:
+            return arc
         unc = pose_uncertainty(obj, sol.T, K, centres3, [fits[i].cov_px2 for i in keep])
         centres = project_ideal(K, sol.T, self.plate.points_m)
         centres[keep] = centres3
@@ -389,6 +406,7 @@ class Pipeline:
         fits[missing] = replace(fits[missing], ellipse=_Ellipse(C / np.linalg.norm(C)),
                                 centre_px=(float(centres[missing, 0]),
                                            float(centres[missing, 1])))
+        self._check_tilt_resolved(sol.T, fits, keep, centres3, K)
         T, perm = canonical_symmetry(sol.T, self.plate, K)
         centres = centres[perm]
         fits = [fits[k] for k in perm]
@@ -396,16 +414,77 @@ class Pipeline:
         self._check_sizes(T, fits, K)
         self._check_shapes(T, [fits[k] for k in range(len(fits)) if perm[k] != missing], K,
                            [k for k in range(len(fits)) if perm[k] != missing])
-        # exactly determined: nothing shows a biased centre, so twice as strict
-        check_certain(unc, replace(self.limits, max_sigma_t_m=self.limits.max_sigma_t_m / 2,
-                                   max_sigma_r_rad=self.limits.max_sigma_r_rad / 2))
+        # exactly determined by the centres, but the outlines checked it above
+        check_certain(unc, self.limits)
         return T, centres, sol.rms_px, fits, unc
+
+    def _arc_pose(self, T3: np.ndarray, fits: list[TargetFit], missing: int, K: np.ndarray,
+                  grey: np.ndarray, D: np.ndarray,
+                  ) -> tuple[np.ndarray, np.ndarray, float, list[TargetFit],
+                             PoseUncertainty] | None:
+        """:meth:`_pose` on all four targets, the washed-out ``missing`` one fitted on its
+        clean arc with the shape the three-target pose ``T3`` predicts; None when that arc
+        gives no fit or the four fail a check (the caller then poses the three)."""
+        C, _ = imaged_circle(K, T3, self.plate.targets_m[missing], self.plate.radius_m)
+        try:
+            pf = fit_photometric(grey, C / np.linalg.norm(C), K, D, fixed_shape=True)
+        except LocaliseError:
+            return None
+        fits = list(fits)
+        fits[missing] = replace(fits[missing], centre_px=pf.centre_px, ellipse=pf.ellipse,
+                                cov_px2=pf.cov_px2, saturated_frac=pf.saturated_frac)
+        measured = np.array([f.centre_px for f in fits])
+        sol = refine_lm(self.plate.points_m, measured, K, T3)
+        try:
+            return self._pose(sol, measured, fits, K, edges=False)
+        except LocaliseError:
+            return None
+
+    def _outline_misfit(self, T: np.ndarray, fits: list[TargetFit], which: list[int],
+                        K: np.ndarray) -> float:
+        """The largest distance (px) of a fitted ellipse (of plate targets ``which``) from
+        the outline ``T`` predicts for it."""
+        off = 0.0
+        for i, f in zip(which, fits, strict=True):
+            C, _ = imaged_circle(K, T, self.plate.targets_m[i], self.plate.radius_m)
+            d = conic_distance(C / np.linalg.norm(C), f.ellipse.points(36))
+            off = max(off, float(np.max(np.abs(d))))
+        return off
+
+    def _check_tilt_resolved(self, T: np.ndarray, fits: list[TargetFit], keep: list[int],
+                             centres3: np.ndarray, K: np.ndarray) -> None:
+        """Three centres fit two poses, the plane tilted either way about the line of sight
+        (the planar ambiguity; near face-on the two are alike): the other one must explain
+        the three ellipses (plate order ``fits``, targets ``keep`` at ``centres3``) clearly
+        worse than ``T``, else the tilt is a guess. Raises LocaliseError."""
+        pts = self.plate.points_m
+        img = project_ideal(K, T, pts)
+        img[keep] = centres3
+        try:
+            sols = solve_ippe(pts, img, K, refine=False)
+        except LocaliseError:
+            return
+        R = T[:3, :3]
+        far = max(sols, key=lambda s: _angle(R, s.T[:3, :3]))
+        alt = refine_lm(pts[keep], centres3, K, far.T)
+        if _angle(R, alt.T[:3, :3]) < math.radians(0.5) or alt.rms_px > 0.1:
+            return  # the other tilt does not fit the three centres
+        kf = [fits[i] for i in keep]
+        mine, other = (self._outline_misfit(T, kf, keep, K),
+                       self._outline_misfit(alt.T, kf, keep, K))
+        if other < 2.0 * mine:
+            raise LocaliseError(
+                f"three targets leave the plate's tilt ambiguous (the other tilt, "
+                f"{math.degrees(_angle(R, alt.T[:3, :3])):.1f}° away, fits the ellipses within "
+                f"{other:.2f} px against {mine:.2f} px)")
 
     def _check_shapes(self, T: np.ndarray, fits: list[TargetFit], K: np.ndarray,
                       which: list[int]) -> None:
         """Each fitted ellipse (of plate targets ``which``) must have the axes the pose
-        predicts within 5 % (what three targets alone leave to check). Raises
-        LocaliseError."""
+        predicts within 5 %, and lie on the predicted outline within 0.1 px + 2 % of its
+        semi-major axis (what three targets alone leave to check: three centres fit both
+        of the plane's tilts, and near face-on the two differ only in the ellipses'
+        orientation). Raises LocaliseError."""
         for i, f in zip(which, fits, strict=True):
             C, _ = imaged_circle(K, T, self.plate.targets_m[i], self.plate.radius_m)
             a_p, b_p, _ = _Ellipse(C).axes()
@@ -413,6 +492,10 @@ class Pipeline:
             if abs(a / a_p - 1) > 0.05 or abs(b / b_p - 1) > 0.05:
                 raise LocaliseError(f"target {i}: its ellipse ({a:.1f} × {b:.1f} px) is not "
                                     f"the pose's ({a_p:.1f} × {b_p:.1f} px)")
+            off = self._outline_misfit(T, [f], [i], K)
+            if off > 0.1 + 0.02 * a_p:
+                raise LocaliseError(f"target {i}: its ellipse lies up to {off:.2f} px off the "
+                                    f"outline the pose predicts (another tilt?)")
 
     def follow(self, image: np.ndarray, intrinsics: CameraIntrinsics,
                T_prior: np.ndarray | None, margin_px: float) -> LocaliseResult:
@@ -470,6 +553,12 @@ class Pipeline:
                 raise LocaliseError(f"target {i} appears {2 * math.sqrt(a * b):.1f} px across "
                                     f"but the pose predicts {2 * math.sqrt(a_pred * b_pred):.1f}"
                                     " px (wrong blob?)")
+
+
+def _angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    """The angle (rad) of the rotation between ``Ra`` and ``Rb``."""
+    c = (float(np.trace(Ra.T @ Rb)) - 1.0) / 2.0
+    return math.acos(min(max(c, -1.0), 1.0))
 
 
 class MonoLocaliserSettings(DeviceSettings):

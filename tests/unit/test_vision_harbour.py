@@ -71,6 +71,22 @@ def test_motion_blur_smears_along_its_direction() -> None:
     assert along < 0.6 * across  # the gradients along u, the motion, are the ones lost
 
 
+def test_plate_margin_widens_the_plate_border() -> None:
+    """A point 1.2 target diameters beyond the targets' outer edge is off the default plate
+    (0.6 diameters of border) and on a plate with a border of 2."""
+    _, y0, x1, y1 = PLATE.extent_m
+    pts = np.array([[x1 + 1.2 * PLATE.target_diameter_m, (y0 + y1) / 2, 0.0],
+                    [x1, (y0 + y1) / 2, 0.0]])  # beyond, and on the targets' edge line
+    (u, v), (pu, pv) = (tuple(round(c) for c in p) for p in project_points(INTR, T, pts))
+    flat = replace(PLAIN, noise_grey=0.0, weather="overcast")
+    narrow = render_scene(INTR, PLATE, flat).image[:, :, 1].astype(float)
+    wide = render_scene(INTR, PLATE, replace(flat, plate_margin_d=2.0)).image[:, :, 1]
+    plate_grey = float(narrow[pv, pu + 3])  # just beyond the target edge: plate
+    assert abs(float(wide[v, u]) - plate_grey) < 3 and abs(narrow[v, u] - plate_grey) > 5
+    with pytest.raises(ConfigError, match="plate_margin_d"):
+        render_scene(INTR, PLATE, replace(PLAIN, plate_margin_d=-1.0))
+
+
 def test_hard_scenes() -> None:
     rng = np.random.default_rng(1)
     for c in HARD_CONDITIONS:
@@ -88,7 +104,7 @@ def test_hard_scenes() -> None:
 
 # --- the localiser in harbour light -------------------------------------------------------
 
-from rigd.devices import Frame  # noqa: E402
+from rigd.devices import CameraIntrinsics, Frame  # noqa: E402
 from rigd.errors import LocaliseError  # noqa: E402
 from rigd.vision import subpixel  # noqa: E402
 from rigd.vision.localiser import MonoLocaliser, MonoLocaliserSettings, Pipeline  # noqa: E402
@@ -233,3 +249,157 @@ def test_three_targets_only_when_the_three_are_clean() -> None:
     grey = np.clip(grey + spot, 0, 255).astype(np.uint8)
     with pytest.raises(LocaliseError, match="three clean targets are needed"):
         Pipeline(PLATE).track(np.dstack([grey] * 3), INTR, T, 8.0)
+
+
+# --- a berth's glare: three targets complete the fourth, the washed-out arc measured ----
+
+from rigd.geometry import pose_distance  # noqa: E402
+from rigd.vision.pose import rot_z  # noqa: E402
+from rigd.vision.window import poses_from_three  # noqa: E402
+
+#: a berth: 1.8 m away, tilted 40°
+T_BERTH = plate_pose(1.8, math.radians(40), 0.2, 1.1, (60.0, -30.0))
+
+
+def test_three_detections_complete_the_fourth_through_the_plate() -> None:
+    """Three targets seen (and a distractor): the rough pose is close enough for the windows
+    (a few mm), though the sizes the depths come from are 6 % off."""
+    pts = PLATE.points_m
+    centres = project_ideal(K, T_BERTH, pts)
+    dia = []
+    for c in PLATE.targets_m:
+        C, _ = imaged_circle(K, T_BERTH, c, PLATE.radius_m)
+        dia.append(2 * subpixel.Ellipse(C).axes()[0])
+    seen = [0, 2, 3]
+    rough = np.vstack([centres[seen], [[200.0, 100.0]]])
+    sizes = np.array([dia[i] for i in seen] + [dia[0]]) * np.array([1.06, 0.94, 1.06, 1.0])
+    cands = poses_from_three(rough, sizes, PLATE, K)
+    best = min(min(pose_distance(Tc @ rot_z(a), T_BERTH)[0] for a in (0.0, math.pi))
+               for Tc in cands)
+    assert best < 0.008
+
+
+def _berth_glare(peak: float, radius_frac: float) -> tuple[np.ndarray, int]:
+    """A berth view (grey, BGR) with a highlight on target 2's edge → (image, target)."""
+    i = 2
+    c = PLATE.targets_m[i]
+    edge = project_points(INTR, T_BERTH, np.array([[c[0] + PLATE.radius_m, c[1], 0.0]]))[0]
+    r_px = float(K[0, 0]) * PLATE.radius_m / float(T_BERTH[2, 3])
+    spec = replace(PLAIN, T_camera_plate=T_BERTH, noise_grey=1.5, glare_grey=peak,
+                   glare_centre_px=(float(edge[0]), float(edge[1])),
+                   glare_radius_px=radius_frac * r_px)
+    return render_scene(INTR, PLATE, spec).image, i
+
+
+def test_a_half_washed_out_edge_fits_with_the_shape_known() -> None:
+    """Glare takes more of the edge than a free ellipse may lose; with the shape the pose
+    predicts, the clean arc still fixes the centre, and its covariance says how well."""
+    image, i = _berth_glare(400.0, 0.5)
+    grey = image[:, :, 1].copy()
+    C, _ = imaged_circle(K, T_BERTH, PLATE.targets_m[i], PLATE.radius_m)
+    truth = np.asarray(subpixel.Ellipse(C).centre)
+    with pytest.raises(LocaliseError, match="edge is saturated"):
+        fit_photometric(grey, C, K, D)
+    arc = fit_photometric(grey, C, K, D, fixed_shape=True)
+    assert subpixel.MAX_SATURATED_FRAC < arc.saturated_frac <= subpixel.MAX_SATURATED_FRAC_ARC
+    err = float(np.hypot(*(np.asarray(arc.centre_px) - truth)))
+    sd = math.sqrt(float(np.linalg.eigvalsh(arc.cov_px2)[-1]))
+    assert err < 0.15 and err < 5 * sd
+
+
+def test_glare_on_a_berth_target_is_found_with_four_centres() -> None:
+    """The full pipeline on the berth: the glared target is not detected, three detections
+    give the plate, and the fourth's clean arc is a fourth measurement (so χ² has something
+    to check): found, within a millimetre."""
+    image, _ = _berth_glare(400.0, 0.5)
+    res = Pipeline(PLATE).run(image, INTR)
+    dt, _ = pose_distance(res.T_camera_plate, T_BERTH)
+    assert dt < 1e-3 and res.uncertainty is not None and res.uncertainty.dof == 2
+    assert max(f.saturated_frac for f in res.fits) > subpixel.MAX_SATURATED_FRAC
+
+
+def test_a_plate_clipped_on_one_side_of_a_target_still_fits() -> None:
+    """A low sun bringing the plate to the sensor's top: about half the light side clips
+    (noise decides which pixels), the dark side nowhere. That is no glare: the clipped
+    pixels are censored, and the edge is fitted whole."""
+    spec = replace(PLAIN, noise_grey=2.0, brightness_grey=45.0, sun_gradient=1.3)
+    grey = render_scene(INTR, PLATE, spec).image[:, :, 1].copy()
+    C, _ = imaged_circle(K, T, PLATE.targets_m[0], PLATE.radius_m)
+    truth = np.asarray(subpixel.Ellipse(C).centre)
+    fit = fit_photometric(grey, C, K, D)
+    assert fit.saturated_frac < 0.05
+    assert float(np.hypot(*(np.asarray(fit.centre_px) - truth))) < 0.1
+
+
+def _longer_lens(scale: float) -> CameraIntrinsics:
+    K2 = K.copy()
+    K2[0, 0] *= scale
+    K2[1, 1] *= scale
+    return replace(INTR, K=K2)
+
+
+def _never_wrong(image: np.ndarray, intr: CameraIntrinsics, G: np.ndarray) -> None:
+    try:
+        res = Pipeline(PLATE).run(image, intr)
+    except LocaliseError:
+        return  # refused: a retry
+    dt, dr = pose_distance(res.T_camera_plate, G)
+    assert math.degrees(dr) < 1.0 and dt < 2e-3
+
+
+def test_three_targets_never_take_the_plane_s_other_tilt() -> None:
+    """A berth scene (of bench/localise.py --focal-scale 2, glare) where the three clean
+    centres fit a pose 48° off as well as the true one (the two tilts about the line of
+    sight differ only in the ellipses' orientation): the outlines tell them apart, and no
+    wrong rotation is reported."""
+    intr2 = _longer_lens(2.0)
+    G = np.array([[0.8884026761800241, -0.42051923961604565, -0.1841310784982101,
+                   0.2831478638093601],
+                  [0.4535405301399928, 0.8660528684933211, 0.2103649602353602,
+                   0.02294533372047697],
+                  [0.07100473559211036, -0.2703997006049252, 0.9601262049523809,
+                   1.8957465558512572], [0.0, 0.0, 0.0, 1.0]])
+    spec = SceneSpec(T_camera_plate=G, seed=1717981214, blur_px=1.18, noise_grey=2.09,
+                     brightness_grey=11.3, contrast=0.914, jpeg_quality=82, distractors=8,
+                     glare_grey=503.3, glare_centre_px=(844.17, 402.97),
+                     glare_radius_px=13.59, fresh_noise=True)
+    _never_wrong(render_scene(intr2, PLATE, spec).image, intr2, G)
+
+
+def test_three_targets_face_on_leave_the_tilt_to_a_guess_and_are_refused() -> None:
+    """Face-on (tilt 4°, --focal-scale 3, glare): the ellipses are near circles under
+    either tilt, and the outline check alone passed a pose 17° and 2.5 mm off; the other
+    tilt fitting the outlines about as well is a refusal."""
+    intr3 = _longer_lens(3.0)
+    G = np.array([[0.9933976444370439, -0.11455152930975494, -0.006250372767184687,
+                   0.015611617693225964],
+                  [0.11388334009471958, 0.9912470033602342, -0.0667829557464035,
+                   0.14365599132351548],
+                  [0.013845752987932444, 0.06563021759945652, 0.9977479489640884,
+                   2.331098301825108], [0.0, 0.0, 0.0, 1.0]])
+    spec = SceneSpec(T_camera_plate=G, seed=2017046590, blur_px=0.883, noise_grey=2.326,
+                     brightness_grey=-13.53, contrast=0.906, distractors=6,
+                     glare_grey=461.19, glare_centre_px=(604.82, 460.25),
+                     glare_radius_px=16.78, fresh_noise=True)
+    _never_wrong(render_scene(intr3, PLATE, spec).image, intr3, G)
+
+
+def test_three_checked_targets_are_held_to_the_usual_sigma() -> None:
+    """A berth scene (bench/localise.py, glare) whose washed-out target leaves no arc: the
+    three clean targets pose it 0.25 mm off with σ 0.61 mm. Their outlines checked against
+    the pose and the other tilt, the usual 1 mm σ limit applies (it was halved when only
+    the centres were checked, which refused this one)."""
+    G = np.array([[0.8695730353028629, -0.3653829423128605, -0.3321717052082598,
+                   0.18703213703663926],
+                  [0.13415088761468094, 0.8221786460964835, -0.5531959989507758,
+                   0.009254164307289509],
+                  [0.4752328646320238, 0.4364831948308552, 0.7639608268778514,
+                   1.4558978154373075], [0.0, 0.0, 0.0, 1.0]])
+    spec = SceneSpec(T_camera_plate=G, seed=833084774, blur_px=0.8415, noise_grey=3.468,
+                     brightness_grey=9.333, contrast=0.8308, distractors=4,
+                     glare_grey=545.57, glare_centre_px=(783.49, 386.19),
+                     glare_radius_px=5.2997, fresh_noise=True)
+    res = Pipeline(PLATE).run(render_scene(INTR, PLATE, spec).image, INTR)
+    dt, dr = pose_distance(res.T_camera_plate, G)
+    assert res.uncertainty is not None and res.uncertainty.dof == 1  # three targets
+    assert dt < 1e-3 and math.degrees(dr) < 0.5
