@@ -32,6 +32,7 @@ from prometheus_client.registry import Collector
 if TYPE_CHECKING:
     from rigd.safety import StopReport
     from rigd.services import Host
+    from rigd.web.live import Live
 
 log = logging.getLogger("rigd.web.metrics")
 
@@ -207,3 +208,23 @@ class _StatusCollector(Collector):
         if snap is not None and snap.estimate is not None:
             g.add_metric([], float(snap.estimate.reprojection_rms_px))
         yield g
+
+
+class LiveCollector(Collector):
+    """The page feed's own figures (:mod:`rigd.web.live`): pages connected, JPEGs encoded,
+    frames a slow page missed, pages closed as too slow."""
+
+    def __init__(self, live: Live) -> None:
+        self.live = live
+
+    def collect(self) -> Iterator[Metric]:
+        """The figures now."""
+        lv = self.live
+        yield GaugeMetricFamily("rigd_web_pages", "Pages connected to the live feed",
+                                value=float(len(lv.viewers)))
+        yield CounterMetricFamily("rigd_web_frames_encoded", "Camera views JPEG-encoded "
+                                  "(once each for every page)", value=float(lv.frames.encoded))
+        yield CounterMetricFamily("rigd_web_frames_dropped", "Frames a page missed because "
+                                  "it had not taken the one before", value=float(lv.frames_dropped))
+        yield CounterMetricFamily("rigd_web_pages_closed_slow", "Pages closed for a backlog "
+                                  "or a write that took too long", value=float(lv.closed_slow))

@@ -1,10 +1,13 @@
 """The operator's page: one HTML document and its script (no framework, no CDN).
 
-The script polls ``/api/status`` five times a second, the camera view as fast as it loads
-(at most five frames a second) and the history and plots every two seconds; nothing streams,
-so every connection is short (see :class:`rigd.web.service.ConnectionGuard`). The E-STOP
-button is in a bar fixed at the top, visible however the page is scrolled, and posts to
-``/api/estop`` without a login.
+The script opens the websocket ``/api/live`` (:mod:`rigd.web.live`): the state (a latch the
+moment it sets), the status and the camera view are pushed; the history and plots are
+reloaded when a cycle ends (and every 30 s). While the websocket is down (it reconnects
+after 0.5 s) the page polls instead: ``/api/status`` five times a second, ``/frame.jpg`` at
+most five times a second, the history every 2 s. The E-STOP button is in a bar fixed at the
+top, visible however the page is scrolled, and posts to ``/api/estop`` without a login on
+the press (``pointerdown``; a click without a press, from the keyboard, too); the page shows
+ESTOPPED from the push or the reply, whichever comes first.
 """
 
 from __future__ import annotations
@@ -68,7 +71,7 @@ tr.bad td{color:#b00;font-weight:bold}#camera{max-width:100%;background:#333}
 JS = r"""
 'use strict';
 const $ = (id) => document.getElementById(id);
-let loggedIn = false;
+let live = null;      // the open websocket, or null: then the page polls
 let frameKey = '';
 async function post(path, body) {
   const r = await fetch(path, {method: 'POST', headers: {'Content-Type': 'application/json'},
@@ -85,8 +88,18 @@ function row(tbody, cells, bad) {
     tr.appendChild(td); }
   tbody.appendChild(tr);
 }
+function showState(state) {
+  const s = $('state');
+  if (s.textContent !== state) { text(s, state); s.className = state; }
+  document.body.dataset.state = state;
+}
+function showLogin(login, controls) {
+  $('login-box').hidden = !controls || login;
+  $('logout').hidden = !login;
+  for (const b of ['start', 'abort', 'reset']) $(b).disabled = !login;
+}
 function showStatus(st) {
-  const s = $('state'); text(s, st.state); s.className = st.state;
+  showState(st.state);
   text($('cycle'), st.cycle === null ? '–' : st.cycle);
   text($('elapsed'), st.elapsed_s === null ? '' : st.elapsed_s.toFixed(1) + ' s');
   text($('progress'), Object.keys(st.progress || {}).length ? JSON.stringify(st.progress) : '–');
@@ -101,18 +114,43 @@ function showStatus(st) {
     row(tb, [name, d.ok ? 'ok' : (d.open ? 'NOT OK' : 'not open'),
              d.age_s === undefined ? '–' : d.age_s.toFixed(2) + ' s', d.reason || ''], !d.ok);
   }
-  loggedIn = st.login;
-  $('login-box').hidden = !st.controls || st.login;
-  $('logout').hidden = !st.login;
-  for (const b of ['start', 'abort', 'reset']) $(b).disabled = !st.login;
-  document.body.dataset.state = st.state;
+  if (st.login !== undefined) showLogin(st.login, st.controls);
+}
+function showFrame(blob, seq) {
+  const img = $('camera');
+  const url = URL.createObjectURL(blob);
+  const old = img.src; img.src = url; if (old.startsWith('blob:')) URL.revokeObjectURL(old);
+  text($('frame-info'), 'frame ' + seq);
+}
+// pushed: the websocket; the page polls only while it is down
+function connect() {
+  const ws = new WebSocket((location.protocol === 'https:' ? 'wss://' : 'ws://')
+                           + location.host + '/api/live');
+  ws.binaryType = 'blob';
+  let frame = null;
+  ws.onopen = () => { live = ws; document.body.dataset.live = 'yes'; };
+  ws.onmessage = (m) => {
+    if (typeof m.data !== 'string') { if (frame) { frameKey = frame.key;
+      showFrame(m.data, frame.seq); frame = null; } return; }
+    const msg = JSON.parse(m.data);
+    if (msg.type === 'state') showState(msg.state);
+    else if (msg.type === 'status') showStatus(msg.status);
+    else if (msg.type === 'login') showLogin(msg.login, msg.controls);
+    else if (msg.type === 'frame') frame = msg;
+    else if (msg.type === 'cycle') loadHistory();
+  };
+  ws.onclose = () => { if (live === ws) live = null; document.body.dataset.live = 'no';
+    setTimeout(connect, 500); };
+}
+async function refreshStatus() {
+  try { showStatus(await (await fetch('/api/status')).json()); }
+  catch (e) { if (!live) text($('state'), 'no connection'); }
 }
 async function pollStatus() {
-  try { showStatus(await (await fetch('/api/status')).json()); }
-  catch (e) { text($('state'), 'no connection'); }
+  if (!live) await refreshStatus();
   setTimeout(pollStatus, 200);
 }
-async function pollHistory() {
+async function loadHistory() {
   try {
     const h = await (await fetch('/api/history')).json();
     const tb = $('history').tBodies[0]; tb.replaceChildren();
@@ -126,36 +164,45 @@ async function pollHistory() {
     const p = await (await fetch('/api/plots')).json();
     $('plot-phases').innerHTML = p.phases; $('plot-errors').innerHTML = p.errors;
   } catch (e) { /* the next poll tries again */ }
-  setTimeout(pollHistory, 2000);
+}
+async function pollHistory() {
+  // pushed cycle ends reload it while the websocket is up; a slow poll besides
+  await loadHistory();
+  setTimeout(pollHistory, live ? 30000 : 2000);
 }
 function pollFrame() {
-  const img = $('camera'); const t0 = Date.now();
+  const t0 = Date.now();
   const next = () => setTimeout(pollFrame, Math.max(0, 200 - (Date.now() - t0)));
+  if (live) { next(); return; }
   fetch('/frame.jpg?after=' + encodeURIComponent(frameKey)).then(async (r) => {
     if (r.status === 200) {
       frameKey = r.headers.get('X-Frame-Key') || '';
-      const url = URL.createObjectURL(await r.blob());
-      const old = img.src; img.src = url; if (old.startsWith('blob:')) URL.revokeObjectURL(old);
-      text($('frame-info'), 'frame ' + r.headers.get('X-Frame-Seq'));
+      showFrame(await r.blob(), r.headers.get('X-Frame-Seq'));
     }
   }).catch(() => {}).finally(next);
 }
-$('estop').addEventListener('click', async () => {
-  const t0 = performance.now();
+// E-STOP acts on the press (a stop should not wait for the release); a click without a
+// press before it (the keyboard) acts too
+let pressed = 0;
+async function estop(ev) {
+  if (ev.type === 'pointerdown') pressed = ev.timeStamp;
+  else if (pressed && ev.timeStamp - pressed < 2000) { pressed = 0; return; }
   try {
     const r = await post('/api/estop');
-    // the click event to the reply, as this browser saw it (benches read it)
-    document.body.dataset.estopMs = (performance.now() - t0).toFixed(3);
+    showState(r.state);
     text($('message'), 'ESTOPPED (devices stopped in ' + r.stop_ms + ' ms)');
   } catch (e) { text($('message'), 'estop failed: ' + e.message); }
-});
+}
+$('estop').addEventListener('pointerdown', estop);
+$('estop').addEventListener('click', estop);
 $('login').addEventListener('click', async () => {
   try { await post('/api/login', {password: $('password').value}); $('password').value = '';
         text($('message'), 'logged in'); }
   catch (e) { text($('message'), 'login failed: ' + e.message); }
+  refreshStatus();
 });
 $('logout').addEventListener('click', async () => { await post('/api/logout');
-  text($('message'), 'logged out'); });
+  text($('message'), 'logged out'); refreshStatus(); });
 for (const cmd of ['start', 'abort', 'reset']) {
   $(cmd).addEventListener('click', async () => {
     try { const r = await post('/api/command/' + cmd);
@@ -163,5 +210,5 @@ for (const cmd of ['start', 'abort', 'reset']) {
     catch (e) { text($('message'), cmd + ' refused: ' + e.message); }
   });
 }
-pollStatus(); pollHistory(); pollFrame();
+refreshStatus(); connect(); pollStatus(); pollHistory(); pollFrame();
 """

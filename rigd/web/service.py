@@ -6,6 +6,8 @@ Served on ``bind``:``port`` (127.0.0.1:8380 by default). Endpoints:
   ``controls``), ``GET /api/history`` (the last 20 cycles), ``GET /api/plots`` (two inline SVGs),
   ``GET /frame.jpg[?after=KEY]`` (the camera view, :mod:`rigd.web.view`; 204 when
   the frame is still the one named by the ``X-Frame-Key`` given before), ``GET /metrics``;
+- ``GET /api/live``: a websocket pushing state events, the status and the camera view to
+  the page (:mod:`rigd.web.live`);
 - ``POST /api/estop``: no login, the socket's e-stop path (``Host.estop_from``);
 - ``POST /api/login`` (``{"password": …}``), ``POST /api/logout``;
 - ``POST /api/command/start|abort|reset``: a live session and the page's own origin, then
@@ -18,22 +20,22 @@ A bind beyond loopback needs ``password_hash`` and either TLS (``tls_cert``/``tl
 A slow or hostile browser cannot delay ``estop``: HTTP runs on the daemon's loop but every
 handler is short and non-blocking (frames are encoded on a thread of their own); a request
 body is at most ``max_request_bytes``, a request line or header at most 8 KiB; every
-connection is closed ``connection_lifetime_s`` after it opened (the page polls, nothing
-streams), and at ``max_connections`` a new connection closes the oldest, so a client
-holding connections open keeps nobody out for long (:class:`ConnectionGuard`).
+connection is closed ``connection_lifetime_s`` after it opened (a page's websocket
+``stream_lifetime_s``: the page reconnects), and at ``max_connections`` a new connection
+closes the oldest, so a client holding connections open keeps nobody out for long
+(:class:`ConnectionGuard`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import ipaddress
-import json
 import logging
 import ssl
 import time
 from typing import Any, ClassVar, Self
 
-from aiohttp import web
+from aiohttp import WSMsgType, web
 from aiohttp.web_protocol import RequestHandler
 from pydantic import Field, model_validator
 
@@ -41,8 +43,9 @@ from rigd.errors import CommandError
 from rigd.services import Host, Service
 from rigd.settings import Settings
 from rigd.web import auth, page, plots
-from rigd.web.metrics import Metrics
-from rigd.web.view import FrameEncoder
+from rigd.web.live import MAX_MSG_BYTES, Live, Viewer, dumps, serve_viewer
+from rigd.web.metrics import LiveCollector, Metrics
+from rigd.web.view import FrameEncoder, frame_key
 
 log = logging.getLogger("rigd.web")
 
@@ -68,6 +71,12 @@ class WebSettings(Settings):
     max_connections: int = Field(default=64, ge=4, le=4096)
     connection_lifetime_s: float = Field(default=15.0, gt=0, le=600)
     jpeg_quality: int = Field(default=70, ge=10, le=95)
+    #: The camera view pushed to the pages at most this many frames a second.
+    stream_fps: float = Field(default=5.0, gt=0, le=30)
+    #: A page's websocket is closed this long after it opened (the page reconnects).
+    stream_lifetime_s: float = Field(default=300.0, gt=0, le=86400)
+    #: A push to a page that takes longer closes its websocket (a stalled browser).
+    write_timeout_s: float = Field(default=5.0, gt=0, le=60)
 
     @model_validator(mode="after")
     def _beyond_loopback(self) -> Self:
@@ -96,11 +105,15 @@ def _loopback(host: str) -> bool:
 class ConnectionGuard:
     """Wraps aiohttp's protocol factory: bounds how long and how many connections live."""
 
-    def __init__(self, factory: web.Server, limit: int, lifetime_s: float) -> None:
+    def __init__(self, factory: web.Server, limit: int, lifetime_s: float,
+                 stream_lifetime_s: float | None = None) -> None:
         self.factory = factory
         self.limit = limit
         self.lifetime_s = lifetime_s
+        self.stream_lifetime_s = stream_lifetime_s or lifetime_s
         self.opened: dict[RequestHandler, float] = {}
+        #: Connections that became a page's websocket: ``stream_lifetime_s`` for them.
+        self.streams: set[RequestHandler] = set()
         #: Connections closed for their age, and to make room for a new one.
         self.expired = 0
         self.evicted = 0
@@ -124,13 +137,16 @@ class ConnectionGuard:
             if transport is None or transport.is_closing():
                 if t0 < now - 0.5:  # not one the loop is still connecting
                     self.opened.pop(proto, None)
-            elif now - t0 > self.lifetime_s:
+                    self.streams.discard(proto)
+            elif now - t0 > (self.stream_lifetime_s if proto in self.streams
+                             else self.lifetime_s):
                 self.close(proto)
                 self.expired += 1
 
     def close(self, proto: RequestHandler) -> None:
         """Close one connection now (its age, room for a new one, or shutdown)."""
         self.opened.pop(proto, None)
+        self.streams.discard(proto)
         transport = proto.transport
         if transport is not None:
             transport.abort()
@@ -154,6 +170,8 @@ class WebService(Service):
         self.metrics = Metrics(host)
         self.sessions = auth.Sessions(settings.session_s)
         self.frames = FrameEncoder(settings.jpeg_quality)
+        self.live = Live(host, self.frames, settings.stream_fps)
+        self.metrics.registry.register(LiveCollector(self.live))
         self.guard: ConnectionGuard | None = None
         #: ``http(s)://host:port`` once serving; set with :attr:`serving`.
         self.url = ""
@@ -168,13 +186,15 @@ class WebService(Service):
                                shutdown_timeout=1.0)
         await runner.setup()
         assert runner.server is not None
-        self.guard = ConnectionGuard(runner.server, s.max_connections, s.connection_lifetime_s)
+        self.guard = ConnectionGuard(runner.server, s.max_connections, s.connection_lifetime_s,
+                                     s.stream_lifetime_s)
         tls = self._tls()
         loop = asyncio.get_running_loop()
         server = await loop.create_server(self.guard, s.bind, s.port, ssl=tls, backlog=128)
         port = server.sockets[0].getsockname()[1]
         self.url = f"{'https' if tls else 'http'}://{s.bind}:{port}"
         tasks = [asyncio.create_task(self.metrics.follow(), name="web-metrics"),
+                 asyncio.create_task(self.live.follow(), name="web-live"),
                  asyncio.create_task(self.guard.sweep(), name="web-guard")]
         log.info("web: serving %s", self.url)
         self.serving.set()
@@ -191,6 +211,7 @@ class WebService(Service):
                 await asyncio.wait_for(runner.cleanup(), 2.0)
             except (TimeoutError, OSError) as exc:
                 log.warning("web: shutdown of the HTTP server: %s", exc or "timed out")
+            self.live.close()
             self.frames.close()
 
     def _tls(self) -> ssl.SSLContext | None:
@@ -208,6 +229,7 @@ class WebService(Service):
             web.get("/api/status", self.api_status),
             web.get("/api/history", self.api_history), web.get("/api/plots", self.api_plots),
             web.get("/frame.jpg", self.frame), web.get("/metrics", self.metrics_text),
+            web.get("/api/live", self.live_socket),
             web.post("/api/estop", self.estop), web.post("/api/login", self.login),
             web.post("/api/logout", self.logout),
             web.post("/api/command/{cmd}", self.control),
@@ -245,14 +267,35 @@ class WebService(Service):
     async def frame(self, request: web.Request) -> web.Response:
         """The camera view as a JPEG (204 before the first frame)."""
         snap = self.host.camera_view()
-        est = snap.estimate if snap is not None else None
-        key = f"{snap.frame.seq}.{est.frame_seq if est else -1}" if snap is not None else ""
+        key = frame_key(snap) if snap is not None else ""
         if snap is None or request.query.get("after") == key:  # nothing new
             return web.Response(status=204, headers={"Cache-Control": "no-store"})
         data = await self.frames.jpeg(snap)
         return web.Response(body=data, content_type="image/jpeg",
                             headers={"Cache-Control": "no-store", "X-Frame-Key": key,
                                      "X-Frame-Seq": str(snap.frame.seq)})
+
+    async def live_socket(self, request: web.Request) -> web.StreamResponse:
+        """The page's websocket: state events, status and the camera view pushed
+        (:mod:`rigd.web.live`); the page's own origin only (a websocket has no CORS)."""
+        if not _same_origin(request):
+            return _error(403, "forbidden", "live view from another origin")
+        ws = web.WebSocketResponse(max_msg_size=MAX_MSG_BYTES, heartbeat=None,
+                                   autoping=True)
+        await ws.prepare(request)
+        if self.guard is not None and isinstance(request.protocol, RequestHandler):
+            self.guard.streams.add(request.protocol)
+        viewer = Viewer(lambda: self._logged_in(request), self.s.password_hash is not None)
+        self.live.join(viewer)
+        writer = asyncio.create_task(serve_viewer(ws, viewer, self.s.write_timeout_s),
+                                     name="web-viewer")
+        try:
+            await _read_until_closed(ws, writer)
+        finally:
+            self.live.leave(viewer)
+            writer.cancel()
+            await ws.close()
+        return ws
 
     async def metrics_text(self, request: web.Request) -> web.Response:
         """The Prometheus text format."""
@@ -326,16 +369,23 @@ def _same_origin(request: web.Request) -> bool:
     return origin.split("://", 1)[-1] == request.host
 
 
-def _plain(obj: Any) -> Any:
-    """numpy scalars and arrays (a driver's health detail) as JSON values."""
-    for conv in ("tolist", "item"):
-        if hasattr(obj, conv):
-            return getattr(obj, conv)()
-    return str(obj)
+async def _read_until_closed(ws: web.WebSocketResponse, writer: asyncio.Task[None]) -> None:
+    """Read (and ignore) what the page sends until it closes or the writer ends."""
+    reader = asyncio.ensure_future(_drain(ws))
+    try:
+        await asyncio.wait({reader, writer}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        reader.cancel()
+
+
+async def _drain(ws: web.WebSocketResponse) -> None:
+    async for msg in ws:
+        if msg.type in (WSMsgType.ERROR, WSMsgType.CLOSE):
+            return
 
 
 def _json(data: Any, status: int = 200) -> web.Response:
-    return web.Response(text=json.dumps(data, default=_plain), status=status,
+    return web.Response(text=dumps(data), status=status,
                         content_type="application/json", headers={"Cache-Control": "no-store"})
 
 

@@ -25,6 +25,12 @@ AXIS_M = 0.05
 MAX_WIDTH_PX = 800
 
 
+def frame_key(snap: Snapshot) -> str:
+    """What names one view: the frame's number and that of the frame its pose came from."""
+    est = snap.estimate
+    return f"{snap.frame.seq}.{est.frame_seq if est is not None else -1}"
+
+
 def draw(snap: Snapshot, now: float) -> np.ndarray:
     """The frame of ``snap`` (BGR) with the overlay, at most ``MAX_WIDTH_PX`` wide."""
     intr = snap.intrinsics

@@ -129,7 +129,8 @@ async def test_the_page_in_chromium(browser: Any, tmp_path: Path) -> None:
         await shown(page, "ESTOPPED")
         latch = h.d.safety.latch
         assert latch is not None and latch.kind == "estop" and "web page" in latch.reason
-        assert "ESTOP" in await page.inner_text("#latch")
+        await until_js(page,  # the latch's reason comes with the status pushed after it
+            "() => document.getElementById('latch').textContent.startsWith('ESTOP')")
         await page.screenshot(path=str(out / "estopped.png"), full_page=True)
         await page.click("#reset")
         await shown(page, "HELD")
@@ -141,3 +142,71 @@ async def test_the_page_in_chromium(browser: Any, tmp_path: Path) -> None:
         await page.screenshot(path=str(out / "idle-logged-out-again.png"))
         for name in ("idle-logged-out", "place", "idle-after-cycle", "estopped", "held"):
             assert (out / f"{name}.png").stat().st_size > 1000
+
+
+#: Counts the page's POSTs (window.__posts), installed before the page's own script.
+COUNT_POSTS = """
+window.__posts = [];
+const realFetch = window.fetch;
+window.fetch = (url, opts) => {
+  if (opts && opts.method === 'POST') window.__posts.push(String(url));
+  return realFetch(url, opts);
+};
+"""
+
+
+async def test_the_latch_is_pushed_to_the_page_without_a_poll(browser: Any,
+                                                               tmp_path: Path) -> None:
+    async with running(cfgmod.parse(web_data(tmp_path), "w.toml"), Web) as h:
+        url = await h.serving()
+        page = await browser.new_page()
+        await page.add_init_script(COUNT_POSTS)
+        await page.goto(url + "/")
+        await shown(page, "IDLE")
+        await until_js(page, "() => document.body.dataset.live === 'yes'")
+        polled: list[str] = []
+
+        async def refuse(route: Any) -> None:
+            polled.append(route.request.url)
+            await route.abort()
+
+        # from here no poll gets an answer: what the page shows is pushed to it
+        await page.route("**/api/status", refuse)
+        await page.route("**/frame.jpg*", refuse)
+        await h.start_and_pause("APPROACH")
+        await shown(page, "APPROACH")
+        h.resume.set()
+        await h.d.estop()  # the socket's e-stop: the page did not ask for anything
+        await shown(page, "ESTOPPED")
+        await until_js(page,
+            "() => document.getElementById('latch').textContent.startsWith('ESTOP')")
+        assert not polled, polled
+        await h.cmd("reset")
+        await h.cmd("abort")
+        await shown(page, "IDLE", 60000)
+        h.paused.clear()
+        h.resume.clear()
+
+        # the E-STOP acts on the press, before the release; the release's click adds nothing
+        await h.start_and_pause("APPROACH")
+        h.resume.set()
+        await page.hover("#estop")
+        await page.mouse.down()
+        await shown(page, "ESTOPPED")
+        latch = h.d.safety.latch
+        assert latch is not None and "web page" in latch.reason
+        await page.mouse.up()
+        assert await page.evaluate("window.__posts") == ["/api/estop"]
+        await h.cmd("reset")
+        await h.cmd("abort")
+        await shown(page, "IDLE", 60000)
+        h.paused.clear()
+        h.resume.clear()
+        # the keyboard's click (no press) stops too
+        await h.start_and_pause("APPROACH")
+        h.resume.set()
+        await page.focus("#estop")
+        await page.keyboard.press("Enter")
+        await shown(page, "ESTOPPED")
+        assert await page.evaluate("window.__posts") == ["/api/estop"] * 2
+        assert not polled, polled
