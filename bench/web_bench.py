@@ -1,32 +1,47 @@
-"""The operator's page under load: E-STOP click latency, the socket's e-stop with browsers
-streaming the camera view, and the daemon's CPU with the page open.
+"""The operator's page under load: E-STOP press to ESTOPPED on the page, the socket's e-stop
+with browsers showing the live view, and the daemon's CPU with pages open.
 
 The daemon runs as a subprocess on ``config/sim.toml`` (rendered frames, the real localiser;
 in-process mock devices, as bench/estop_latency.py) with a ``[web]`` table on a free port.
-Browsers are Debian's chromium driven by Playwright (``/usr/bin/chromium``, headless).
+Browsers are Debian's chromium driven by Playwright (``/usr/bin/chromium``, headless); the
+page's live view is its websocket (state, status and camera view pushed).
 
-1. **Click → ESTOPPED**: a cycle is started over the socket, the bench waits a random
-   0.3–1.5 s (the rig moving), then clicks E-STOP on the page; measured from just before the
-   click to the latch (``latched.t``) and to the last device's acknowledgement (the reply's
-   ``t_ack``; CLOCK_MONOTONIC, shared with the daemon). Then reset and abort over the socket.
-2. **Socket e-stop, 0 vs 5 browsers**: bench/estop_latency.py's rounds (line written → every
-   device acked), first with no page open, then with 5 pages polling status and the camera
-   view; the ratio of the medians and p99s. Then the same with 5 page-like HTTP clients in
-   another process and no browser: the daemon's share of the cost apart from chromium's
-   own CPU on the same two cores.
-3. **CPU**: the daemon's user+system CPU (``/proc/PID/stat``) over ``--cpu-s`` seconds,
-   idle, with 1 page open and with 5.
+1. **Press → ESTOPPED**, one page open, a cycle running: the bench starts a cycle over the
+   socket, waits 0.3–1.5 s, clicks E-STOP. Measured in the page, on the page's clock
+   (``performance.now()``), by a script the bench adds (the page's own code is not
+   changed for it): from the ``pointerdown`` event's ``timeStamp`` to the state element
+   showing ESTOPPED (a MutationObserver), and to the next animation frame after that (the
+   frame that draws it). The daemon's latch (``latched.t``, CLOCK_MONOTONIC) is put on the
+   page's clock through ``performance.timeOrigin`` and ``time.time() - time.monotonic()``
+   (the offset of the page's clock from the wall clock is measured by round trips before
+   and after the presses; its uncertainty, half the best round trip, is printed): press →
+   latch (the browser's input, its POST, aiohttp, the e-stop path), latch → shown (the
+   push), and the daemon's own latch → every device acked (the reply's ``t_ack``).
+2. **Socket e-stop, 0 vs 5 pages**: bench/estop_latency.py's rounds (line written → every
+   device acked) with no page and with 5 pages open (the camera view streaming), in two
+   placements: *shared* (nothing confined: chromium competes with the daemon for this
+   machine's cores) and *apart* (the daemon and this bench on CPU 0, chromium and its
+   Playwright driver on CPU 1: the operator's browser on a machine of its own, as at a
+   station). Then 5 websocket viewers without a browser (aiohttp in another process, taking
+   status and frames as a page does): the daemon's own share. Beside each, the daemon's own
+   side: the reply's ``stop_ms`` (estop read → reply) and ``rigd_stop_ack_seconds`` from
+   ``/metrics`` over the same rounds (mean, and the bucket holding the p99).
+3. **CPU**: the daemon's user+system CPU (``/proc/PID/stat``) over ``--cpu-s`` seconds, in %
+   of one core, with 0, 1 and 5 pages open, the rig idle and cycles running.
 
-    python bench/web_bench.py [--clicks 100] [--rounds 30] [--cpu-s 10] [--nice-browsers 10]
+    python bench/web_bench.py [--clicks 100] [--rounds 30] [--cpu-s 8] [--no-apart]
 
-Ends by itself; SIGINT/SIGTERM end it at once (the browsers and the daemon are stopped).
-A round that fails (a refused start or reset) is counted, not waited on.
+Prints the load (``/proc/loadavg``) before and after. Ends by itself; SIGINT/SIGTERM end it
+at once (the browsers and the daemon are stopped). A press or round that fails (a refused
+start or reset, a page that never shows ESTOPPED) is counted, not waited on.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import multiprocessing as mp
 import os
 import random
 import signal
@@ -51,6 +66,26 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 
+#: Added to the page before its own script: the press's time and when ESTOPPED is shown.
+PROBE = """
+window.__bench = {down: null, shown: null, frame: null};
+addEventListener('pointerdown', (e) => {
+  if (e.target && e.target.id === 'estop') {
+    window.__bench = {down: e.timeStamp, shown: null, frame: null};
+  }
+}, true);
+document.addEventListener('DOMContentLoaded', () => {
+  const el = document.getElementById('state');
+  new MutationObserver(() => {
+    const b = window.__bench;
+    if (b.down !== null && b.shown === null && el.textContent === 'ESTOPPED') {
+      b.shown = performance.now();
+      requestAnimationFrame(() => { b.frame = performance.now(); });
+    }
+  }).observe(el, {childList: true, characterData: true, subtree: true});
+});
+"""
+
 
 def free_port() -> int:
     with socket.socket() as s:
@@ -71,81 +106,195 @@ def bench_config(tmp: Path, port: int) -> Path:
     return path
 
 
+def load() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
+# -- CPU and placement ----------------------------------------------------------------------
 def cpu_s(pid: int) -> float:
-    """User + system CPU seconds of ``pid``."""
+    """User + system CPU seconds of ``pid`` (every thread)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def cpu_share(pid: int, seconds: float) -> float:
-    """The daemon's CPU over ``seconds`` of wall time, in % of one core."""
+async def cpu_share(pid: int, seconds: float, sock: str | None = None) -> float:
+    """The daemon's CPU over ``seconds`` of wall time, in % of one core; with ``sock``,
+    cycles are started back to back over it meanwhile."""
     c0, t0 = cpu_s(pid), time.monotonic()
-    await asyncio.sleep(seconds)
+    if sock is None:
+        await asyncio.sleep(seconds)
+    else:
+        await cycles_for(sock, t0 + seconds)
     return 100 * (cpu_s(pid) - c0) / (time.monotonic() - t0)
 
 
-async def clicks(sock: str, page: Any, n: int
-                 ) -> tuple[list[float], list[float], list[float], list[str]]:
+async def cycles_for(sock: str, until: float) -> None:
+    async with RigClient(sock) as c:
+        while time.monotonic() < until:
+            with contextlib.suppress(CommandError):
+                await c.call("start")
+            while time.monotonic() < until and (await c.call("status"))["state"] != "IDLE":
+                await asyncio.sleep(0.05)
+    async with RigClient(sock) as c:  # the last one ends before the next measure
+        await wait_state(c, {"IDLE"}, 60)
+
+
+def pin(pid: int, cpus: set[int]) -> None:
+    """Every thread of ``pid`` onto ``cpus`` (threads made later inherit it)."""
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(int(tid), cpus)
+
+
+def descendants(root: int) -> list[int]:
+    """Every process below ``root``."""
+    parent: dict[int, int] = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            with contextlib.suppress(OSError):
+                stat = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()
+                parent[int(d)] = int(stat[1])
+    out, todo = [], [root]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        out += kids
+        todo += kids
+    return out
+
+
+# -- the page's clock -----------------------------------------------------------------------
+async def page_clock(page: Any, n: int = 25) -> tuple[float, float]:
+    """``(offset_s, uncertainty_s)``: the page's wall clock (``timeOrigin + now()``) minus
+    this process's ``time.time()``, from the round trip of ``n`` reads (the shortest)."""
+    best: tuple[float, float] | None = None
+    for _ in range(n):
+        w0 = time.time()
+        p_ms = await page.evaluate("performance.timeOrigin + performance.now()")
+        w1 = time.time()
+        if best is None or w1 - w0 < best[1]:
+            best = (p_ms / 1e3 - (w0 + w1) / 2, w1 - w0)
+    assert best is not None
+    return best[0], best[1] / 2
+
+
+async def presses(sock: str, page: Any, n: int) -> tuple[dict[str, list[float]], list[str],
+                                                         tuple[float, float, float]]:
+    """``n`` E-STOP presses with a cycle running: the figures by name (ms), the failures,
+    and the page clock's offsets before and after (s) with the larger uncertainty."""
     rng = random.Random(11)
-    in_page: list[float] = []
-    to_latch: list[float] = []
-    to_acked: list[float] = []
+    out: dict[str, list[float]] = {k: [] for k in (
+        "press -> shown", "press -> next frame", "press -> latch", "latch -> shown",
+        "latch -> every device acked")}
     failed: list[str] = []
+    off0, err0 = await page_clock(page)
+    origin_s = await page.evaluate("performance.timeOrigin") / 1e3
     async with RigClient(sock) as c:
         for _ in range(n):
-            await wait_state(c, {"IDLE"}, 60)
             try:
+                await wait_state(c, {"IDLE"}, 60)
                 await c.call("start")
-            except CommandError as exc:
-                failed.append(f"start refused: {exc.code}")
+            except (CommandError, TimeoutError) as exc:
+                failed.append(f"start: {exc}")
                 await asyncio.sleep(0.5)
                 continue
             await asyncio.sleep(rng.uniform(0.3, 1.5))
-            async with page.expect_response(lambda r: r.url.endswith("/api/estop"),
-                                            timeout=10000) as info:
-                t_click = time.monotonic()
-                await page.click("#estop")
-            reply = await (await info.value).json()
-            await page.wait_for_function("() => document.body.dataset.estopMs !== undefined")
-            in_page.append(float(await page.evaluate(
-                "() => { const v = document.body.dataset.estopMs; "
-                "delete document.body.dataset.estopMs; return v; }")))
+            reply = await press(page, failed)
+            b = await page.evaluate("window.__bench")
             st = await c.call("status")
             latch = st["latched"]
-            if latch is None or latch["kind"] != "estop":
-                failed.append(f"not latched: {st['state']}")
-                continue
-            to_latch.append((latch["t"] - t_click) * 1e3)
-            to_acked.append((max(reply["t_ack"].values()) - t_click) * 1e3)
+            if reply is None or latch is None or latch["kind"] != "estop" or b["shown"] is None:
+                failed.append(f"not shown or not latched: {st['state']}")
+            else:
+                wall = time.time() - time.monotonic()
+                latch_ms = ((latch["t"] + wall + off0) - origin_s) * 1e3
+                out["press -> shown"].append(b["shown"] - b["down"])
+                if b["frame"] is not None:
+                    out["press -> next frame"].append(b["frame"] - b["down"])
+                out["press -> latch"].append(latch_ms - b["down"])
+                out["latch -> shown"].append(b["shown"] - latch_ms)
+                out["latch -> every device acked"].append(
+                    (max(reply["t_ack"].values()) - latch["t"]) * 1e3)
             if (await reset(c, failed)).get("held"):
                 await c.call("abort")
-    return in_page, to_latch, to_acked, failed
+    off1, err1 = await page_clock(page)
+    return out, failed, (off0, off1, max(err0, err1))
 
 
-def http_pollers(url: str, n: int, stop_at: float, nice: int) -> None:
-    """``n`` page-like HTTP clients without a browser (status and the camera view five
-    times a second, history and plots every 2 s): the daemon's share of 5 browsers."""
+async def press(page: Any, failed: list[str]) -> dict[str, Any] | None:
+    """Click E-STOP; the reply once the page shows ESTOPPED (and has drawn a frame after
+    it, where the headless page draws one within 2 s), None on a failure (counted)."""
+    try:
+        async with page.expect_response(lambda r: r.url.endswith("/api/estop"),
+                                        timeout=10000) as info:
+            await page.click("#estop")
+        reply: dict[str, Any] = await (await info.value).json()
+        await page.wait_for_function("() => window.__bench.shown !== null", polling=20,
+                                     timeout=10000)
+    except Exception as exc:  # a Playwright timeout or a closed page: counted, not fatal
+        failed.append(f"page: {type(exc).__name__}: {str(exc)[:60]}")
+        return None
+    with contextlib.suppress(Exception):  # no frame drawn: the row has fewer entries
+        await page.wait_for_function("() => window.__bench.frame !== null", polling=20,
+                                     timeout=2000)
+    return reply
+
+
+# -- the socket's e-stop and the daemon's own side --------------------------------------------
+async def stop_acks(url: str) -> tuple[float, float, list[tuple[float, float]]]:
+    """``rigd_stop_ack_seconds{kind="estop"}`` now: count, sum and the cumulative buckets."""
+    import aiohttp
+    from prometheus_client.parser import text_string_to_metric_families
+
+    async with aiohttp.ClientSession() as http, http.get(url + "/metrics") as r:
+        text = await r.text()
+    count = total = 0.0
+    buckets: list[tuple[float, float]] = []
+    for fam in text_string_to_metric_families(text):
+        if fam.name != "rigd_stop_ack_seconds":
+            continue
+        for s in fam.samples:
+            if s.labels.get("kind") != "estop":
+                continue
+            if s.name.endswith("_count"):
+                count = s.value
+            elif s.name.endswith("_sum"):
+                total = s.value
+            elif s.name.endswith("_bucket"):
+                buckets.append((float(s.labels["le"]), s.value))
+    return count, total, sorted(buckets)
+
+
+def ack_figures(before: tuple[float, float, list[tuple[float, float]]],
+                after: tuple[float, float, list[tuple[float, float]]]) -> str:
+    """The mean and the p99's bucket of the acks between two scrapes."""
+    n = after[0] - before[0]
+    if n <= 0:
+        return "no acks"
+    mean = (after[1] - before[1]) / n * 1e3
+    was = dict(before[2])
+    p99 = next((le for le, v in after[2] if v - was.get(le, 0.0) >= 0.99 * n), float("inf"))
+    return f"mean {mean:.2f} ms, p99 <= {p99 * 1e3:g} ms (n {n:.0f})"
+
+
+async def socket_rounds(sock: str, url: str, n: int) -> tuple[list[float], list[float], str]:
+    """bench/estop_latency.py's rounds with the /metrics acks over the same rounds."""
+    before = await stop_acks(url)
+    e2e, inside, _, _ = await rounds(sock, n)
+    return e2e, inside, ack_figures(before, await stop_acks(url))
+
+
+def ws_viewers(url: str, n: int, stop_at: float) -> None:
+    """``n`` page-like clients of ``/api/live`` without a browser (taking every message)."""
     import aiohttp
 
-    if nice:
-        os.nice(nice)
-
     async def one() -> None:
-        key = ""
-        tick = 0
-        async with aiohttp.ClientSession() as http:
+        async with aiohttp.ClientSession() as http, \
+                http.ws_connect(url + "/api/live", origin=url) as ws:
             while time.monotonic() < stop_at:
-                async with http.get(url + "/api/status") as r:
-                    await r.read()
-                async with http.get(url + "/frame.jpg", params={"after": key}) as r:
-                    await r.read()
-                    key = r.headers.get("X-Frame-Key", key)
-                if tick % 10 == 0:
-                    for path in ("/api/history", "/api/plots"):
-                        async with http.get(url + path) as r:
-                            await r.read()
-                tick += 1
-                await asyncio.sleep(0.2)
+                if (await ws.receive()).type not in (aiohttp.WSMsgType.TEXT,
+                                                     aiohttp.WSMsgType.BINARY):
+                    return
 
     async def main() -> None:
         await asyncio.gather(*(one() for _ in range(n)), return_exceptions=True)
@@ -153,76 +302,115 @@ def http_pollers(url: str, n: int, stop_at: float, nice: int) -> None:
     asyncio.run(main())
 
 
+async def viewers_rounds(sock: str, url: str, n: int) -> tuple[list[float], list[float], str]:
+    proc = mp.get_context("spawn").Process(target=ws_viewers,
+                                           args=(url, 5, time.monotonic() + 3600), daemon=True)
+    proc.start()
+    try:
+        await asyncio.sleep(2.0)
+        return await socket_rounds(sock, url, n)
+    finally:
+        proc.terminate()
+
+
+# -- the run --------------------------------------------------------------------------------
 async def open_pages(browser: Any, url: str, n: int) -> list[Any]:
     pages = []
     for _ in range(n):
         p = await browser.new_page()
+        await p.add_init_script(PROBE)
         await p.goto(url + "/")
+        await p.wait_for_function("() => document.body.dataset.live === 'yes'", polling=50,
+                                  timeout=30000)
         pages.append(p)
     return pages
+
+
+Rows = list[tuple[str, list[float], list[float], str]]
+
+
+async def cpu_rows(pid: int, sock: str, seconds: float, pages: int,
+                   cpu: dict[int, tuple[float, float]]) -> None:
+    cpu[pages] = (await cpu_share(pid, seconds), await cpu_share(pid, seconds, sock))
 
 
 async def run(args: argparse.Namespace, sock: str, url: str, pid: int) -> None:
     from playwright.async_api import async_playwright
 
-    if args.nice_browsers:
-        os.nice(args.nice_browsers)  # the driver and chromium inherit it; the daemon does not
+    rows: Rows = []
+    cpu: dict[int, tuple[float, float]] = {}
+    load0 = load()
     async with async_playwright() as pw:
         browser = await pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            idle = await cpu_share(pid, args.cpu_s)
+            rows.append(("shared: socket estop, 0 pages", *await socket_rounds(
+                sock, url, args.rounds)))
+            await cpu_rows(pid, sock, args.cpu_s, 0, cpu)
             pages = await open_pages(browser, url, 1)
-            one = await cpu_share(pid, args.cpu_s)
-            in_page, to_latch, to_acked, failed = await clicks(sock, pages[0], args.clicks)
-            await wait_state_idle(sock)
-            base, _, _, _ = await rounds(sock, args.rounds)
+            await cpu_rows(pid, sock, args.cpu_s, 1, cpu)
+            figures, failed, clock = await presses(sock, pages[0], args.clicks)
             pages += await open_pages(browser, url, 4)
-            five = await cpu_share(pid, args.cpu_s)
-            loaded, _, _, _ = await rounds(sock, args.rounds)
+            await cpu_rows(pid, sock, args.cpu_s, 5, cpu)
+            rows.append(("shared: socket estop, 5 pages", *await socket_rounds(
+                sock, url, args.rounds)))
             for p in pages:
                 await p.close()
-            polled = await polled_rounds(sock, url, args)
+            rows.append(("socket estop, 5 ws viewers, no browser", *await viewers_rounds(
+                sock, url, args.rounds)))
+            if args.apart:
+                pin(pid, {0})
+                pin(os.getpid(), {0})
+                rows.append(("apart: socket estop, 0 pages", *await socket_rounds(
+                    sock, url, args.rounds)))
+                pages = await open_pages(browser, url, 5)
+                for child in descendants(os.getpid()):
+                    if child != pid:
+                        pin(child, {1})
+                await asyncio.sleep(2.0)
+                rows.append(("apart: socket estop, 5 pages", *await socket_rounds(
+                    sock, url, args.rounds)))
         finally:
             await browser.close()
-    print(f"web bench: in-process mock devices, rendered frames, {os.cpu_count()} CPUs")
-    print(f"{'measure':<52} {'n':>4} {'p50':>8} {'p99':>8} {'max':>8}")
-    for name, xs in [("in the page: click event -> reply (ms)", in_page),
-                     ("Playwright click -> ESTOPPED latched (ms)", to_latch),
-                     ("click -> every device acked (ms)", to_acked),
-                     ("socket estop, 0 browsers: line -> acked (ms)", base),
-                     ("socket estop, 5 browsers streaming (ms)", loaded),
-                     ("socket estop, 5 HTTP pollers, no browser (ms)", polled)]:
-        print(f"{name:<52} {len(xs):4d} {statistics.median(xs):8.3f} {pct(xs, 99):8.3f} "
-              f"{max(xs):8.3f}")
-    ratio = statistics.median(loaded) / statistics.median(base)
-    p99 = pct(loaded, 99) / pct(base, 99)
-    print(f"5 browsers / 0 browsers: median x{ratio:.2f}, p99 x{p99:.2f} "
-          f"(browsers at nice {args.nice_browsers})")
-    print(f"daemon CPU (% of one core, idle rig, {args.cpu_s:.0f} s): no page {idle:.1f}, "
-          f"1 page {one:.1f}, 5 pages {five:.1f}")
+    report(args, rows, cpu, figures, failed, clock, load0)
+
+
+def report(args: argparse.Namespace, rows: Rows, cpu: dict[int, tuple[float, float]],
+           figures: dict[str, list[float]], failed: list[str],
+           clock: tuple[float, float, float], load0: str) -> None:
+    print(f"web bench: in-process mock devices, rendered frames, {os.cpu_count()} CPUs, "
+          f"load {load0} at the start, {load()} at the end")
+    head = f"{'measure (ms)':<46} {'n':>4} {'p50':>8} {'p99':>8} {'max':>8}"
+    print(f"\n1. E-STOP press -> ESTOPPED, one page, a cycle running "
+          f"(page clock offset {clock[0] * 1e3:+.2f} / {clock[1] * 1e3:+.2f} ms before/after, "
+          f"+-{clock[2] * 1e3:.2f} ms)")
+    print(head)
+    for name, xs in figures.items():
+        line(name, xs)
+    print("\n2. socket estop: line written -> every device acked; daemon's side: "
+          "estop read -> reply (stop_ms) and /metrics rigd_stop_ack_seconds")
+    print(head + "   daemon p50 / p99; /metrics")
+    for name, e2e, inside, acks in rows:
+        line(name, e2e, f"   {statistics.median(inside):.2f} / {pct(inside, 99):.2f}; {acks}")
+    by = {name: e2e for name, e2e, _, _ in rows}
+    for where in ("shared", "apart"):
+        a = by.get(f"{where}: socket estop, 0 pages")
+        b = by.get(f"{where}: socket estop, 5 pages")
+        if a and b:
+            ratio = statistics.median(b) / statistics.median(a)
+            print(f"{where}: 5 pages / 0 pages: median x{ratio:.2f}, "
+                  f"p99 x{pct(b, 99) / pct(a, 99):.2f}")
+    print(f"\n3. daemon CPU (% of one core, {args.cpu_s:.0f} s each): " + ", ".join(
+        f"{n} pages: idle {idle:.1f}, cycling {busy:.1f}" for n, (idle, busy) in cpu.items()))
     if failed:
-        print(f"failed or refused rounds: {len(failed)} (e.g. {failed[:2]})")
+        print(f"failed or refused presses/resets: {len(failed)} (e.g. {failed[:3]})")
 
 
-async def polled_rounds(sock: str, url: str, args: argparse.Namespace) -> list[float]:
-    """The socket's e-stop rounds while 5 page-like HTTP clients poll (another process)."""
-    import multiprocessing as mp
-
-    proc = mp.get_context("spawn").Process(
-        target=http_pollers, args=(url, 5, time.monotonic() + 3600, args.nice_browsers),
-        daemon=True)
-    proc.start()
-    try:
-        await asyncio.sleep(2.0)
-        xs, _, _, _ = await rounds(sock, args.rounds)
-        return xs
-    finally:
-        proc.terminate()
-
-
-async def wait_state_idle(sock: str) -> None:
-    async with RigClient(sock) as c:
-        await wait_state(c, {"IDLE"}, 60)
+def line(name: str, xs: list[float], tail: str = "") -> None:
+    if not xs:
+        print(f"{name:<46} {0:4d}  (none)")
+        return
+    print(f"{name:<46} {len(xs):4d} {statistics.median(xs):8.2f} {pct(xs, 99):8.2f} "
+          f"{max(xs):8.2f}{tail}")
 
 
 def main() -> int:
@@ -230,11 +418,12 @@ def main() -> int:
                                  formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--clicks", type=int, default=100)
     ap.add_argument("--rounds", type=int, default=30)
-    ap.add_argument("--cpu-s", type=float, default=10.0)
-    ap.add_argument("--nice-browsers", type=int, default=0,
-                    help="run the browsers (and this bench) at this niceness: as if they "
-                    "were on another machine, not competing with the daemon for the CPU")
+    ap.add_argument("--cpu-s", type=float, default=8.0)
+    ap.add_argument("--no-apart", dest="apart", action="store_false",
+                    help="skip the run with the daemon on CPU 0 and chromium on CPU 1")
     args = ap.parse_args()
+    if args.apart and len(os.sched_getaffinity(0)) < 2:
+        ap.error("the apart placement needs two CPUs (--no-apart)")
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(130))
     children: list[subprocess.Popen[bytes]] = []
     with tempfile.TemporaryDirectory(prefix="rigd-web-bench-") as tmpd:

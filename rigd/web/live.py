@@ -7,8 +7,9 @@ Messages from the server (text frames are JSON with a ``type``):
   moment the event is published: a latch reaches the page on the loop's next turn, not at
   the page's next poll;
 - ``{"type": "cycle", …}``: the bus's event of a cycle's end (its journal row is written);
-- ``{"type": "status", "status": {…}}``: the ``status`` result, after events (at most every
-  :data:`STATUS_MIN_S`) and every :data:`STATUS_PERIOD_S` (reading ages move on their own);
+- ``{"type": "status", "status": {…}}``: the ``status`` result, :data:`SETTLE_S` after an
+  event (so a latch's stops run first) and at most every :data:`STATUS_MIN_S`, and every
+  :data:`STATUS_PERIOD_S` without events (reading ages move on their own);
 - ``{"type": "login", "login": bool, "controls": bool}``: at connect and when it changes;
 - ``{"type": "frame", "seq": N, "key": K}`` then one binary frame: the camera view's JPEG.
 
@@ -41,8 +42,11 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("rigd.web.live")
 
-#: A status push follows events by at most this (pushes of a burst of events coalesce) …
+#: Status pushes are at least this far apart (the pushes of a burst of events coalesce) …
 STATUS_MIN_S = 0.2
+#: … and never sooner than this after the event that calls for one: after a latch the
+#: devices' stops run before the status is built (the state event itself goes at once).
+SETTLE_S = 0.02
 #: … and comes at least this often without events (the device readings' ages).
 STATUS_PERIOD_S = 1.0
 #: Text messages waiting for one page before it is closed as too slow.
@@ -112,7 +116,9 @@ class Live:
         self._pump: asyncio.Task[None] | None = None
         self._last_frame: tuple[str, bytes] | None = None
         self._last_status = 0.0
-        self._dirty = True
+        #: When the next status push is due (monotonic s).
+        self._due = 0.0
+        self._dirty = False
         #: Status pushes built (once each for every page) and pages closed as too slow.
         self.status_pushes = 0
         self.closed_slow = 0
@@ -152,7 +158,7 @@ class Live:
         q = self.host.events.subscribe()
         try:
             while True:
-                wait = self._status_due() - time.monotonic()
+                wait = self._due - time.monotonic()
                 if wait <= 0:
                     self._push_status()
                     continue
@@ -166,18 +172,19 @@ class Live:
                     q = self.host.events.subscribe()
                 elif ev.get("event") in ("state", "cycle"):
                     self._broadcast(dumps({**ev, "type": ev["event"]}))
-                self._dirty = True
+                if not self._dirty:
+                    self._dirty = True
+                    self._due = max(self._last_status + STATUS_MIN_S,
+                                    time.monotonic() + SETTLE_S)
         finally:
             self.host.events.unsubscribe(q)
-
-    def _status_due(self) -> float:
-        return self._last_status + (STATUS_MIN_S if self._dirty else STATUS_PERIOD_S)
 
     def _status_text(self) -> str:
         return dumps({"type": "status", "status": self.host.status()})
 
     def _push_status(self) -> None:
         self._last_status = time.monotonic()
+        self._due = self._last_status + STATUS_PERIOD_S
         self._dirty = False
         if not self.viewers:
             return
