@@ -194,6 +194,9 @@ class PoseEstimate(Stamped):
     reprojection_rms_px: float = 0.0
     centres_px: tuple[tuple[float, float], ...] = ()
     frame_seq: int = 0
+    #: The coarse stage's detection boxes (u0, v0, u1, v1, px) where it ran (none on the
+    #: windowed path), for the operator's view.
+    boxes_px: tuple[tuple[float, float, float, float], ...] = ()
     sigma_t_m: float | None = None
     sigma_r_rad: float | None = None
     path: str = "full"

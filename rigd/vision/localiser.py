@@ -658,5 +658,7 @@ class MonoLocaliser(Localiser):
             reprojection_rms_px=res.reprojection_rms_px,
             centres_px=tuple((float(u), float(v)) for u, v in res.centres_px),
             frame_seq=frame.seq, path=res.path, fallback_reason=res.fallback_reason,
+            boxes_px=tuple((float(d.box[0]), float(d.box[1]), float(d.box[2]), float(d.box[3]))
+                           for d in res.detections),
             sigma_t_m=None if res.uncertainty is None else res.uncertainty.sigma_t_m,
             sigma_r_rad=None if res.uncertainty is None else res.uncertainty.sigma_r_rad)

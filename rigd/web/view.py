@@ -1,10 +1,10 @@
 """The camera view for the page: the cycle's last frame with what the vision made of it.
 
 Drawn on the frame (or, for a simulated camera that renders no image, on a grey canvas of
-the camera's size): the fine stage's target centres (green circles) and the plate's axes
-projected from the last pose (x red, y green, z blue, ``AXIS_M`` long), with the frame's
-number, its age and the pose's reprojection RMS. The coarse stage's detection boxes are not
-drawn: the Localiser interface returns only their count (``detect``).
+the camera's size): the coarse stage's detection boxes (yellow, where that stage ran: not on
+the windowed tracking path), the fine stage's target centres (green circles) and the plate's
+axes projected from the last pose (x red, y green, z blue, ``AXIS_M`` long), with the
+frame's number, its age and the pose's reprojection RMS.
 
 Drawing and JPEG encoding run on one thread of this module's own (:class:`FrameEncoder`),
 never on the event loop; a frame is encoded once however many browsers ask for it.
@@ -22,6 +22,8 @@ import numpy as np
 from rigd.camview import Snapshot
 
 AXIS_M = 0.05
+#: The coarse stage's boxes: yellow.
+BOX_BGR = (0, 220, 255)
 MAX_WIDTH_PX = 800
 
 
@@ -46,6 +48,8 @@ def draw(snap: Snapshot, now: float) -> np.ndarray:
     scale = max(1, img.shape[1] // 640)
     text = f"frame {snap.frame.seq}  age {now - snap.frame.t:.2f} s"
     if est is not None:
+        for u0, v0, u1, v1 in est.boxes_px:
+            cv2.rectangle(img, (round(u0), round(v0)), (round(u1), round(v1)), BOX_BGR, scale)
         for u, v in est.centres_px:
             cv2.circle(img, (round(u), round(v)), 6 * scale, (0, 255, 0), scale)
         _axes(img, est.T_camera_plate, intr.K, intr.D, scale)

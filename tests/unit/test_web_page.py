@@ -259,3 +259,35 @@ def test_the_guard_closes_the_oldest_and_the_old(monkeypatch: pytest.MonkeyPatch
     guard.prune()
     assert b.transport.aborted and c.transport.aborted and not d.transport.aborted
     assert guard.expired == 2 and list(guard.opened) == [d]
+
+
+async def test_the_camera_view_draws_the_coarse_boxes() -> None:
+    import dataclasses
+    import math
+    import time
+
+    from rigd.calibration.camera import SIM_CAMERA_FILE, load_camera_info
+    from rigd.calibration.plate import SIM_PLATE_FILE, load_plate
+    from rigd.camview import Snapshot
+    from rigd.devices import Frame
+    from rigd.mocks.render import plate_pose, render_plate_view
+    from rigd.vision.localiser import MonoLocaliser, MonoLocaliserSettings
+    from rigd.web import view
+
+    intr = load_camera_info(SIM_CAMERA_FILE)
+    T = plate_pose(0.9, math.radians(20), math.radians(10), 0.8, (30, -20))
+    image = render_plate_view(intr, load_plate(SIM_PLATE_FILE), T, seed=3, weather="overcast")
+    s = MonoLocaliserSettings(driver="mono", plate_file=str(SIM_PLATE_FILE), timeout_s=10)
+    async with MonoLocaliser("localiser", s) as loc:
+        frame = Frame(t=time.monotonic(), seq=1, color=image)
+        pose = await loc.localise(frame, intr)
+    assert len(pose.boxes_px) >= 4  # the localiser returns the coarse stage's boxes
+    for u, v in pose.centres_px:  # each centre inside a box
+        assert any(u0 <= u <= u1 and v0 <= v <= v1 for u0, v0, u1, v1 in pose.boxes_px)
+
+    def yellow(est: object) -> int:
+        img = view.draw(Snapshot(frame, intr, est), frame.t)  # type: ignore[arg-type]
+        b, g, r = (img[:, :, i].astype(int) for i in range(3))
+        return int(((r > 200) & (g > 160) & (b < 110)).sum())
+
+    assert yellow(pose) > yellow(dataclasses.replace(pose, boxes_px=())) + 100
