@@ -16,7 +16,9 @@ page's live view is its websocket (state, status and camera view pushed).
    (the offset of the page's clock from the wall clock is measured by round trips before
    and after the presses; its uncertainty, half the best round trip, is printed): press →
    latch (the browser's input, its POST, aiohttp, the e-stop path), latch → shown (the
-   push), and the daemon's own latch → every device acked (the reply's ``t_ack``).
+   push), and the daemon's own latch → every device acked (the reply's ``t_ack``). Split
+   further on the page's clock: press → POST sent (Resource Timing's ``requestStart``),
+   POST sent → latch, latch → the push received on the page's websocket, received → shown.
 2. **Socket e-stop, 0 vs 5 pages**: bench/estop_latency.py's rounds (line written → every
    device acked) with no page and with 5 pages open (the camera view streaming), in two
    placements: *shared* (nothing confined: chromium competes with the daemon for this
@@ -26,10 +28,14 @@ page's live view is its websocket (state, status and camera view pushed).
    status and frames as a page does): the daemon's own share. Beside each, the daemon's own
    side: the reply's ``stop_ms`` (estop read → reply) and ``rigd_stop_ack_seconds`` from
    ``/metrics`` over the same rounds (mean, and the bucket holding the p99).
-3. **CPU**: the daemon's user+system CPU (``/proc/PID/stat``) over ``--cpu-s`` seconds, in %
-   of one core, with 0, 1 and 5 pages open, the rig idle and cycles running.
+3. **CPU**: the daemon's user+system CPU (``/proc/PID/stat``), in % of one core, with 0, 1
+   and 5 pages open: the rig idle over ``--cpu-s`` seconds, and over ``--cycles`` whole
+   cycles run back to back (also as CPU seconds per cycle).
 
-    python bench/web_bench.py [--clicks 100] [--rounds 30] [--cpu-s 8] [--no-apart]
+    python bench/web_bench.py [--clicks 100] [--rounds 30] [--cpu-s 10] [--cycles 2]
+                              [--no-apart]
+
+Progress goes to stderr.
 
 Prints the load (``/proc/loadavg``) before and after. Ends by itself; SIGINT/SIGTERM end it
 at once (the browsers and the daemon are stopped). A press or round that fails (a refused
@@ -66,14 +72,27 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 
-#: Added to the page before its own script: the press's time and when ESTOPPED is shown.
+#: Added to the page before its own script: the press's time, when the pushed ESTOPPED
+#: arrived on the page's websocket and when the page shows it.
 PROBE = """
-window.__bench = {down: null, shown: null, frame: null};
+window.__bench = {down: null, received: null, shown: null, frame: null};
 addEventListener('pointerdown', (e) => {
   if (e.target && e.target.id === 'estop') {
-    window.__bench = {down: e.timeStamp, shown: null, frame: null};
+    performance.clearResourceTimings();
+    window.__bench = {down: e.timeStamp, received: null, shown: null, frame: null};
   }
 }, true);
+const RealWebSocket = window.WebSocket;
+window.WebSocket = function (url, protocols) {
+  const ws = new RealWebSocket(url, protocols);
+  ws.addEventListener('message', (m) => {
+    const b = window.__bench;
+    if (b.down !== null && b.received === null && typeof m.data === 'string'
+        && m.data.includes('"state": "ESTOPPED"')) b.received = performance.now();
+  });
+  return ws;
+};
+window.WebSocket.prototype = RealWebSocket.prototype;
 document.addEventListener('DOMContentLoaded', () => {
   const el = document.getElementById('state');
   new MutationObserver(() => {
@@ -117,26 +136,29 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def cpu_share(pid: int, seconds: float, sock: str | None = None) -> float:
-    """The daemon's CPU over ``seconds`` of wall time, in % of one core; with ``sock``,
-    cycles are started back to back over it meanwhile."""
+async def cpu_idle(pid: int, seconds: float) -> float:
+    """The daemon's CPU over ``seconds`` of wall time, rig idle, in % of one core."""
     c0, t0 = cpu_s(pid), time.monotonic()
-    if sock is None:
-        await asyncio.sleep(seconds)
-    else:
-        await cycles_for(sock, t0 + seconds)
+    await asyncio.sleep(seconds)
     return 100 * (cpu_s(pid) - c0) / (time.monotonic() - t0)
 
 
-async def cycles_for(sock: str, until: float) -> None:
+async def cpu_cycling(pid: int, sock: str, cycles: int) -> tuple[float, float]:
+    """``cycles`` whole cycles back to back: the daemon's CPU in % of one core over them,
+    and its CPU seconds per cycle (less swayed by the machine's load than the %)."""
+    c0, t0 = cpu_s(pid), time.monotonic()
     async with RigClient(sock) as c:
-        while time.monotonic() < until:
+        for _ in range(cycles):
             with contextlib.suppress(CommandError):
                 await c.call("start")
-            while time.monotonic() < until and (await c.call("status"))["state"] != "IDLE":
-                await asyncio.sleep(0.05)
-    async with RigClient(sock) as c:  # the last one ends before the next measure
-        await wait_state(c, {"IDLE"}, 60)
+            await asyncio.sleep(0.2)
+            await wait_state(c, {"IDLE", "FAULT"}, 120)
+            if (await c.call("status"))["state"] == "FAULT":
+                await reset(c, [])
+                await c.call("abort")
+                await wait_state(c, {"IDLE"}, 120)
+    used = cpu_s(pid) - c0
+    return 100 * used / (time.monotonic() - t0), used / cycles
 
 
 def pin(pid: int, cpus: set[int]) -> None:
@@ -185,7 +207,9 @@ async def presses(sock: str, page: Any, n: int) -> tuple[dict[str, list[float]],
     rng = random.Random(11)
     out: dict[str, list[float]] = {k: [] for k in (
         "press -> shown", "press -> next frame", "press -> latch", "latch -> shown",
-        "latch -> every device acked")}
+        "latch -> every device acked", "  press -> POST sent (page)",
+        "  POST sent -> latch", "  latch -> push received (page)",
+        "  push received -> shown (page)")}
     failed: list[str] = []
     off0, err0 = await page_clock(page)
     origin_s = await page.evaluate("performance.timeOrigin") / 1e3
@@ -201,6 +225,9 @@ async def presses(sock: str, page: Any, n: int) -> tuple[dict[str, list[float]],
             await asyncio.sleep(rng.uniform(0.3, 1.5))
             reply = await press(page, failed)
             b = await page.evaluate("window.__bench")
+            sent = await page.evaluate(
+                "performance.getEntriesByType('resource').filter("
+                "e => e.name.endsWith('/api/estop')).map(e => e.requestStart || e.fetchStart)")
             st = await c.call("status")
             latch = st["latched"]
             if reply is None or latch is None or latch["kind"] != "estop" or b["shown"] is None:
@@ -215,6 +242,12 @@ async def presses(sock: str, page: Any, n: int) -> tuple[dict[str, list[float]],
                 out["latch -> shown"].append(b["shown"] - latch_ms)
                 out["latch -> every device acked"].append(
                     (max(reply["t_ack"].values()) - latch["t"]) * 1e3)
+                if sent:
+                    out["  press -> POST sent (page)"].append(sent[0] - b["down"])
+                    out["  POST sent -> latch"].append(latch_ms - sent[0])
+                if b["received"] is not None:
+                    out["  latch -> push received (page)"].append(b["received"] - latch_ms)
+                    out["  push received -> shown (page)"].append(b["shown"] - b["received"])
             if (await reset(c, failed)).get("held"):
                 await c.call("abort")
     off1, err1 = await page_clock(page)
@@ -329,37 +362,47 @@ async def open_pages(browser: Any, url: str, n: int) -> list[Any]:
 Rows = list[tuple[str, list[float], list[float], str]]
 
 
-async def cpu_rows(pid: int, sock: str, seconds: float, pages: int,
-                   cpu: dict[int, tuple[float, float]]) -> None:
-    cpu[pages] = (await cpu_share(pid, seconds), await cpu_share(pid, seconds, sock))
+async def cpu_rows(pid: int, sock: str, args: argparse.Namespace, pages: int,
+                   cpu: dict[int, tuple[float, float, float]]) -> None:
+    note(f"CPU with {pages} pages")
+    cpu[pages] = (await cpu_idle(pid, args.cpu_s), *await cpu_cycling(pid, sock, args.cycles))
+
+
+def note(what: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')} load {load()}] {what}", file=sys.stderr, flush=True)
 
 
 async def run(args: argparse.Namespace, sock: str, url: str, pid: int) -> None:
     from playwright.async_api import async_playwright
 
     rows: Rows = []
-    cpu: dict[int, tuple[float, float]] = {}
+    cpu: dict[int, tuple[float, float, float]] = {}
     load0 = load()
     async with async_playwright() as pw:
         browser = await pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
+            note("shared, 0 pages")
             rows.append(("shared: socket estop, 0 pages", *await socket_rounds(
                 sock, url, args.rounds)))
-            await cpu_rows(pid, sock, args.cpu_s, 0, cpu)
+            await cpu_rows(pid, sock, args, 0, cpu)
             pages = await open_pages(browser, url, 1)
-            await cpu_rows(pid, sock, args.cpu_s, 1, cpu)
+            await cpu_rows(pid, sock, args, 1, cpu)
+            note("presses")
             figures, failed, clock = await presses(sock, pages[0], args.clicks)
             pages += await open_pages(browser, url, 4)
-            await cpu_rows(pid, sock, args.cpu_s, 5, cpu)
+            await cpu_rows(pid, sock, args, 5, cpu)
+            note("shared, 5 pages")
             rows.append(("shared: socket estop, 5 pages", *await socket_rounds(
                 sock, url, args.rounds)))
             for p in pages:
                 await p.close()
+            note("5 ws viewers")
             rows.append(("socket estop, 5 ws viewers, no browser", *await viewers_rounds(
                 sock, url, args.rounds)))
             if args.apart:
                 pin(pid, {0})
                 pin(os.getpid(), {0})
+                note("apart, 0 pages")
                 rows.append(("apart: socket estop, 0 pages", *await socket_rounds(
                     sock, url, args.rounds)))
                 pages = await open_pages(browser, url, 5)
@@ -367,6 +410,7 @@ async def run(args: argparse.Namespace, sock: str, url: str, pid: int) -> None:
                     if child != pid:
                         pin(child, {1})
                 await asyncio.sleep(2.0)
+                note("apart, 5 pages")
                 rows.append(("apart: socket estop, 5 pages", *await socket_rounds(
                     sock, url, args.rounds)))
         finally:
@@ -374,7 +418,7 @@ async def run(args: argparse.Namespace, sock: str, url: str, pid: int) -> None:
     report(args, rows, cpu, figures, failed, clock, load0)
 
 
-def report(args: argparse.Namespace, rows: Rows, cpu: dict[int, tuple[float, float]],
+def report(args: argparse.Namespace, rows: Rows, cpu: dict[int, tuple[float, float, float]],
            figures: dict[str, list[float]], failed: list[str],
            clock: tuple[float, float, float], load0: str) -> None:
     print(f"web bench: in-process mock devices, rendered frames, {os.cpu_count()} CPUs, "
@@ -399,8 +443,10 @@ def report(args: argparse.Namespace, rows: Rows, cpu: dict[int, tuple[float, flo
             ratio = statistics.median(b) / statistics.median(a)
             print(f"{where}: 5 pages / 0 pages: median x{ratio:.2f}, "
                   f"p99 x{pct(b, 99) / pct(a, 99):.2f}")
-    print(f"\n3. daemon CPU (% of one core, {args.cpu_s:.0f} s each): " + ", ".join(
-        f"{n} pages: idle {idle:.1f}, cycling {busy:.1f}" for n, (idle, busy) in cpu.items()))
+    print(f"\n3. daemon CPU, % of one core (idle rig over {args.cpu_s:.0f} s; cycling over "
+          f"{args.cycles} whole cycles, and CPU s per cycle)")
+    for n, (idle, busy, per) in cpu.items():
+        print(f"   {n} pages: idle {idle:5.2f} %   cycling {busy:5.1f} %  {per:6.2f} s/cycle")
     if failed:
         print(f"failed or refused presses/resets: {len(failed)} (e.g. {failed[:3]})")
 
@@ -418,7 +464,8 @@ def main() -> int:
                                  formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--clicks", type=int, default=100)
     ap.add_argument("--rounds", type=int, default=30)
-    ap.add_argument("--cpu-s", type=float, default=8.0)
+    ap.add_argument("--cpu-s", type=float, default=10.0)
+    ap.add_argument("--cycles", type=int, default=2, help="whole cycles per CPU figure")
     ap.add_argument("--no-apart", dest="apart", action="store_false",
                     help="skip the run with the daemon on CPU 0 and chromium on CPU 1")
     args = ap.parse_args()
