@@ -15,10 +15,11 @@ page's live view is its websocket (state, status and camera view pushed).
    page's clock through ``performance.timeOrigin`` and ``time.time() - time.monotonic()``
    (the offset of the page's clock from the wall clock is measured by round trips before
    and after the presses; its uncertainty, half the best round trip, is printed): press →
-   latch (the browser's input, its POST, aiohttp, the e-stop path), latch → shown (the
-   push), and the daemon's own latch → every device acked (the reply's ``t_ack``). Split
-   further on the page's clock: press → POST sent (Resource Timing's ``requestStart``),
-   POST sent → latch, latch → the push received on the page's websocket, received → shown.
+   latch (the browser's input, the message on the page's websocket, the e-stop path),
+   latch → shown (the push), and the daemon's own latch → every device acked (the reply's
+   ``t_ack``). Split further on the page's clock: press → sent (the page's
+   ``WebSocket.send``, or Resource Timing's ``requestStart`` of a POST while the websocket
+   is down), sent → latch, latch → the push received on the websocket, received → shown.
 2. **Socket e-stop, 0 vs 5 pages**: bench/estop_latency.py's rounds (line written → every
    device acked) with no page and with 5 pages open (the camera view streaming), in two
    placements: *shared* (nothing confined: chromium competes with the daemon for this
@@ -75,24 +76,36 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-backg
 #: Added to the page before its own script: the press's time, when the pushed ESTOPPED
 #: arrived on the page's websocket and when the page shows it.
 PROBE = """
-window.__bench = {down: null, received: null, shown: null, frame: null};
+const fresh = (down) => ({down: down, sent: null, received: null, shown: null, frame: null,
+                          reply: null});
+window.__bench = fresh(null);
 addEventListener('pointerdown', (e) => {
   if (e.target && e.target.id === 'estop') {
     performance.clearResourceTimings();
-    window.__bench = {down: e.timeStamp, received: null, shown: null, frame: null};
+    window.__bench = fresh(e.timeStamp);
   }
 }, true);
 const RealWebSocket = window.WebSocket;
+const realSend = RealWebSocket.prototype.send;
+RealWebSocket.prototype.send = function (data) {
+  const b = window.__bench;
+  if (b.down !== null && b.sent === null) b.sent = performance.now();
+  return realSend.call(this, data);
+};
 window.WebSocket = function (url, protocols) {
   const ws = new RealWebSocket(url, protocols);
   ws.addEventListener('message', (m) => {
     const b = window.__bench;
-    if (b.down !== null && b.received === null && typeof m.data === 'string'
-        && m.data.includes('"state": "ESTOPPED"')) b.received = performance.now();
+    if (b.down === null || typeof m.data !== 'string') return;
+    if (b.received === null && m.data.includes('"state": "ESTOPPED"')) {
+      b.received = performance.now();
+    }
+    if (m.data.startsWith('{"type": "estop"')) b.reply = JSON.parse(m.data);
   });
   return ws;
 };
 window.WebSocket.prototype = RealWebSocket.prototype;
+Object.assign(window.WebSocket, {CONNECTING: 0, OPEN: 1, CLOSING: 2, CLOSED: 3});
 document.addEventListener('DOMContentLoaded', () => {
   const el = document.getElementById('state');
   new MutationObserver(() => {
@@ -207,8 +220,8 @@ async def presses(sock: str, page: Any, n: int) -> tuple[dict[str, list[float]],
     rng = random.Random(11)
     out: dict[str, list[float]] = {k: [] for k in (
         "press -> shown", "press -> next frame", "press -> latch", "latch -> shown",
-        "latch -> every device acked", "  press -> POST sent (page)",
-        "  POST sent -> latch", "  latch -> push received (page)",
+        "latch -> every device acked", "  press -> sent (page)",
+        "  sent -> latch", "  latch -> push received (page)",
         "  push received -> shown (page)")}
     failed: list[str] = []
     off0, err0 = await page_clock(page)
@@ -225,12 +238,14 @@ async def presses(sock: str, page: Any, n: int) -> tuple[dict[str, list[float]],
             await asyncio.sleep(rng.uniform(0.3, 1.5))
             reply = await press(page, failed)
             b = await page.evaluate("window.__bench")
-            sent = await page.evaluate(
+            # sent on the websocket, or (while it is down) posted: Resource Timing has it
+            sent = [b["sent"]] if b["sent"] is not None else await page.evaluate(
                 "performance.getEntriesByType('resource').filter("
                 "e => e.name.endsWith('/api/estop')).map(e => e.requestStart || e.fetchStart)")
+            reply = b["reply"] or reply
             st = await c.call("status")
             latch = st["latched"]
-            if reply is None or latch is None or latch["kind"] != "estop" or b["shown"] is None:
+            if not reply or latch is None or latch["kind"] != "estop" or b["shown"] is None:
                 failed.append(f"not shown or not latched: {st['state']}")
             else:
                 wall = time.time() - time.monotonic()
@@ -243,8 +258,8 @@ async def presses(sock: str, page: Any, n: int) -> tuple[dict[str, list[float]],
                 out["latch -> every device acked"].append(
                     (max(reply["t_ack"].values()) - latch["t"]) * 1e3)
                 if sent:
-                    out["  press -> POST sent (page)"].append(sent[0] - b["down"])
-                    out["  POST sent -> latch"].append(latch_ms - sent[0])
+                    out["  press -> sent (page)"].append(sent[0] - b["down"])
+                    out["  sent -> latch"].append(latch_ms - sent[0])
                 if b["received"] is not None:
                     out["  latch -> push received (page)"].append(b["received"] - latch_ms)
                     out["  push received -> shown (page)"].append(b["shown"] - b["received"])
@@ -255,22 +270,31 @@ async def presses(sock: str, page: Any, n: int) -> tuple[dict[str, list[float]],
 
 
 async def press(page: Any, failed: list[str]) -> dict[str, Any] | None:
-    """Click E-STOP; the reply once the page shows ESTOPPED (and has drawn a frame after
-    it, where the headless page draws one within 2 s), None on a failure (counted)."""
+    """Click E-STOP; once the page shows ESTOPPED and has its reply (on the websocket, or
+    the POST's while that is down), ``{}`` (the reply is read from the probe) or the POST's
+    reply; None on a failure (counted). Waits up to 2 s for a frame drawn after it."""
+    got: list[Any] = []
+
+    def posted(r: Any) -> None:
+        if r.url.endswith("/api/estop"):
+            got.append(r)
+
+    page.on("response", posted)
     try:
-        async with page.expect_response(lambda r: r.url.endswith("/api/estop"),
-                                        timeout=10000) as info:
-            await page.click("#estop")
-        reply: dict[str, Any] = await (await info.value).json()
-        await page.wait_for_function("() => window.__bench.shown !== null", polling=20,
+        await page.click("#estop")
+        await page.wait_for_function("() => window.__bench.shown !== null && "
+                                     "window.__bench.reply !== null", polling=20,
                                      timeout=10000)
     except Exception as exc:  # a Playwright timeout or a closed page: counted, not fatal
-        failed.append(f"page: {type(exc).__name__}: {str(exc)[:60]}")
-        return None
+        if not got:
+            failed.append(f"page: {type(exc).__name__}: {str(exc)[:60]}")
+            return None
+    finally:
+        page.remove_listener("response", posted)
     with contextlib.suppress(Exception):  # no frame drawn: the row has fewer entries
         await page.wait_for_function("() => window.__bench.frame !== null", polling=20,
                                      timeout=2000)
-    return reply
+    return dict(await got[0].json()) if got else {}
 
 
 # -- the socket's e-stop and the daemon's own side --------------------------------------------

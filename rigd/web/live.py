@@ -13,7 +13,11 @@ Messages from the server (text frames are JSON with a ``type``):
 - ``{"type": "login", "login": bool, "controls": bool}``: at connect and when it changes;
 - ``{"type": "frame", "seq": N, "key": K}`` then one binary frame: the camera view's JPEG.
 
-The page sends nothing (what it sends is read and ignored, at most ``MAX_MSG_BYTES``).
+- ``{"type": "estop", …}``: the reply to the page's E-STOP sent on this websocket.
+
+The page sends only its E-STOP, ``{"cmd": "estop"}`` (:mod:`rigd.web.service`: the socket's
+path, no login, as ``POST /api/estop``); anything else is ignored (at most
+``MAX_MSG_BYTES``).
 
 Shared work: one ``status`` encode per push for every page; one JPEG per camera frame for
 every page (:class:`rigd.web.view.FrameEncoder`, off the loop), looked for at most
@@ -51,7 +55,7 @@ SETTLE_S = 0.02
 STATUS_PERIOD_S = 1.0
 #: Text messages waiting for one page before it is closed as too slow.
 BACKLOG = 64
-#: Largest message a page may send (it has nothing to say).
+#: Largest message a page may send (its E-STOP).
 MAX_MSG_BYTES = 1024
 
 

@@ -5,9 +5,10 @@ moment it sets), the status and the camera view are pushed; the history and plot
 reloaded when a cycle ends (and every 30 s). While the websocket is down (it reconnects
 after 0.5 s) the page polls instead: ``/api/status`` five times a second, ``/frame.jpg`` at
 most five times a second, the history every 2 s. The E-STOP button is in a bar fixed at the
-top, visible however the page is scrolled, and posts to ``/api/estop`` without a login on
-the press (``pointerdown``; a click without a press, from the keyboard, too); the page shows
-ESTOPPED from the push or the reply, whichever comes first.
+top, visible however the page is scrolled, and acts without a login on the press
+(``pointerdown``; a click without a press, from the keyboard, too): sent on the websocket
+(open already, so no connection is set up), or posted to ``/api/estop`` while it is down;
+the page shows ESTOPPED from the push or the reply, whichever comes first.
 """
 
 from __future__ import annotations
@@ -138,6 +139,7 @@ function connect() {
     else if (msg.type === 'login') showLogin(msg.login, msg.controls);
     else if (msg.type === 'frame') frame = msg;
     else if (msg.type === 'cycle') loadHistory();
+    else if (msg.type === 'estop') estopped(msg);
   };
   ws.onclose = () => { if (live === ws) live = null; document.body.dataset.live = 'no';
     setTimeout(connect, 500); };
@@ -187,11 +189,16 @@ let pressed = 0;
 async function estop(ev) {
   if (ev.type === 'pointerdown') pressed = ev.timeStamp;
   else if (pressed && ev.timeStamp - pressed < 2000) { pressed = 0; return; }
-  try {
-    const r = await post('/api/estop');
-    showState(r.state);
-    text($('message'), 'ESTOPPED (devices stopped in ' + r.stop_ms + ' ms)');
-  } catch (e) { text($('message'), 'estop failed: ' + e.message); }
+  if (live && live.readyState === WebSocket.OPEN) {
+    live.send('{"cmd": "estop"}');  // open already: nothing to connect (the reply is pushed)
+    return;
+  }
+  try { estopped(await post('/api/estop')); }
+  catch (e) { text($('message'), 'estop failed: ' + e.message); }
+}
+function estopped(r) {
+  showState(r.state);
+  text($('message'), 'ESTOPPED (devices stopped in ' + r.stop_ms + ' ms)');
 }
 $('estop').addEventListener('pointerdown', estop);
 $('estop').addEventListener('click', estop);

@@ -7,7 +7,8 @@ Served on ``bind``:``port`` (127.0.0.1:8380 by default). Endpoints:
   ``GET /frame.jpg[?after=KEY]`` (the camera view, :mod:`rigd.web.view`; 204 when
   the frame is still the one named by the ``X-Frame-Key`` given before), ``GET /metrics``;
 - ``GET /api/live``: a websocket pushing state events, the status and the camera view to
-  the page (:mod:`rigd.web.live`);
+  the page (:mod:`rigd.web.live`); the page sends its E-STOP on it (``{"cmd": "estop"}``,
+  answered by ``{"type": "estop", …}``: the reply of ``/api/estop``), no connection to set up;
 - ``POST /api/estop``: no login, the socket's e-stop path (``Host.estop_from``);
 - ``POST /api/login`` (``{"password": …}``), ``POST /api/logout``;
 - ``POST /api/command/start|abort|reset``: a live session and the page's own origin, then
@@ -30,9 +31,11 @@ from __future__ import annotations
 
 import asyncio
 import ipaddress
+import json
 import logging
 import ssl
 import time
+from collections.abc import Awaitable, Callable
 from typing import Any, ClassVar, Self
 
 from aiohttp import WSMsgType, web
@@ -290,12 +293,17 @@ class WebService(Service):
         writer = asyncio.create_task(serve_viewer(ws, viewer, self.s.write_timeout_s),
                                      name="web-viewer")
         try:
-            await _read_until_closed(ws, writer)
+            await _read_until_closed(ws, writer, lambda: self._ws_estop(request, viewer))
         finally:
             self.live.leave(viewer)
             writer.cancel()
             await ws.close()
         return ws
+
+    async def _ws_estop(self, request: web.Request, viewer: Viewer) -> None:
+        """The E-STOP sent on the page's websocket: the socket's path, as ``/api/estop``."""
+        reply = await self.host.estop_from(f"web page ({request.remote})")
+        viewer.send(dumps({"type": "estop", **reply}))
 
     async def metrics_text(self, request: web.Request) -> web.Response:
         """The Prometheus text format."""
@@ -369,19 +377,31 @@ def _same_origin(request: web.Request) -> bool:
     return origin.split("://", 1)[-1] == request.host
 
 
-async def _read_until_closed(ws: web.WebSocketResponse, writer: asyncio.Task[None]) -> None:
-    """Read (and ignore) what the page sends until it closes or the writer ends."""
-    reader = asyncio.ensure_future(_drain(ws))
+async def _read_until_closed(ws: web.WebSocketResponse, writer: asyncio.Task[None],
+                             estop: Callable[[], Awaitable[None]]) -> None:
+    """Read what the page sends until it closes or the writer ends: ``estop`` runs for
+    each ``{"cmd": "estop"}``, anything else is ignored."""
+    reader = asyncio.ensure_future(_read(ws, estop))
     try:
         await asyncio.wait({reader, writer}, return_when=asyncio.FIRST_COMPLETED)
     finally:
         reader.cancel()
 
 
-async def _drain(ws: web.WebSocketResponse) -> None:
+async def _read(ws: web.WebSocketResponse, estop: Callable[[], Awaitable[None]]) -> None:
     async for msg in ws:
         if msg.type in (WSMsgType.ERROR, WSMsgType.CLOSE):
             return
+        if msg.type == WSMsgType.TEXT and _is_estop(msg.data):
+            await estop()
+
+
+def _is_estop(text: str) -> bool:
+    try:
+        data = json.loads(text)
+    except ValueError:
+        return False
+    return isinstance(data, dict) and data.get("cmd") == "estop"
 
 
 def _json(data: Any, status: int = 200) -> web.Response:

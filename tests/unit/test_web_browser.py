@@ -144,15 +144,23 @@ async def test_the_page_in_chromium(browser: Any, tmp_path: Path) -> None:
             assert (out / f"{name}.png").stat().st_size > 1000
 
 
-#: Counts the page's POSTs (window.__posts), installed before the page's own script.
+#: Records what the page sends (window.__sent: POSTs by path, websocket messages as
+#: "ws MESSAGE"), installed before the page's own script.
 COUNT_POSTS = """
-window.__posts = [];
+window.__sent = [];
 const realFetch = window.fetch;
 window.fetch = (url, opts) => {
-  if (opts && opts.method === 'POST') window.__posts.push(String(url));
+  if (opts && opts.method === 'POST') window.__sent.push(String(url));
   return realFetch(url, opts);
 };
+const realSend = WebSocket.prototype.send;
+WebSocket.prototype.send = function (data) {
+  window.__sent.push('ws ' + data);
+  return realSend.call(this, data);
+};
 """
+ESTOP_SENT = 'ws {"cmd": "estop"}'
+
 
 
 async def test_the_latch_is_pushed_to_the_page_without_a_poll(browser: Any,
@@ -196,7 +204,7 @@ async def test_the_latch_is_pushed_to_the_page_without_a_poll(browser: Any,
         latch = h.d.safety.latch
         assert latch is not None and "web page" in latch.reason
         await page.mouse.up()
-        assert await page.evaluate("window.__posts") == ["/api/estop"]
+        assert await page.evaluate("window.__sent") == [ESTOP_SENT]  # on the open websocket
         await h.cmd("reset")
         await h.cmd("abort")
         await shown(page, "IDLE", 60000)
@@ -208,5 +216,5 @@ async def test_the_latch_is_pushed_to_the_page_without_a_poll(browser: Any,
         await page.focus("#estop")
         await page.keyboard.press("Enter")
         await shown(page, "ESTOPPED")
-        assert await page.evaluate("window.__posts") == ["/api/estop"] * 2
+        assert await page.evaluate("window.__sent") == [ESTOP_SENT] * 2
         assert not polled, polled

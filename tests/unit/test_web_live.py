@@ -62,6 +62,25 @@ async def test_the_latch_is_pushed_at_once(tmp_path: Path) -> None:
             assert st["status"]["latched"]["kind"] == "estop"
 
 
+async def test_the_estop_sent_on_the_websocket(tmp_path: Path) -> None:
+    async with running(cfgmod.parse(web_data(tmp_path), "w.toml"), Web) as h:
+        url = await h.serving()
+        async with aiohttp.ClientSession() as http, http.ws_connect(url + "/api/live") as ws:
+            seen: list[dict[str, Any]] = []
+            await texts_until(ws, lambda m: m["type"] == "status", seen)
+            await ws.send_str('{"cmd": "status"}')  # not an e-stop: ignored
+            await ws.send_str("not json")
+            await h.start_and_pause("APPROACH")
+            h.resume.set()
+            assert h.d.safety.latch is None
+            await ws.send_str('{"cmd": "estop"}')
+            reply = await texts_until(ws, lambda m: m["type"] == "estop", seen)
+            assert reply["state"] == "ESTOPPED" and reply["t_ack"]
+        latch = h.d.safety.latch
+        assert latch is not None and latch.kind == "estop"
+        assert latch.reason.startswith("estop from web page (127.0.0.1")
+
+
 async def test_one_jpeg_per_frame_for_every_page(tmp_path: Path) -> None:
     async with running(cfgmod.parse(web_data(tmp_path), "w.toml"), Web) as h:
         url = await h.serving()
