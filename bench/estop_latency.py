@@ -13,6 +13,11 @@ the daemon and the bench share) minus the time it wrote the line. Then ``reset``
 ``abort`` bring the rig home for the next round. Prints p50/p99/max.
 
     python bench/estop_latency.py [--rounds 200] [--flooders 20] [--drivers [--sim-process]]
+                                  [--trace]
+
+``--trace`` runs the instrumented daemon (bench/estop_trace.py) and prints, per device, where
+each stop's time went: socket read, fan-out, the line's thread waking, the first byte on the
+wire, the reply, the loop taking the acknowledgement.
 
 Ends by itself; SIGINT/SIGTERM end it at once (the daemon and the simulator are stopped).
 """
@@ -33,6 +38,7 @@ import tempfile
 import time
 import tomllib
 from pathlib import Path
+from typing import Any
 
 from rigd import config as cfgmod
 from rigd.client import RigClient
@@ -40,7 +46,7 @@ from rigd.errors import CommandError
 from rigd.mocks.sim import with_mock_devices
 
 
-def bench_config(tmp: Path, drivers: bool) -> Path:
+def bench_config(tmp: Path, drivers: bool, realtime: int) -> Path:
     data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
     # the embedded sim (rendered frames, the real localiser, IK), a little faster; the devices
     # are in-process mocks, or with --drivers the real drivers on their emulators
@@ -50,17 +56,21 @@ def bench_config(tmp: Path, drivers: bool) -> Path:
     if not drivers:
         data = with_mock_devices(data)
     data["daemon"]["log_level"] = "error"
+    data["daemon"]["realtime_priority"] = realtime
     path = tmp / "bench.toml"
     path.write_text(cfgmod.dump_toml(data))
     return path
 
 
 def start_daemon(tmp: Path, cfg: Path, children: list[subprocess.Popen[bytes]],
-                 extra: list[str] | None = None) -> str:
+                 extra: list[str] | None = None, trace: Path | None = None) -> str:
     """Start ``rigd run`` on ``cfg`` in ``tmp`` (appended to ``children``) and wait up to 60 s
-    for its socket; returns the socket path. SystemExit if the daemon does not come up."""
+    for its socket; returns the socket path. SystemExit if the daemon does not come up.
+    ``trace``: the instrumented daemon (bench/estop_trace.py) appending to that file."""
     sock = str(tmp / "rigd.sock")
-    proc = subprocess.Popen([sys.executable, "-m", "rigd.cli", "run", "--config", str(cfg),
+    entry = ([str(Path(__file__).with_name("estop_trace.py")), str(trace)] if trace else
+             ["-m", "rigd.cli"])
+    proc = subprocess.Popen([sys.executable, *entry, "run", "--config", str(cfg),
                              "--socket", sock, "--state-dir", str(tmp),
                              "--log-level", "error", *(extra or [])])
     children.append(proc)
@@ -100,8 +110,11 @@ async def wait_state(c: RigClient, states: set[str], timeout: float = 20.0) -> s
     raise TimeoutError(f"state not in {states}")
 
 
-async def rounds(sock: str, n: int
+async def rounds(sock: str, n: int, trace: Path | None = None,
+                 traced: list[tuple[float, dict[str, Any]]] | None = None
                  ) -> tuple[list[float], list[float], dict[str, int], dict[str, list[float]]]:
+    """Run ``n`` rounds; with ``trace``, each e-stop's trace record is appended to ``traced``
+    beside the time the bench wrote the line."""
     rng = random.Random(7)
     e2e: list[float] = []
     inside: list[float] = []
@@ -142,6 +155,9 @@ async def rounds(sock: str, n: int
             for name, t_ack in acks.items():
                 per_device.setdefault(name, []).append((t_ack - t_write) * 1e3)
             inside.append(reply["result"]["stop_ms"])
+            if trace is not None and traced is not None:
+                traced.append((t_write, json.loads(trace.read_text().splitlines()[-1])))
+                traced[-1][1]["t_read"] = time.monotonic()
             if (await reset(c, refused)).get("held"):
                 await c.call("abort")
     writer.close()
@@ -162,17 +178,76 @@ async def reset(c: RigClient, refused: list[str]) -> dict[str, object]:
     raise SystemExit(f"reset refused 50 times: {refused[-1]}")
 
 
+#: The stages of one device's stop in a trace, in order (bench/estop_trace.py).
+STAGES = ("written -> line parsed", "parsed -> fan-out", "fan-out -> turn asked",
+          "asked -> line thread runs / hold granted", "runs -> first byte written",
+          "first byte -> job done (wire, reply)", "job done -> ack on loop",
+          "fan-out -> ack (no line)", "last ack -> reply read",
+          "runs -> job done (nothing written)")
+
+
+def stages(traced: list[tuple[float, dict[str, Any]]]) -> dict[str, dict[str, list[float]]]:
+    """Per device, per stage of :data:`STAGES`, the times (ms) over the traced e-stops."""
+    out: dict[str, dict[str, list[float]]] = {}
+    for t_write, tr in traced:
+        acks: dict[str, float] = tr["t_ack"]
+        for dev, ack in acks.items():
+            st = out.setdefault(dev, {})
+
+            def put(name: str, dt: float, st: dict[str, list[float]] = st) -> None:
+                st.setdefault(name, []).append(dt * 1e3)
+
+            put(STAGES[0], tr["t_line"] - t_write)
+            put(STAGES[1], tr["t_fan"] - tr["t_line"])
+            line = tr["owners"].get(dev)
+            recs = [r for r in tr["lines"] if r["device"] == dev] or \
+                [r for r in tr["lines"] if r["line"] == line]  # a shared stop turn
+            if not recs or recs[0]["start"] is None:
+                put(STAGES[7], ack - tr["t_fan"])
+            else:
+                r = recs[0]
+                end = min(r["end"] or ack, ack)  # a stop the tick took: acked before the job
+                # the stop's bytes: written by its job, or by the tick that took the stop
+                t0 = r["start"] if end >= r["start"] else tr["t_fan"]
+                tx = [t for port, t, _ in tr["tx"] if port in r["line"] and t0 <= t <= end]
+                put(STAGES[2], r["asked"] - tr["t_fan"])
+                put(STAGES[3], r["start"] - r["asked"])
+                if tx:
+                    put(STAGES[4], min(tx) - r["start"])
+                    put(STAGES[5], end - min(tx))
+                else:
+                    put(STAGES[9], end - r["start"])
+                put(STAGES[6], ack - end)
+            put(STAGES[8], tr["t_read"] - max(acks.values()))
+    return out
+
+
+def print_stages(traced: list[tuple[float, dict[str, Any]]]) -> None:
+    """The per-stage breakdown, p50/p99/max (ms) per device."""
+    print(f"per-stage breakdown over {len(traced)} traced e-stops (ms; p50 / p99 / max):")
+    for dev, st in sorted(stages(traced).items()):
+        print(f"  {dev}")
+        for name in (*STAGES[:4], STAGES[9], *STAGES[4:9]):
+            xs = st.get(name)
+            if xs:
+                print(f"    {name:<42} {statistics.median(xs):7.3f} {pct(xs, 99):7.3f} "
+                      f"{max(xs):7.3f}")
+
+
 def pct(xs: list[float], p: float) -> float:
     s = sorted(xs)
     k = min(len(s) - 1, max(0, round(p / 100 * (len(s) - 1))))
     return s[k]
 
 
-def start_sim(tmp: Path, cfg: Path, children: list[subprocess.Popen[bytes]]) -> list[str]:
-    """Start ``rigd sim`` on ``cfg``; the daemon's extra arguments once it serves."""
+def start_sim(tmp: Path, cfg: Path, children: list[subprocess.Popen[bytes]],
+              realtime: int) -> list[str]:
+    """Start ``rigd sim --realtime realtime`` on ``cfg``; the daemon's extra arguments once it
+    serves."""
     endpoints = tmp / "sim-endpoints.json"
     proc = subprocess.Popen([sys.executable, "-m", "rigd.cli", "sim", "--config", str(cfg),
-                             "--endpoints", str(endpoints)], stdout=subprocess.DEVNULL)
+                             "--endpoints", str(endpoints), "--realtime", str(realtime)],
+                            stdout=subprocess.DEVNULL)
     children.append(proc)
     for _ in range(1200):
         if endpoints.exists() or proc.poll() is not None:
@@ -184,11 +259,14 @@ def start_sim(tmp: Path, cfg: Path, children: list[subprocess.Popen[bytes]]) -> 
 
 
 def run_bench(tmp: Path, cfg: Path, args: argparse.Namespace,
-              children: list[subprocess.Popen[bytes]]
+              children: list[subprocess.Popen[bytes]],
+              traced: list[tuple[float, dict[str, Any]]], realtime: int
               ) -> tuple[list[float], list[float], dict[str, int], dict[str, list[float]], float]:
-    """Start the daemon (and the simulator), the flooders, and run the rounds."""
-    extra = start_sim(tmp, cfg, children) if args.sim_process else []
-    sock = start_daemon(tmp, cfg, children, extra)
+    """Start the daemon (and the simulator), the flooders, and run the rounds (with
+    ``--trace``, each e-stop's stages are appended to ``traced``)."""
+    extra = start_sim(tmp, cfg, children, realtime) if args.sim_process else []
+    trace = tmp / "estop-trace.jsonl" if args.trace else None
+    sock = start_daemon(tmp, cfg, children, extra, trace)
     stop_at = time.monotonic() + 3600
     ctx = mp.get_context("spawn")
     per = [args.flooders // 2, args.flooders - args.flooders // 2]
@@ -199,11 +277,53 @@ def run_bench(tmp: Path, cfg: Path, args: argparse.Namespace,
     try:
         time.sleep(1.0)
         t0 = time.monotonic()
-        e2e, inside, where, per_device = asyncio.run(rounds(sock, args.rounds))
+        e2e, inside, where, per_device = asyncio.run(rounds(sock, args.rounds, trace, traced))
         return e2e, inside, where, per_device, time.monotonic() - t0
     finally:
         for p in floods:
             p.terminate()
+
+
+def one_mode(args: argparse.Namespace, prio: int) -> dict[str, list[float]] | None:
+    """Run the bench with ``[daemon] realtime_priority = prio`` (and ``rigd sim --realtime
+    prio``), print its figures; per measure the latencies (ms). None when interrupted."""
+    children: list[subprocess.Popen[bytes]] = []
+    with tempfile.TemporaryDirectory(prefix="rigd-bench-") as tmpd:
+        tmp = Path(tmpd)
+        try:
+            cfg = bench_config(tmp, args.drivers, prio)
+            traced: list[tuple[float, dict[str, Any]]] = []
+            e2e, inside, where, per_device, wall = run_bench(tmp, cfg, args, children, traced,
+                                                             prio)
+        except KeyboardInterrupt:
+            return None
+        finally:
+            for proc in reversed(children):  # the daemon first, then the simulator
+                proc.terminate()
+                try:
+                    proc.wait(10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+    kind = ("real drivers on emulators in a rigd sim process" if args.sim_process else
+            "real drivers on in-process emulators" if args.drivers else "in-process mock devices")
+    rt = (f"realtime_priority {prio} (SCHED_FIFO: line threads, CAN reader"
+          + (", event loop; rigd sim --realtime " + str(prio) if args.sim_process else "")
+          + ")") if prio else "realtime off"
+    print(f"e-stop latency, {kind}, {rt}, {len(e2e)} of {args.rounds} rounds measured, "
+          f"{args.flooders} clients flooding status, {wall:.0f} s, {os.cpu_count()} CPUs, "
+          f"load {os.getloadavg()[0]:.2f}")
+    print("states hit: " + ", ".join(f"{k} {v}" for k, v in sorted(where.items())))
+    print(f"{'measure':<44} {'p50':>8} {'p99':>8} {'max':>8}")
+    rows = {"every device": e2e, "estop read -> reply sent": inside,
+            **{name: xs for name, xs in sorted(per_device.items())}}
+    for name, xs in rows.items():
+        label = ("line written -> every device acked (ms)" if name == "every device" else
+                 "estop read -> reply sent (ms)" if name == "estop read -> reply sent" else
+                 f"  line written -> {name} acked (ms)")
+        print(f"{label:<44} {statistics.median(xs):8.3f} {pct(xs, 99):8.3f} {max(xs):8.3f}")
+    if traced:
+        print_stages(traced)
+    return rows
 
 
 def main() -> int:
@@ -214,38 +334,36 @@ def main() -> int:
                     help="every device through its real driver on its emulator")
     ap.add_argument("--sim-process", action="store_true",
                     help="with --drivers: the emulators in a rigd sim process of their own")
+    ap.add_argument("--trace", action="store_true",
+                    help="the instrumented daemon (bench/estop_trace.py): print where the "
+                         "time of each device's stop goes, stage by stage")
+    ap.add_argument("--realtime", type=int, default=None, metavar="N",
+                    help="[daemon] realtime_priority (and rigd sim --realtime) N; 0 = off "
+                         "(default: the config's default)")
+    ap.add_argument("--compare-realtime", action="store_true",
+                    help="run twice in this process, realtime off then on (--realtime N or "
+                         "the default), and print the ratios")
     args = ap.parse_args()
     if args.sim_process and not args.drivers:
         ap.error("--sim-process needs --drivers")
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(130))
-    children: list[subprocess.Popen[bytes]] = []
-    with tempfile.TemporaryDirectory(prefix="rigd-bench-") as tmpd:
-        tmp = Path(tmpd)
-        try:
-            cfg = bench_config(tmp, args.drivers)
-            e2e, inside, where, per_device, wall = run_bench(tmp, cfg, args, children)
-        except KeyboardInterrupt:
+    prio = cfgmod.DaemonSettings().realtime_priority if args.realtime is None else args.realtime
+    modes = [0, prio] if args.compare_realtime else [prio]
+    results = []
+    for m in modes:
+        rows = one_mode(args, m)
+        if rows is None:
             return 130
-        finally:
-            for proc in reversed(children):  # the daemon first, then the simulator
-                proc.terminate()
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-    kind = ("real drivers on emulators in a rigd sim process" if args.sim_process else
-            "real drivers on in-process emulators" if args.drivers else "in-process mock devices")
-    print(f"e-stop latency, {kind}, {len(e2e)} of {args.rounds} rounds measured, "
-          f"{args.flooders} clients flooding "
-          f"status, {wall:.0f} s, {os.cpu_count()} CPUs")
-    print("states hit: " + ", ".join(f"{k} {v}" for k, v in sorted(where.items())))
-    print(f"{'measure':<44} {'p50':>8} {'p99':>8} {'max':>8}")
-    for name, xs in [("line written -> every device acked (ms)", e2e),
-                     ("estop read -> reply sent (ms)", inside)]:
-        print(f"{name:<44} {statistics.median(xs):8.3f} {pct(xs, 99):8.3f} {max(xs):8.3f}")
-    for name, xs in sorted(per_device.items()):
-        label = f"  line written -> {name} acked (ms)"
-        print(f"{label:<44} {statistics.median(xs):8.3f} {pct(xs, 99):8.3f} {max(xs):8.3f}")
+        results.append(rows)
+    if len(results) == 2:
+        print(f"ratios, realtime {prio} / off (p50, p99, max; below 1: faster with it)")
+        for name, xs in results[1].items():
+            base = results[0].get(name)
+            if base:
+                r = [a / b if b else float("nan") for a, b in
+                     ((statistics.median(xs), statistics.median(base)),
+                      (pct(xs, 99), pct(base, 99)), (max(xs), max(base)))]
+                print(f"  {name:<42} {r[0]:8.2f} {r[1]:8.2f} {r[2]:8.2f}")
     return 0
 
 

@@ -63,6 +63,7 @@ from canopen.sdo import SdoAbortedError, SdoCommunicationError
 from pydantic import Field, model_validator
 
 from rigd import devices as dev
+from rigd.drivers import realtime
 from rigd.drivers.canopen_tables import describe_error
 from rigd.drivers.line import Line
 from rigd.errors import DeviceError, DeviceFault, DeviceTimeout, Disconnected
@@ -828,10 +829,16 @@ class _ReaderErrors(can.Listener):
         self.device = device
         self.framing_errors = 0
         self.failing: str | None = None
+        self.promoted = False
 
     def on_message_received(self, msg: can.Message) -> None:
-        """The bus works again (frames go to canopen's own listener)."""
+        """The bus works again (frames go to canopen's own listener). The first frame puts
+        the reader thread — it blocks on the bus, and brings every stop's statusword — on the
+        real-time policy when configured (rigd.drivers.realtime)."""
         self.failing = None
+        if not self.promoted:
+            self.promoted = True
+            realtime.promote(f"{self.device}: CAN reader")
 
     def on_error(self, exc: Exception) -> None:
         """Count a framing error; record a port error and slow the retries down."""

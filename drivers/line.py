@@ -60,6 +60,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
 from typing import TypeVar
 
+from rigd.drivers import realtime
 from rigd.errors import DeviceTimeout, Disconnected
 
 LOG = logging.getLogger(__name__)
@@ -291,6 +292,9 @@ class Line:
         self._thread.start()
 
     def _work(self) -> None:
+        # The worker blocks on the queue and on the wire: it may run real-time
+        # ([daemon] realtime_priority), so a stop's turn is not queued behind the CPU's others.
+        realtime.promote(f"line {self.name}")
         while self._closed is None:
             wait = self._periodic_due()
             try:

@@ -33,9 +33,11 @@ log = logging.getLogger("rigd.sim")
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 
-async def serve(config_path: str, endpoints_path: str, stop: asyncio.Event | None = None
-                ) -> int:
+async def serve(config_path: str, endpoints_path: str, stop: asyncio.Event | None = None,
+                realtime_priority: int | None = None) -> int:
     """Run the simulated station until SIGTERM/SIGINT (or ``stop``); returns the exit code.
+    ``realtime_priority``: see :func:`_realtime` (None: the config's ``[daemon]
+    realtime_priority``).
 
     Raises ConfigError (the config has no ``[sim]`` table or is invalid), RigError/OSError
     (an emulator could not start)."""
@@ -52,6 +54,10 @@ async def serve(config_path: str, endpoints_path: str, stop: asyncio.Event | Non
     # switch interval a reply to the daemon could wait up to 5 ms per hand-over; the daemon's
     # own interval applies here as in ``rigd run``.
     sys.setswitchinterval(cfg.daemon.gil_switch_interval_s)
+    if realtime_priority is None:
+        _realtime(cfg.daemon.realtime_priority, "[daemon] realtime_priority")
+    else:
+        _realtime(realtime_priority, "rigd sim --realtime")
     stop = stop or asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -81,6 +87,17 @@ async def serve(config_path: str, endpoints_path: str, stop: asyncio.Event | Non
         shutil.rmtree(folder, ignore_errors=True)
 
 
+def _realtime(priority: int, setting: str) -> None:
+    """Put this process on SCHED_FIFO ``priority`` (0: off) before the emulators start, their
+    threads inheriting it: ``rigd sim`` stands in for the station's devices, which answer on
+    CPUs of their own, not behind the daemon's host's load. Every thread here waits on a pty,
+    a socket or a timer (no busy loop). Not permitted: one warning, and it runs without."""
+    from rigd.drivers import realtime
+
+    realtime.configure(priority, setting)
+    realtime.promote("rigd sim", inherit=True)
+
+
 def _remove_if_ours(path: str) -> None:
     """Remove the endpoints file unless another ``rigd sim`` has written it since."""
     try:
@@ -100,6 +117,9 @@ def sim_main(argv: Sequence[str]) -> int:
     p.add_argument("--config", help="simulation config (default: the embedded sim.toml)")
     p.add_argument("--endpoints", default="rigd-sim-endpoints.json",
                    help="where to write the endpoints file (default ./rigd-sim-endpoints.json)")
+    p.add_argument("--realtime", type=int, metavar="N", choices=range(100),
+                   help="run the emulators on SCHED_FIFO priority N, 0 = off (default: the "
+                   "config's [daemon] realtime_priority)")
     p.add_argument("--log-level", default="warning",
                    choices=["debug", "info", "warning", "error"])
     args = parse_sub_args(p, argv, sys.stderr)
@@ -110,7 +130,7 @@ def sim_main(argv: Sequence[str]) -> int:
 
     config = args.config or str(cfgmod.embedded_path("sim.toml"))
     try:
-        return asyncio.run(serve(config, args.endpoints))
+        return asyncio.run(serve(config, args.endpoints, realtime_priority=args.realtime))
     except ConfigError as exc:
         print(f"rigd sim: invalid config:\n{exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -28,6 +28,7 @@ from pydantic import BaseModel, Field, ValidationError, field_validator
 
 from rigd import devices as dev
 from rigd.cycle import CycleSettings, Profile
+from rigd.drivers import realtime
 from rigd.errors import BackendUnavailable, ConfigError
 from rigd.server import ServerSettings
 from rigd.settings import Settings, dump_toml, read_text  # noqa: F401 (dump_toml: API)
@@ -74,6 +75,10 @@ class DaemonSettings(_Model):
     gil_switch_interval_s: float = Field(default=0.0005, ge=0.0001, le=0.05)
     #: Bound on a whole shutdown (stop every device, close).
     shutdown_timeout_s: float = Field(default=5.0, gt=0, le=60)
+    #: SCHED_FIFO priority of the threads on the stop path (the buses' line threads, the CAN
+    #: reader, the event loop when the world is not simulated in it); 0 = off. Needs
+    #: CAP_SYS_NICE or LimitRTPRIO (else one warning, and it runs without). rigd.drivers.realtime.
+    realtime_priority: int = Field(default=realtime.DEFAULT_PRIORITY, ge=0, le=99)
 
     @field_validator("socket_mode")
     @classmethod

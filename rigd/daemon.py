@@ -27,6 +27,7 @@ from rigd import __version__, journald
 from rigd import devices as dev
 from rigd.config import Config
 from rigd.cycle import IDLE, STATES, Cycle, EventBus, Truth
+from rigd.drivers import realtime
 from rigd.errors import CommandError, DeviceError, JournalError, RigError
 from rigd.journal import Journal
 from rigd.profiles import load_profile
@@ -106,6 +107,8 @@ class Daemon:
         self.loop_lag_s = 0.0
         self._emulators: Any = None
         self._status_cache: tuple[int, float, bytes] | None = None
+        #: The event loop's thread runs real-time (``_realtime``); back to normal at the end.
+        self._rt_loop = False
         #: The optional services (rigd.services) and their supervising tasks.
         self.services: list[Service] = []
         self._service_tasks: list[asyncio.Task[None]] = []
@@ -421,6 +424,7 @@ class Daemon:
         # Driver threads (one per bus) wait on I/O and then need the GIL back; the default
         # 5 ms switch interval would add up to 5 ms per hand-over while the loop is busy.
         sys.setswitchinterval(self.config.daemon.gil_switch_interval_s)
+        self._realtime()
         _raise_fd_limit()
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError, RuntimeError):
@@ -462,6 +466,15 @@ class Daemon:
                 await control
         finally:
             await self._shutdown()
+
+    def _realtime(self) -> None:
+        """``[daemon] realtime_priority``: the line threads (as they start), the CAN reader and
+        this event loop on SCHED_FIFO (rigd.drivers.realtime). Not the loop when it also runs
+        the simulated world (a ``[sim]`` table without ``rigd sim``): that loop computes, and a
+        computing real-time thread starves the machine. Never refuses to start for it."""
+        realtime.configure(self.config.daemon.realtime_priority)
+        if self.sim_endpoints is not None or self.config.sim is None:
+            self._rt_loop = realtime.promote("the event loop")
 
     def _start_services(self) -> None:
         """Build every configured service and run each under :func:`supervise`."""
@@ -531,6 +544,8 @@ class Daemon:
                       self.config.daemon.shutdown_timeout_s)
         finally:
             await self.journal.close()
+            if self._rt_loop:  # the thread may outlive the daemon (a test, rigd demo)
+                realtime.demote()
             log.info("stopped")
             journald.set_context(None)
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import json
+import os
 import sys
 from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any
@@ -14,6 +15,7 @@ import can
 import pytest
 
 from rigd import devices as dev
+from rigd.drivers import realtime
 from rigd.drivers.canopen402 import (
     Canopen402Axis,
     Canopen402Settings,
@@ -691,3 +693,26 @@ async def test_stop_goes_ahead_of_queued_sdo_jobs(emu: tuple[World, Canopen402Em
     order = [x for x in _cob_order(frames, 5) if x in ("sdo", "cw 0x0002")]
     assert order[:2] == ["sdo", "cw 0x0002"], order  # only the read on the wire went first
     assert order.count("sdo") == 4
+
+
+async def test_realtime_puts_the_node_line_and_can_reader_on_fifo(
+        emu: tuple[World, Canopen402Emulator]) -> None:
+    """``[daemon] realtime_priority``: the node's line thread and python-can's reader thread
+    (it brings the statusword every stop waits for) run SCHED_FIFO, read back from the kernel.
+    Needs SCHED_FIFO permission (root or LimitRTPRIO)."""
+    _world, e = emu
+    realtime.configure(4)
+    try:
+        async with Canopen402Axis("linear", axis_settings(e)) as a:
+            await a.stop(dev.StopCategory.CONTROLLED_HOLD)  # a turn on the node's line
+            if realtime.refused():
+                pytest.skip(f"SCHED_FIFO not permitted here: {realtime.refused()}")
+            live = {int(t) for t in os.listdir("/proc/self/task")}
+            mine = {tid: what for tid, what in realtime.promoted.items() if tid in live and
+                    (what == "linear: CAN reader" or what.startswith("line virtual:"))}
+            assert sorted(w.split(":")[0] for w in mine.values()) == ["line virtual",
+                                                                     "linear"], mine
+            for tid in mine:
+                assert realtime.policy_of(tid) == (os.SCHED_FIFO, 4)
+    finally:
+        realtime.configure(0)

@@ -30,13 +30,13 @@ SIM_READY_S = 90.0
 class SimProc:
     """A private ``rigd sim`` subprocess."""
 
-    def __init__(self, config: Path, folder: Path) -> None:
+    def __init__(self, config: Path, folder: Path, extra: tuple[str, ...] = ()) -> None:
         self.endpoints = folder / "sim-endpoints.json"
         self.log_path = folder / "sim.log"
         with open(self.log_path, "ab") as log:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "rigd.cli", "sim", "--config", str(config),
-                 "--endpoints", str(self.endpoints)],
+                 "--endpoints", str(self.endpoints), *extra],
                 stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=log)
 
     def wait_ready(self) -> dict[str, Any]:
@@ -66,14 +66,49 @@ def sim_proc(short_tmp: Path) -> Iterator[Any]:
     """``sim_proc(config)``: a started ``rigd sim`` (stopped at teardown)."""
     procs: list[SimProc] = []
 
-    def start(config: Path) -> SimProc:
-        p = SimProc(config, short_tmp)
+    def start(config: Path, *extra: str) -> SimProc:
+        p = SimProc(config, short_tmp, extra)
         procs.append(p)
         return p
 
     yield start
     for p in procs:
         p.stop()
+
+
+def _policies(pid: int) -> dict[str, tuple[int, int]]:
+    """Thread name -> (policy, priority) of every thread of process ``pid``."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        name = (task / "comm").read_text().strip()
+        tid = int(task.name)
+        out[f"{name} ({tid})"] = (os.sched_getscheduler(tid) & ~os.SCHED_RESET_ON_FORK,
+                                  os.sched_getparam(tid).sched_priority)
+    return out
+
+
+def test_realtime_option_puts_every_emulator_thread_on_fifo(sim_proc: Any,
+                                                            make_config: Any) -> None:
+    """``rigd sim --realtime 3``: the emulators (their threads and the loop with the Modbus
+    servers) answer on SCHED_FIFO 3, as hardware would on its own CPUs; ``--realtime 0``
+    leaves them on the normal policy. Needs SCHED_FIFO permission (root or LimitRTPRIO)."""
+    cfg = make_config()
+    rt = sim_proc(cfg, "--realtime", "3")
+    rt.wait_ready()
+    pol = _policies(rt.proc.pid)
+    if "refused" in rt.log():
+        pytest.skip("SCHED_FIFO not permitted here")
+    fifo = [name for name, p in pol.items() if p == (os.SCHED_FIFO, 3)]
+    # the loop (the Modbus servers) and the threads the emulators started (Dynamixel pty,
+    # CANopen node, CAN pty transport); threads that libraries started at import (numpy's
+    # BLAS pool, which spins) stay normal
+    assert f"python ({rt.proc.pid})" in fifo, pol
+    assert len(fifo) >= 4, pol
+    assert all(p in ((os.SCHED_FIFO, 3), (os.SCHED_OTHER, 0)) for p in pol.values()), pol
+    rt.stop()
+    off = sim_proc(cfg, "--realtime", "0")
+    off.wait_ready()
+    assert all(p == (os.SCHED_OTHER, 0) for p in _policies(off.proc.pid).values())
 
 
 def _alive(pid: int) -> bool:
