@@ -23,7 +23,12 @@ The process runs with the daemon's thread switch interval (``[daemon] gil_switch
 0.5 ms by default; Python's own is 5 ms), as the driver runs in ``rigd run``: the bus thread and
 the event loop take turns on the GIL as they do there.
 
-Run: ``python bench/dynamixel_bus.py [--seconds 3] [--rounds 3] [--no-fast] [--no-naive]``: the
+- ``driver, fast, SCHED_FIFO N`` (``--realtime N``, default 10; 0 leaves it out): the fast loop
+  with the bus thread, the bench's event loop and the emulator's process on SCHED_FIFO N, as
+  ``[daemon] realtime_priority`` and ``rigd sim --realtime`` run them.
+
+Run: ``python bench/dynamixel_bus.py [--seconds 3] [--rounds 3] [--no-fast] [--no-naive]
+[--realtime N]``: the
 loops alternate for ``--rounds`` rounds and the table gives each loop's median round. A fault
 (timeout, CRC) is counted, never waited on; SIGINT/SIGTERM end it after the current loop.
 """
@@ -47,6 +52,7 @@ import dynamixel_sdk as sdk
 from rigd.config import DaemonSettings
 from rigd.drivers import dynamixel as dxl
 from rigd.drivers import dynamixel_tables as T
+from rigd.drivers import realtime
 from rigd.errors import DeviceError
 from rigd.mocks.dynamixel_emu import DynamixelEmulator, EmulatedServo
 
@@ -56,8 +62,11 @@ RETURN_DELAY = 0  # Return Delay Time(9), 2 µs units
 STOP = threading.Event()
 
 
-def _emulator_child(conn: Connection) -> None:
+def _emulator_child(conn: Connection, rt: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops it
+    if rt:  # as rigd sim --realtime: the stand-in for the servos answers on a CPU of its own
+        realtime.configure(rt, "--realtime")
+        realtime.promote("emulator", inherit=True)
     servos = [EmulatedServo(i, T.XM430_W350, None, time.monotonic) for i in range(1, N + 1)]
     for s in servos:
         s.mem[9] = RETURN_DELAY
@@ -76,10 +85,10 @@ def _emulator_child(conn: Connection) -> None:
 class Child:
     """The emulator in its own process."""
 
-    def __init__(self) -> None:
+    def __init__(self, rt: int = 0) -> None:
         ctx = mp.get_context("fork")
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_emulator_child, args=(child,), daemon=True)
+        self.proc = ctx.Process(target=_emulator_child, args=(child, rt), daemon=True)
         self.proc.start()
         if not self.conn.poll(10):
             raise SystemExit("the emulator did not start within 10 s")
@@ -111,8 +120,12 @@ def _wire(before: tuple[float, ...], after: tuple[float, ...], ticks: int) -> di
             "late_ms": 1e3 * late_s / ticks}
 
 
-async def bench_driver(seconds: float, fast: bool) -> dict[str, Any]:
-    child = Child()
+async def bench_driver(seconds: float, fast: bool, rt: int = 0) -> dict[str, Any]:
+    """The driver's ticks for ``seconds``; ``rt``: the bus thread, this loop and the
+    emulator's process on SCHED_FIFO ``rt`` (``[daemon] realtime_priority``)."""
+    child = Child(rt)
+    realtime.configure(rt)
+    loop_rt = realtime.promote("the bench's loop")
     try:
         s = dxl.DynamixelArmSettings(
             driver="dynamixel", port=child.port, joints=tuple(f"j{i}" for i in range(N)),
@@ -145,13 +158,16 @@ async def bench_driver(seconds: float, fast: bool) -> dict[str, Any]:
             ticks = bus.stats.ticks - ticks0
             c1 = child.counters()
             times = bus.stats.tick_times_s[n0:]
-            return {"ticks_s": ticks / dt, **_wire(c0, c1, ticks),
+            return {"ticks_s": ticks / dt, **_wire(c0, c1, ticks), "refused": realtime.refused(),
                     "p50_ms": 1e3 * statistics.median(times), "p99_ms": 1e3 * _pct(times, 0.99),
                     "retries": bus.stats.retries + faults, "read": bus.read_kind,
                     "goal_ticks": k / ticks}
         finally:
             await arm.close()
     finally:
+        if loop_rt:
+            realtime.demote()
+        realtime.configure(0)
         child.stop()
 
 
@@ -221,6 +237,9 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--no-fast", action="store_true", help="only the Sync Read baseline")
     ap.add_argument("--no-naive", action="store_true", help="skip the naive loop")
+    ap.add_argument("--realtime", type=int, default=realtime.DEFAULT_PRIORITY, metavar="N",
+                    help="also the fast loop with the bus thread, the loop and the emulator "
+                    "on SCHED_FIFO N ([daemon] realtime_priority; default %(default)s, 0: not)")
     a = ap.parse_args()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: STOP.set())
@@ -228,6 +247,9 @@ def main() -> None:
     loops: dict[str, Any] = {}
     if not a.no_fast:
         loops["driver, fast sync read"] = lambda: asyncio.run(bench_driver(a.seconds, True))
+    if not a.no_fast and a.realtime:
+        loops[f"driver, fast, SCHED_FIFO {a.realtime}"] = lambda: asyncio.run(
+            bench_driver(a.seconds, True, a.realtime))
     loops["driver, sync read (baseline)"] = lambda: asyncio.run(bench_driver(a.seconds, False))
     if not a.no_naive:
         loops["naive (read each register)"] = lambda: bench_naive(a.seconds)
@@ -257,8 +279,15 @@ def main() -> None:
     for name, r in rows:
         if name.startswith("driver"):
             print(layout_line("fast" in name, r["goal_ticks"]))
+    rt = dict(rows).get(f"driver, fast, SCHED_FIFO {a.realtime}")
+    if rt:
+        why = rt["refused"]
+        print(f"  (SCHED_FIFO {a.realtime}: the bus thread, the bench's loop and the emulator "
+              f"process{'; REFUSED: ' + why if why else ''})")
     base = dict(rows).get("driver, sync read (baseline)")
     fast = dict(rows).get("driver, fast sync read")
+    if rt and fast:
+        print(f"fast, SCHED_FIFO / normal: {rt['ticks_s'] / fast['ticks_s']:.2f}× ticks/s")
     if base and fast:
         print(f"fast / sync read: {fast['ticks_s'] / base['ticks_s']:.2f}× ticks/s, "
               f"{fast['bytes_tick'] / base['bytes_tick']:.2f}× bytes/tick, "

@@ -223,8 +223,16 @@ def stages(traced: list[tuple[float, dict[str, Any]]]) -> dict[str, dict[str, li
 
 
 def print_stages(traced: list[tuple[float, dict[str, Any]]]) -> None:
-    """The per-stage breakdown, p50/p99/max (ms) per device."""
+    """The per-stage breakdown, p50/p99/max (ms) per device, and the daemon's garbage
+    collections (a pause of every thread that needs the GIL)."""
     print(f"per-stage breakdown over {len(traced)} traced e-stops (ms; p50 / p99 / max):")
+    during = [(end - start) * 1e3 for _, tr in traced for _g, start, end in tr.get("gc", ())]
+    between = [tr.get("gc_max_between", (0.0, 0)) for _, tr in traced]
+    print(f"  daemon gc: {len(during)} collections during the e-stops, longest "
+          f"{max(during, default=0.0):.3f} ms; longest between two e-stops: median "
+          f"{statistics.median(b[0] for b in between) * 1e3:.3f} ms, max "
+          f"{max(b[0] for b in between) * 1e3:.3f} ms (generation "
+          f"{max(between)[1]})")
     for dev, st in sorted(stages(traced).items()):
         print(f"  {dev}")
         for name in (*STAGES[:4], STAGES[9], *STAGES[4:9]):

@@ -21,6 +21,7 @@ Instrumentation costs a few µs per stage; it is the bench's ``--trace`` mode on
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import sys
 import threading
@@ -47,7 +48,20 @@ class Trace:
         self.owners: dict[str, str] = {}
 
     def begin(self, t: float) -> None:
-        self.cur = {"t_line": t, "t_fan": None, "lines": [], "tx": []}
+        self.cur = {"t_line": t, "t_fan": None, "lines": [], "tx": [], "gc": []}
+
+    def on_gc(self, phase: str, info: dict[str, int]) -> None:
+        """gc.callbacks: each collection's (generation, start, end) during an e-stop, and the
+        longest since the last e-stop."""
+        now = time.monotonic()
+        if phase == "start":
+            self.gc_t = now
+            return
+        dt = now - getattr(self, "gc_t", now)
+        self.gc_max = max(getattr(self, "gc_max", (0.0, 0)), (dt, info["generation"]))
+        cur = self.cur
+        if cur is not None:
+            cur["gc"].append((info["generation"], self.gc_t, now))
 
     def line(self, name: str, device: str, kind: str, urgent: bool) -> dict[str, Any] | None:
         """Note ``device``'s line; a record of the stage times for an urgent turn taken
@@ -69,6 +83,8 @@ class Trace:
         cur["t_ack"] = result.get("t_ack", {})
         cur["t_reply"] = time.monotonic()
         cur["owners"] = dict(self.owners)
+        cur["gc_max_between"] = getattr(self, "gc_max", (0.0, 0))
+        self.gc_max = (0.0, 0)
         with open(self.path, "a") as f:
             f.write(json.dumps(cur) + "\n")
 
@@ -131,11 +147,12 @@ def install(trace: Trace) -> None:
             cur["tx"].append((str(self.port), time.monotonic(), len(data)))
         return orig_write(self, data)
 
+    gc.callbacks.append(trace.on_gc)
     Client.line = line  # type: ignore[method-assign]
     Daemon.estop = estop  # type: ignore[method-assign]
     Line.run = run  # type: ignore[method-assign]
-    Line.hold = hold  # type: ignore[method-assign,assignment]
-    serial.Serial.write = write  # type: ignore[method-assign]
+    Line.hold = hold  # type: ignore[method-assign]
+    serial.Serial.write = write
 
 
 if __name__ == "__main__":
