@@ -227,12 +227,14 @@ def print_stages(traced: list[tuple[float, dict[str, Any]]]) -> None:
     collections (a pause of every thread that needs the GIL)."""
     print(f"per-stage breakdown over {len(traced)} traced e-stops (ms; p50 / p99 / max):")
     during = [(end - start) * 1e3 for _, tr in traced for _g, start, end in tr.get("gc", ())]
-    between = [tr.get("gc_max_between", (0.0, 0)) for _, tr in traced]
+    # after the first e-stop (the window before it holds the start-up's collections)
+    between = [tr.get("gc_max_between", (0.0, 0, "")) for _, tr in traced[1:]] or [(0.0, 0, "")]
     print(f"  daemon gc: {len(during)} collections during the e-stops, longest "
           f"{max(during, default=0.0):.3f} ms; longest between two e-stops: median "
           f"{statistics.median(b[0] for b in between) * 1e3:.3f} ms, max "
           f"{max(b[0] for b in between) * 1e3:.3f} ms (generation "
-          f"{max(between)[1]})")
+          f"{max(between)[1]}, thread {max(between)[2:]}); "
+          f"{traced[-1][1].get('gc_frozen', 0)} objects frozen (gc.freeze)")
     for dev, st in sorted(stages(traced).items()):
         print(f"  {dev}")
         for name in (*STAGES[:4], STAGES[9], *STAGES[4:9]):

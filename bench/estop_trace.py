@@ -58,7 +58,8 @@ class Trace:
             self.gc_t = now
             return
         dt = now - getattr(self, "gc_t", now)
-        self.gc_max = max(getattr(self, "gc_max", (0.0, 0)), (dt, info["generation"]))
+        self.gc_max = max(getattr(self, "gc_max", (0.0, 0, "")),
+                          (dt, info["generation"], threading.current_thread().name))
         cur = self.cur
         if cur is not None:
             cur["gc"].append((info["generation"], self.gc_t, now))
@@ -83,8 +84,9 @@ class Trace:
         cur["t_ack"] = result.get("t_ack", {})
         cur["t_reply"] = time.monotonic()
         cur["owners"] = dict(self.owners)
-        cur["gc_max_between"] = getattr(self, "gc_max", (0.0, 0))
-        self.gc_max = (0.0, 0)
+        cur["gc_max_between"] = getattr(self, "gc_max", (0.0, 0, ""))
+        cur["gc_frozen"] = gc.get_freeze_count()
+        self.gc_max = (0.0, 0, "")
         with open(self.path, "a") as f:
             f.write(json.dumps(cur) + "\n")
 

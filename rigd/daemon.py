@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import os
 import signal
@@ -452,6 +453,8 @@ class Daemon:
                                  self.handle, self.estop, self.events.subscribe,
                                  self.events.unsubscribe, self.status_json)
             await self.server.start()
+            if self._rt_loop:
+                _freeze_heap()
             control = asyncio.create_task(self._control_loop(), name="control-loop")
             self._start_services()
             log.info("rigd %s serving %s (state %s)", __version__, d.socket_path,
@@ -546,8 +549,19 @@ class Daemon:
             await self.journal.close()
             if self._rt_loop:  # the thread may outlive the daemon (a test, rigd demo)
                 realtime.demote()
+                gc.unfreeze()
             log.info("stopped")
             journald.set_context(None)
+
+
+def _freeze_heap() -> None:
+    """With a real-time loop: collect once, then move every object alive after start-up (the
+    modules, the localiser's model, the devices) out of the collector's reach (gc.freeze).
+    A full collection stops every thread that needs the GIL — the stop path's too — for as
+    long as it scans the heap (the e-stop trace measured 40 ms); frozen, it scans only what
+    the cycles allocate since."""
+    gc.collect()
+    gc.freeze()
 
 
 def _no_args(cmd: str, args: dict[str, Any], allowed: set[str]) -> None:

@@ -4,6 +4,7 @@ it is not permitted (one warning, and everything runs on)."""
 
 from __future__ import annotations
 
+import gc
 import os
 import shutil
 import subprocess
@@ -195,3 +196,16 @@ def test_setting_range() -> None:
     for bad in (-1, 100):
         with pytest.raises(ValueError):
             cfgmod.DaemonSettings(realtime_priority=bad)
+
+
+def test_freeze_heap_takes_start_up_objects_out_of_the_collector() -> None:
+    """With a real-time loop the daemon freezes its start-up heap: a full collection then
+    scans only what came since (unfrozen afterwards: this is pytest's own heap)."""
+    from rigd import daemon
+
+    assert gc.get_freeze_count() == 0
+    try:
+        daemon._freeze_heap()
+        assert gc.get_freeze_count() > 1000
+    finally:
+        gc.unfreeze()
