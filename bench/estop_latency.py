@@ -13,7 +13,11 @@ the daemon and the bench share) minus the time it wrote the line. Then ``reset``
 ``abort`` bring the rig home for the next round. Prints p50/p99/max.
 
     python bench/estop_latency.py [--rounds 200] [--flooders 20] [--drivers [--sim-process]]
-                                  [--trace]
+                                  [--trace] [--realtime N | --compare-realtime]
+
+``--realtime N`` sets ``[daemon] realtime_priority`` (and ``rigd sim --realtime N``; default:
+the config's default, 10; 0 off); ``--compare-realtime`` runs off, then on, in this process
+and prints the ratios. The bench's own clients stay on the normal policy.
 
 ``--trace`` runs the instrumented daemon (bench/estop_trace.py) and prints, per device, where
 each stop's time went: socket read, fan-out, the line's thread waking, the first byte on the
