@@ -50,7 +50,7 @@ from rigd.errors import CommandError
 from rigd.mocks.sim import with_mock_devices
 
 
-def bench_config(tmp: Path, drivers: bool, realtime: int) -> Path:
+def bench_config(tmp: Path, drivers: bool, realtime: int, realtime_loop: bool) -> Path:
     data = tomllib.loads(cfgmod.embedded_path("sim.toml").read_text())
     # the embedded sim (rendered frames, the real localiser, IK), a little faster; the devices
     # are in-process mocks, or with --drivers the real drivers on their emulators
@@ -61,6 +61,7 @@ def bench_config(tmp: Path, drivers: bool, realtime: int) -> Path:
         data = with_mock_devices(data)
     data["daemon"]["log_level"] = "error"
     data["daemon"]["realtime_priority"] = realtime
+    data["daemon"]["realtime_event_loop"] = realtime_loop
     path = tmp / "bench.toml"
     path.write_text(cfgmod.dump_toml(data))
     return path
@@ -305,7 +306,7 @@ def one_mode(args: argparse.Namespace, prio: int) -> dict[str, list[float]] | No
     with tempfile.TemporaryDirectory(prefix="rigd-bench-") as tmpd:
         tmp = Path(tmpd)
         try:
-            cfg = bench_config(tmp, args.drivers, prio)
+            cfg = bench_config(tmp, args.drivers, prio, args.realtime_loop)
             traced: list[tuple[float, dict[str, Any]]] = []
             e2e, inside, where, per_device, wall = run_bench(tmp, cfg, args, children, traced,
                                                              prio)
@@ -321,7 +322,8 @@ def one_mode(args: argparse.Namespace, prio: int) -> dict[str, list[float]] | No
     kind = ("real drivers on emulators in a rigd sim process" if args.sim_process else
             "real drivers on in-process emulators" if args.drivers else "in-process mock devices")
     rt = (f"realtime_priority {prio} (SCHED_FIFO: line threads, CAN reader"
-          + (", event loop; rigd sim --realtime " + str(prio) if args.sim_process else "")
+          + (", event loop" if args.realtime_loop and args.sim_process else "")
+          + ("; rigd sim --realtime " + str(prio) if args.sim_process else "")
           + ")") if prio else "realtime off"
     print(f"e-stop latency, {kind}, {rt}, {len(e2e)} of {args.rounds} rounds measured, "
           f"{args.flooders} clients flooding status, {wall:.0f} s, {os.cpu_count()} CPUs, "
@@ -354,6 +356,8 @@ def main() -> int:
     ap.add_argument("--realtime", type=int, default=None, metavar="N",
                     help="[daemon] realtime_priority (and rigd sim --realtime) N; 0 = off "
                          "(default: the config's default)")
+    ap.add_argument("--realtime-loop", action="store_true",
+                    help="[daemon] realtime_event_loop = true (the loop too; default off)")
     ap.add_argument("--compare-realtime", action="store_true",
                     help="run twice in this process, realtime off then on (--realtime N or "
                          "the default), and print the ratios")

@@ -79,6 +79,10 @@ class DaemonSettings(_Model):
     #: reader, the event loop when the world is not simulated in it); 0 = off. Needs
     #: CAP_SYS_NICE or LimitRTPRIO (else one warning, and it runs without). rigd.drivers.realtime.
     realtime_priority: int = Field(default=realtime.DEFAULT_PRIORITY, ge=0, le=99)
+    #: Also the event loop's thread (Modbus and every stop's acknowledgement run on it). Off
+    #: by default: the loop also computes (the motion estimator's fits), and a computing
+    #: real-time thread starves the vision threads on a loaded host.
+    realtime_event_loop: bool = False
 
     @field_validator("socket_mode")
     @classmethod

@@ -110,6 +110,9 @@ class Daemon:
         self._status_cache: tuple[int, float, bytes] | None = None
         #: The event loop's thread runs real-time (``_realtime``); back to normal at the end.
         self._rt_loop = False
+        #: Freeze the start-up heap once serving (``_freeze_heap``; real-time on, no world
+        #: simulated in this loop).
+        self._freeze = False
         #: The optional services (rigd.services) and their supervising tasks.
         self.services: list[Service] = []
         self._service_tasks: list[asyncio.Task[None]] = []
@@ -453,7 +456,7 @@ class Daemon:
                                  self.handle, self.estop, self.events.subscribe,
                                  self.events.unsubscribe, self.status_json)
             await self.server.start()
-            if self._rt_loop:
+            if self._freeze:
                 _freeze_heap()
             control = asyncio.create_task(self._control_loop(), name="control-loop")
             self._start_services()
@@ -471,12 +474,16 @@ class Daemon:
             await self._shutdown()
 
     def _realtime(self) -> None:
-        """``[daemon] realtime_priority``: the line threads (as they start), the CAN reader and
-        this event loop on SCHED_FIFO (rigd.drivers.realtime). Not the loop when it also runs
-        the simulated world (a ``[sim]`` table without ``rigd sim``): that loop computes, and a
-        computing real-time thread starves the machine. Never refuses to start for it."""
-        realtime.configure(self.config.daemon.realtime_priority)
-        if self.sim_endpoints is not None or self.config.sim is None:
+        """``[daemon] realtime_priority``: the line threads (as they start) and the CAN reader
+        on SCHED_FIFO (rigd.drivers.realtime); with ``realtime_event_loop`` this event loop
+        too, but never when it also runs the simulated world (a ``[sim]`` table without
+        ``rigd sim``): a computing real-time thread starves the machine. Never refuses to
+        start for it."""
+        d = self.config.daemon
+        realtime.configure(d.realtime_priority)
+        owns_loop = self.sim_endpoints is not None or self.config.sim is None
+        self._freeze = d.realtime_priority > 0 and owns_loop
+        if d.realtime_event_loop and owns_loop:
             self._rt_loop = realtime.promote("the event loop")
 
     def _start_services(self) -> None:
@@ -549,13 +556,14 @@ class Daemon:
             await self.journal.close()
             if self._rt_loop:  # the thread may outlive the daemon (a test, rigd demo)
                 realtime.demote()
+            if self._freeze:
                 gc.unfreeze()
             log.info("stopped")
             journald.set_context(None)
 
 
 def _freeze_heap() -> None:
-    """With a real-time loop: collect once, then move every object alive after start-up (the
+    """With real-time scheduling on: collect once, then move every object alive after start-up (the
     modules, the localiser's model, the devices) out of the collector's reach (gc.freeze).
     A full collection stops every thread that needs the GIL — the stop path's too — for as
     long as it scans the heap (the e-stop trace measured 40 ms); frozen, it scans only what
