@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import os
 import signal
@@ -27,6 +28,7 @@ from rigd import __version__, journald
 from rigd import devices as dev
 from rigd.config import Config
 from rigd.cycle import IDLE, STATES, Cycle, EventBus, Truth
+from rigd.drivers import realtime
 from rigd.errors import CommandError, DeviceError, JournalError, RigError
 from rigd.journal import Journal
 from rigd.profiles import load_profile
@@ -106,6 +108,11 @@ class Daemon:
         self.loop_lag_s = 0.0
         self._emulators: Any = None
         self._status_cache: tuple[int, float, bytes] | None = None
+        #: The event loop's thread runs real-time (``_realtime``); back to normal at the end.
+        self._rt_loop = False
+        #: Freeze the start-up heap once serving (``_freeze_heap``; real-time on, no world
+        #: simulated in this loop).
+        self._freeze = False
         #: The optional services (rigd.services) and their supervising tasks.
         self.services: list[Service] = []
         self._service_tasks: list[asyncio.Task[None]] = []
@@ -421,6 +428,7 @@ class Daemon:
         # Driver threads (one per bus) wait on I/O and then need the GIL back; the default
         # 5 ms switch interval would add up to 5 ms per hand-over while the loop is busy.
         sys.setswitchinterval(self.config.daemon.gil_switch_interval_s)
+        self._realtime()
         _raise_fd_limit()
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError, RuntimeError):
@@ -448,6 +456,8 @@ class Daemon:
                                  self.handle, self.estop, self.events.subscribe,
                                  self.events.unsubscribe, self.status_json)
             await self.server.start()
+            if self._freeze:
+                _freeze_heap()
             control = asyncio.create_task(self._control_loop(), name="control-loop")
             self._start_services()
             log.info("rigd %s serving %s (state %s)", __version__, d.socket_path,
@@ -462,6 +472,19 @@ class Daemon:
                 await control
         finally:
             await self._shutdown()
+
+    def _realtime(self) -> None:
+        """``[daemon] realtime_priority``: the line threads (as they start) and the CAN reader
+        on SCHED_FIFO (rigd.drivers.realtime); with ``realtime_event_loop`` this event loop
+        too, but never when it also runs the simulated world (a ``[sim]`` table without
+        ``rigd sim``): a computing real-time thread starves the machine. Never refuses to
+        start for it."""
+        d = self.config.daemon
+        realtime.configure(d.realtime_priority)
+        owns_loop = self.sim_endpoints is not None or self.config.sim is None
+        self._freeze = d.realtime_priority > 0 and owns_loop
+        if d.realtime_event_loop and owns_loop:
+            self._rt_loop = realtime.promote("the event loop")
 
     def _start_services(self) -> None:
         """Build every configured service and run each under :func:`supervise`."""
@@ -531,8 +554,22 @@ class Daemon:
                       self.config.daemon.shutdown_timeout_s)
         finally:
             await self.journal.close()
+            if self._rt_loop:  # the thread may outlive the daemon (a test, rigd demo)
+                realtime.demote()
+            if self._freeze:
+                gc.unfreeze()
             log.info("stopped")
             journald.set_context(None)
+
+
+def _freeze_heap() -> None:
+    """With real-time scheduling on: collect once, then move every object alive after start-up (the
+    modules, the localiser's model, the devices) out of the collector's reach (gc.freeze).
+    A full collection stops every thread that needs the GIL — the stop path's too — for as
+    long as it scans the heap (the e-stop trace measured 40 ms); frozen, it scans only what
+    the cycles allocate since."""
+    gc.collect()
+    gc.freeze()
 
 
 def _no_args(cmd: str, args: dict[str, Any], allowed: set[str]) -> None:
