@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -261,8 +262,16 @@ def fit_sines(t: FloatArray, z: FloatArray, periods: list[float], noise: float) 
 class MotionEstimator:
     """The plate's motion from its localised poses (see the module docstring)."""
 
-    def __init__(self, settings: EstimatorSettings | None = None) -> None:
+    def __init__(self, settings: EstimatorSettings | None = None,
+                 search_inline: bool = True) -> None:
+        """``search_inline``: the ``sine`` model's period search (tens of ms, once every
+        ``sine_refit_s``) runs inside :meth:`predict`; False: only through
+        :meth:`search_job`, which the caller runs where it likes (the daemon: a worker
+        thread, so its event loop never computes for that long)."""
         self.s = settings or EstimatorSettings()
+        self.search_inline = search_inline
+        #: Counts restarts: a period search begun before one does not apply after it.
+        self._epoch = 0
         s = self.s
         r = np.array([s.measurement_noise_m] * 3 + [s.measurement_noise_rad] * 3) ** 2
         q = np.array([s.process_noise_m] * 3 + [s.process_noise_rad] * 3)
@@ -341,6 +350,7 @@ class MotionEstimator:
         self.kf.reset(t, z)
         self.history.clear()
         self._in_a_row = 0
+        self._epoch += 1
         self._fits = None
         self._periods = None
         self._check.clear()
@@ -388,21 +398,51 @@ class MotionEstimator:
         s = self.s
         if s.model != "sine" or self.span_s < s.sine_min_span_s:
             return None
+        if self.search_inline:
+            job = self.search_job()
+            if job is not None:
+                self.set_periods(job[0](), job[1], job[2])
+        if self._periods is None:
+            return None
         if self._fit_n != self.accepted:
             t = np.array([h[0] for h in self.history])
             Z = np.array([h[1] for h in self.history])
             noise = [s.measurement_noise_m] * 3 + [s.measurement_noise_rad] * 3
-            if self._periods is None or t[-1] - self._periods_t >= s.sine_refit_s:
-                self._periods = [search_periods(t, Z[:, i], s.sine_components,
-                                                s.sine_period_min_s, s.sine_period_max_s)
-                                 for i in range(6)]
-                self._periods_t = float(t[-1])
             fits = [fit_sines(t, Z[:, i], self._periods[i], noise[i]) for i in range(6)]
             good = all(f.rms <= s.sine_max_rms_ratio * n for f, n in zip(fits, noise,
                                                                          strict=True))
             self._fits = fits if good else None
             self._fit_n = self.accepted
         return self._fits
+
+    def search_job(self) -> tuple[Callable[[], list[list[float]]], float, int] | None:
+        """When the ``sine`` model's period search is due (the history spans
+        ``sine_min_span_s`` and the last search is ``sine_refit_s`` old): the search on a
+        copy of the history (a function that touches nothing of ours, for any thread), the
+        time of the history's newest pose and the restart epoch, for :meth:`set_periods`.
+        Else None."""
+        s = self.s
+        if s.model != "sine" or self.span_s < s.sine_min_span_s:
+            return None
+        t_end = self.history[-1][0]
+        if self._periods is not None and t_end - self._periods_t < s.sine_refit_s:
+            return None
+        t = np.array([h[0] for h in self.history])
+        Z = np.array([h[1] for h in self.history])
+
+        def search() -> list[list[float]]:
+            return [search_periods(t, Z[:, i], s.sine_components, s.sine_period_min_s,
+                                   s.sine_period_max_s) for i in range(6)]
+
+        return search, t_end, self._epoch
+
+    def set_periods(self, periods: list[list[float]], t_end: float, epoch: int) -> None:
+        """Take the periods a :meth:`search_job` found (ignored after a restart since)."""
+        if epoch != self._epoch:
+            return
+        self._periods = periods
+        self._periods_t = t_end
+        self._fit_n = -1
 
     def predict(self, t: float) -> MotionState:
         """The estimate at ``t`` (past or future). Needs :attr:`ready`."""

@@ -207,6 +207,8 @@ class Watch:
         #: (monotonic s, m, rad): how far each recent pose lay from the prediction made for
         #: it before it was folded in (rejected outliers included).
         self.residuals: deque[tuple[float, float, float]] = deque(maxlen=64)
+        #: The running period search (:meth:`_search_periods`), if any.
+        self._search: asyncio.Task[None] | None = None
         #: Simulation only: (truth, estimate) of the newest frame, for the vision error.
         self.truth: tuple[np.ndarray, np.ndarray] | None = None
         self.task: asyncio.Task[None] | None = None
@@ -252,6 +254,7 @@ class Watch:
                     self.residuals.append((time.monotonic(), m, rad))
                 estimator.update(est.t, est.T_camera_plate)
                 self.last_pose_t = time.monotonic()
+                self._search_periods(estimator)
                 truth = await c.truth.camera_target(frame) if c.truth is not None else None
                 if truth is not None:
                     self.truth = (np.asarray(truth), est.T_camera_plate)
@@ -260,6 +263,23 @@ class Watch:
         except Exception as exc:  # a bug must surface in the state that waits on the watch
             log.exception("motion watch failed")
             self.error = exc
+
+    def _search_periods(self, estimator: MotionEstimator) -> None:
+        """Start the estimator's period search on a worker thread when it is due (one at a
+        time): tens of ms of numpy that must not run on the event loop, which carries every
+        stop's acknowledgement (and may run real-time)."""
+        if self._search is not None and not self._search.done():
+            return
+        job = estimator.search_job()
+        if job is None:
+            return
+        search, t_end, epoch = job
+
+        async def run() -> None:
+            estimator.set_periods(await asyncio.to_thread(search), t_end, epoch)
+
+        self._search = asyncio.create_task(run(), name="motion-period-search")
+        self._search.add_done_callback(_log_failure)
 
     def agreement(self, window_s: float) -> tuple[int, float, float]:
         """Poses within the last ``window_s`` and the largest of their residuals (m, rad)."""
@@ -293,9 +313,17 @@ class Watch:
             raise CycleError(state, "target lost: the vision watch stopped")
 
     def stop(self) -> None:
-        """Cancel the loop."""
+        """Cancel the loop (and forget a period search: its thread ends by itself)."""
         if self.task is not None:
             self.task.cancel()
+        if self._search is not None:
+            self._search.cancel()
+
+
+def _log_failure(task: asyncio.Task[None]) -> None:
+    """A period search that failed is logged (the filter keeps predicting meanwhile)."""
+    if not task.cancelled() and task.exception() is not None:
+        log.error("motion period search failed", exc_info=task.exception())
 
 
 class Tracker:
@@ -495,7 +523,7 @@ class ShipMotion:
 
     def __init__(self, cfg: MotionTable) -> None:
         self.cfg = cfg
-        self.estimator = MotionEstimator(self.cfg.estimator)
+        self.estimator = MotionEstimator(self.cfg.estimator, search_inline=False)
         self.watch: Watch | None = None
         self.tracker: Tracker | None = None
         #: The newest estimate summary and when it was taken (monotonic s).
@@ -523,7 +551,7 @@ class ShipMotion:
         if self.watch is not None:
             self.watch.stop()  # cancelled, but not done before it runs again: forget it
             self.watch = None
-        self.estimator = MotionEstimator(self.cfg.estimator)
+        self.estimator = MotionEstimator(self.cfg.estimator, search_inline=False)
         self.ensure_watch(c)
 
     def ensure_watch(self, c: Cycle) -> None:
@@ -536,7 +564,8 @@ class ShipMotion:
             w.stop()  # an earlier cycle's, ending at its next frame: not this cycle's
         last = self.estimator.t_last
         if last is None or time.monotonic() - last > self.cfg.tracking.max_pose_age_s:
-            self.estimator = MotionEstimator(self.cfg.estimator)  # a stale one: start again
+            # a stale one: start again
+            self.estimator = MotionEstimator(self.cfg.estimator, search_inline=False)
         self.watch = Watch(self, c)
         self.watch.start()
 

@@ -184,3 +184,39 @@ def test_peak_rates_ignore_noise_on_still_water() -> None:
     feed(est, 10.0, rng, f=lambda t: (0.0, 0.0))
     peak = est.peak_rates()
     assert peak is not None and peak[0] < 0.005
+
+
+def test_the_period_search_can_run_elsewhere() -> None:
+    """Without an inline search the estimator never searches inside predict (the daemon's
+    event loop): it offers the search as a job on a copy of its history, takes the periods
+    back, and then predicts as the inline one does; a job begun before a restart is
+    ignored after it."""
+    rng = np.random.default_rng(9)
+    inline = MotionEstimator(EstimatorSettings(model="sine", sine_check_poses=5))
+    apart = MotionEstimator(EstimatorSettings(model="sine", sine_check_poses=5),
+                            search_inline=False)
+    t = 0.0
+    while t < 12.0:
+        z, r = sea(t)
+        T = pose(z, r)
+        T[:3, 3] += rng.normal(0, 0.0002, 3)
+        inline.update(t, T)
+        apart.update(t, T)
+        inline.predict(t)
+        apart.predict(t)  # never searches: no periods until a job ran
+        job = apart.search_job()
+        if job is not None:
+            search, t_end, epoch = job
+            apart.set_periods(search(), t_end, epoch)
+        t += 1 / FPS
+    assert apart.periods() is not None and inline.periods() is not None
+    np.testing.assert_allclose(apart.predict(t + 0.2).x, inline.predict(t + 0.2).x,
+                               atol=2e-4)
+    epoch = apart._epoch  # what a job begun now would carry
+    for k in range(8):  # a pose far off, again and again: the filter restarts there
+        apart.update(t + 1.0 + k / FPS, pose(0.3))
+    assert apart.restarts == 1
+    apart.set_periods([[7.0]] * 6, t, epoch)
+    assert apart.periods() is None  # the job from before the restart did not apply
+    apart.set_periods([[7.0]] * 6, t, apart._epoch)
+    assert apart._periods == [[7.0]] * 6  # one from after it does
