@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import pickle
 import re
 import sys
 import time
@@ -209,6 +210,51 @@ def print_why(whys: dict[str, Why], tallies: dict[str, Tally]) -> None:
               f"{pct(why.err_refused_mm)})")
 
 
+def sweep_scene(out: list[tuple[float, float, float, float]], open_pipe: Pipeline,
+                view: RenderedView, intr: CameraIntrinsics,
+                dump: list[dict[str, object]] | None = None, row: str = "") -> None:
+    """Pose ``view`` with the σ gates open and record (σ_t, σ_r, error t, error r); a scene
+    the other gates refuse is recorded with infinite σ. ``dump`` collects what a σ model
+    needs."""
+    try:
+        res = open_pipe.run(view.image, intr)
+    except LocaliseError:
+        out.append((math.inf, math.inf, math.nan, math.nan))
+        return
+    u = res.uncertainty
+    dt, dr = pose_distance(res.T_camera_plate, view.T_camera_plate)
+    if dump is not None:
+        K, D = np.asarray(intr.K, np.float64), np.asarray(intr.D, np.float64)
+        dump.append({"row": row, "dt": dt, "dr": dr, "T": res.T_camera_plate,
+                     "G": view.T_camera_plate,
+                     "centres": undistort_px(np.asarray(res.centres_px), K, D),
+                     "covs": [f.cov_px2 for f in res.fits],
+                     "blur": [f.blur_px for f in res.fits],
+                     "axes": [f.ellipse.axes()[:2] for f in res.fits],
+                     "sat": [f.saturated_frac for f in res.fits],
+                     "sigma_t": None if u is None else u.sigma_t_m})
+    out.append((math.inf, math.inf, dt, dr) if u is None else (u.sigma_t_m, u.sigma_r_rad, dt, dr))
+
+
+def print_gates(swept: dict[str, list[tuple[float, float, float, float]]],
+                gates_mm: list[float], max_sigma_r_rad: float) -> None:
+    """Per row and translation σ limit: found %, wrong, max error (σ gates open, then gated
+    here; the three-target path's halved limits are not applied)."""
+    print("\nσ gate sweep (σ gates open, then σ_t ≤ limit and σ_r ≤ "
+          f"{math.degrees(max_sigma_r_rad):.2f}°): found % (wrong) max mm")
+    print(f"  {'row':9} " + " ".join(f"{g:>16.2f}" for g in gates_mm))
+    for row, recs in swept.items():
+        a = np.asarray(recs, np.float64)
+        cells = []
+        for g in gates_mm:
+            ok = (a[:, 0] <= g * 1e-3) & (a[:, 1] <= max_sigma_r_rad)
+            bad = ok & ((a[:, 2] > WRONG_M) | (a[:, 3] > WRONG_RAD))
+            good = ok & ~bad
+            mx = 1e3 * float(a[good, 2].max()) if good.any() else math.nan
+            cells.append(f"{100 * good.sum() / len(a):5.1f} ({int(bad.sum())}) {mx:5.2f}")
+        print(f"  {row:9} " + " ".join(f"{c:>16}" for c in cells))
+
+
 @dataclass
 class Tally:
     """Results of one method on a set of scenes."""
@@ -271,6 +317,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plate-margin", type=float, default=None, metavar="D",
                     help="another plate: its border D target diameters beyond the targets "
                          "(rendered; default 0.6)")
+    ap.add_argument("--gates", type=float, nargs="+", metavar="MM",
+                    help="also pose every scene with the σ gates open and print, per row, "
+                         "what a translation σ limit of each MM would find (and its max "
+                         "error); the rotation limit stays")
+    ap.add_argument("--dump", metavar="FILE",
+                    help="with --gates: pickle each scene's open-gate pose (row, errors, T, "
+                         "centres, covariances, blur) to FILE, to try σ models offline")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     intr = load_camera_info(SIM_CAMERA_FILE)
@@ -288,6 +341,9 @@ def main(argv: list[str] | None = None) -> int:
     open_pipe = Pipeline(plate, edge_refine=args.edge_refine,
                          limits=PoseLimits(max_sigma_t_m=math.inf, max_sigma_r_rad=math.inf))
     whys: dict[str, Why] = {}
+    #: per row, (σ_t m, σ_r rad, error m, error rad) of each scene posed with the σ gates open
+    swept: dict[str, list[tuple[float, float, float, float]]] = {}
+    dumped: list[dict[str, object]] = []
     rng = np.random.default_rng(args.seed)
     rows = (*WEATHERS, "all", *HARD_CONDITIONS, "hard")
     ours: dict[str, Tally] = {w: Tally() for w in rows}
@@ -325,6 +381,9 @@ def main(argv: list[str] | None = None) -> int:
             fails[key] = fails.get(key, 0) + 1
             if args.why:
                 diagnose(why, str(exc), view, intr, plate, pipe, open_pipe)
+        if args.gates:
+            sweep_scene(swept.setdefault(row, []), open_pipe, view, intr,
+                        dumped if args.dump else None, row)
         t0 = time.perf_counter()
         Tb: np.ndarray | None
         try:
@@ -376,6 +435,11 @@ def main(argv: list[str] | None = None) -> int:
                       for c in HARD_CONDITIONS if ours[c].n)
         print(f"hard rows: found ≥ 98 %, p95 ≤ 0.8 mm / 0.3°, max ≤ 2 mm, none wrong: "
               f"{'met' if hard_ok else 'NOT met'}")
+    if args.gates:
+        print_gates(swept, args.gates, pipe.limits.max_sigma_r_rad)
+    if args.dump:
+        with open(args.dump, "wb") as f:
+            pickle.dump({"K": np.asarray(intr.K), "obj": plate.points_m, "scenes": dumped}, f)
     if args.why:
         print_why(whys, ours)
     elif fails:

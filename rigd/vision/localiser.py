@@ -38,6 +38,7 @@ from rigd.vision.pose import (
     PoseLimits,
     PoseSolution,
     PoseUncertainty,
+    blur_model_px,
     canonical_symmetry,
     check_certain,
     check_plausible,
@@ -226,7 +227,7 @@ class Pipeline:
                 if self.photometric and threaded:
                     pf = fit_photometric(grey, fit.ellipse.C, K, D)
                     fit = replace(fit, centre_px=pf.centre_px, ellipse=pf.ellipse,
-                                  cov_px2=pf.cov_px2)
+                                  cov_px2=pf.cov_px2, blur_px=pf.blur_max_px)
                 return fit
             except LocaliseError as exc:
                 raise LocaliseError(f"target {i}: {exc}") from exc
@@ -242,7 +243,7 @@ class Pipeline:
             if self.photometric:  # all targets in one pass: the same figures, faster
                 pfs = fit_photometric_many(grey, [f.ellipse.C for f in fits], K, D)
                 fits = [replace(f, centre_px=pf.centre_px, ellipse=pf.ellipse,
-                                cov_px2=pf.cov_px2)
+                                cov_px2=pf.cov_px2, blur_px=pf.blur_max_px)
                         for f, pf in zip(fits, pfs, strict=True)]
         t3 = time.perf_counter()
         measured = np.array([f.centre_px for f in fits])
@@ -365,7 +366,7 @@ class Pipeline:
             fits.append(TargetFit(centre_px=pf.centre_px, ellipse=pf.ellipse,
                                   first_ellipse=((0.0, 0.0), (0.0, 0.0), 0.0),
                                   edges_px=np.zeros((0, 2)), fit_rms_px=pf.noise_grey,
-                                  cov_px2=pf.cov_px2, box=box,
+                                  cov_px2=pf.cov_px2, blur_px=pf.blur_max_px, box=box,
                                   saturated_frac=pf.saturated_frac))
         return fits, missing
 
@@ -398,7 +399,7 @@ class Pipeline:
         arc = self._arc_pose(sol.T, fits, missing, K, grey, D)
         if arc is not None:
             return arc
-        unc = pose_uncertainty(obj, sol.T, K, centres3, [fits[i].cov_px2 for i in keep])
+        unc = pose_uncertainty(obj, sol.T, K, centres3, [_model_cov(fits[i]) for i in keep])
         centres = project_ideal(K, sol.T, self.plate.points_m)
         centres[keep] = centres3
         C, _ = imaged_circle(K, sol.T, self.plate.targets_m[missing], self.plate.radius_m)
@@ -432,7 +433,8 @@ class Pipeline:
             return None
         fits = list(fits)
         fits[missing] = replace(fits[missing], centre_px=pf.centre_px, ellipse=pf.ellipse,
-                                cov_px2=pf.cov_px2, saturated_frac=pf.saturated_frac)
+                                cov_px2=pf.cov_px2, saturated_frac=pf.saturated_frac,
+                                blur_px=pf.blur_max_px)
         measured = np.array([f.centre_px for f in fits])
         sol = refine_lm(self.plate.points_m, measured, K, T3)
         try:
@@ -538,7 +540,7 @@ class Pipeline:
         fits = [fits[k] for k in perm]
         check_plausible(T, rms, self.plate, self.limits)
         self._check_sizes(T, fits, K)
-        unc = pose_uncertainty(obj, T, K, centres, [f.cov_px2 for f in fits])
+        unc = pose_uncertainty(obj, T, K, centres, [_model_cov(f) for f in fits])
         check_certain(unc, self.limits)
         return T, centres, rms, fits, unc
 
@@ -553,6 +555,16 @@ class Pipeline:
                 raise LocaliseError(f"target {i} appears {2 * math.sqrt(a * b):.1f} px across "
                                     f"but the pose predicts {2 * math.sqrt(a_pred * b_pred):.1f}"
                                     " px (wrong blob?)")
+
+
+def _model_cov(fit: TargetFit) -> np.ndarray | None:
+    """The covariance (px²) of ``fit``'s centre with the blur's model error added
+    (:func:`~rigd.vision.pose.blur_model_px`); None where the fit has none."""
+    if fit.cov_px2 is None:
+        return None
+    a, b, _ = fit.ellipse.axes()
+    m = blur_model_px(fit.blur_px, math.sqrt(a * b))
+    return np.asarray(fit.cov_px2, np.float64) + np.eye(2) * m * m
 
 
 def _angle(Ra: np.ndarray, Rb: np.ndarray) -> float:

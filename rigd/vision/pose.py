@@ -42,8 +42,10 @@ class PoseLimits:
     min_distance_m: float = 0.1
     max_distance_m: float = 5.0
     max_tilt_rad: float = math.radians(70.0)
-    #: A pose less certain than this (1σ, worst axis) is not reported (m, rad).
-    max_sigma_t_m: float = 0.001
+    #: A pose less certain than this (1σ, worst axis) is not reported (m, rad). 1.25 mm: on
+    #: bench/localise.py's harbour-light rows (seeds 1 and 2, σ with the blur model term of
+    #: :func:`blur_model_px`) the largest error it let through was 1.4 mm (1.5 mm let 2.5 mm).
+    max_sigma_t_m: float = 0.00125
     max_sigma_r_rad: float = math.radians(0.5)
     #: Centres whose χ² against their pose exceeds this (with 2N − 6 degrees of freedom) do
     #: not fit one plate: one of them is corrupted.
@@ -282,6 +284,22 @@ def check_plausible(T: np.ndarray, rms_px: float, plate: Plate, limits: PoseLimi
     if tilt > limits.max_tilt_rad:
         raise LocaliseError(f"plate tilt {math.degrees(tilt):.1f}° exceeds "
                             f"{math.degrees(limits.max_tilt_rad):.1f}°")
+
+
+#: The photometric model's own error of a centre (px) when the edge's blur σ is the target's
+#: radius: it grows as (blur / radius)³ (:func:`blur_model_px`).
+BLUR_MODEL_PX = 1.0
+
+
+def blur_model_px(blur_px: float, radius_px: float) -> float:
+    """1σ (px) of a centre's error that the fit's covariance does not know of: a blur
+    ``blur_px`` (σ along the most blurred edge normal) large against the target's radius
+    ``radius_px`` spreads the edge beyond the fit's band and into the plate's border (on
+    the bench's blur and far rows centres 0.05–0.2 px off with covariances of 0.02–0.04
+    px); ``BLUR_MODEL_PX`` (blur / radius)³, negligible for a sharp or large target."""
+    if not (radius_px > 0 and blur_px > 0):
+        return 0.0
+    return BLUR_MODEL_PX * (blur_px / radius_px) ** 3
 
 
 @dataclass(frozen=True)

@@ -89,7 +89,7 @@ class TargetFit:
     ((u, v), (width, height), angle_deg)). ``edges_px`` are the accepted undistorted sub-pixel
     edge points; ``fit_rms_px`` their RMS distance to the ellipse; ``cov_px2`` the 2×2
     covariance of the centre (px², from the photometric fit) where known; ``saturated_frac``
-    as in :class:`PhotometricFit`.
+    and ``blur_px`` as in :class:`PhotometricFit`.
     """
 
     centre_px: tuple[float, float]
@@ -100,6 +100,9 @@ class TargetFit:
     box: tuple[float, float, float, float]
     cov_px2: np.ndarray | None = None
     saturated_frac: float = 0.0
+    #: the edge's blur σ (px) the photometric fit found along the most blurred edge normal
+    #: (:attr:`PhotometricFit.blur_max_px`; 0: not fitted photometrically)
+    blur_px: float = 0.0
 
 
 def conic_centre(C: np.ndarray) -> tuple[float, float]:
@@ -465,6 +468,12 @@ class PhotometricFit:
     #: from +u is blur_px² + c₁ cos 2θ + c₂ sin 2θ (a motion of L px along φ: (L²/24)
     #: (cos 2φ, sin 2φ)).
     blur_aniso_px2: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def blur_max_px(self) -> float:
+        """The blur σ (px) along the most blurred edge normal (a motion's direction)."""
+        c1, c2 = self.blur_aniso_px2
+        return math.sqrt(self.blur_px**2 + math.hypot(c1, c2))
 
 
 def _conic_to_centre_form(C: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -403,3 +403,48 @@ def test_three_checked_targets_are_held_to_the_usual_sigma() -> None:
     dt, dr = pose_distance(res.T_camera_plate, G)
     assert res.uncertainty is not None and res.uncertainty.dof == 1  # three targets
     assert dt < 1e-3 and math.degrees(dr) < 0.5
+
+
+# bench/localise.py --seed 2, blur row: two plates at 2 m smeared 5–6 px by the ship's motion
+_BLURRED = dict(weather="clear", noise_grey=1.888449999351201, clutter=True, supersample=8,
+                fresh_noise=True)
+
+
+def test_a_berth_pose_within_the_placing_margin_is_found() -> None:
+    """The σ limit is 1.25 mm (on the bench's hard rows it let no error beyond 1.4 mm
+    through): this pose is 0.6 mm off with σ 1.05 mm, which the old 1 mm limit refused."""
+    G = np.array([[0.99150484, -0.04332632, -0.12264172, -0.44886325],
+                  [-0.03077458, 0.83797767, -0.54483608, 0.17458367],
+                  [0.12637677, 0.54398185, 0.82952556, 1.94552635], [0.0, 0.0, 0.0, 1.0]])
+    spec = SceneSpec(T_camera_plate=G, seed=1332024854, blur_px=0.6252070734412116,
+                     brightness_grey=17.086677416063644, contrast=1.035369457229,
+                     distractors=3, motion_blur_px=4.483131648313725,
+                     motion_blur_rad=0.030804412530568603, **_BLURRED)  # type: ignore[arg-type]
+    res = Pipeline(PLATE).run(render_scene(INTR, PLATE, spec).image, INTR)
+    dt, _ = pose_distance(res.T_camera_plate, G)
+    assert res.uncertainty is not None and 1e-3 < res.uncertainty.sigma_t_m <= 1.25e-3
+    assert dt < 1e-3
+
+
+def test_a_blur_wide_against_the_target_counts_in_the_sigma() -> None:
+    """Smeared 5.4 px at 2.1 m (blur σ about a third of the targets' 6 px radius), the
+    centres are biased 0.05–0.1 px by the plate's border and the pose is 2.2 mm off, with
+    a fit covariance that says σ 1.09 mm: the blur's model error (blur_model_px) puts σ at
+    1.6 mm and the pose is refused."""
+    G = np.array([[0.95345052, 0.30062357, -0.02361312, -0.32297772],
+                  [-0.29860823, 0.95216183, 0.06496904, -0.48516776],
+                  [0.04201473, -0.0548937, 0.99760786, 2.10601449], [0.0, 0.0, 0.0, 1.0]])
+    spec = SceneSpec(T_camera_plate=G, seed=1126344965, blur_px=0.9952579976750615,
+                     brightness_grey=14.466745641165204, contrast=0.8274717220270589,
+                     distractors=9, motion_blur_px=5.4188058253725675,
+                     motion_blur_rad=2.315173451814302,
+                     **{**_BLURRED, "noise_grey": 3.2529639981243816})  # type: ignore[arg-type]
+    img = render_scene(INTR, PLATE, spec).image
+    with pytest.raises(LocaliseError, match=r"pose uncertainty σ 1\.[3-9]\d mm exceeds 1\.25"):
+        Pipeline(PLATE).run(img, INTR)
+    # the same pose, σ from the fit's covariance alone, is 2 mm off and would pass
+    res = Pipeline(PLATE, limits=PoseLimits(max_sigma_t_m=math.inf)).run(img, INTR)
+    assert res.uncertainty is not None
+    assert pose_distance(res.T_camera_plate, G)[0] > 2e-3
+    a, b, _ = res.fits[0].ellipse.axes()
+    assert 0.25 < res.fits[0].blur_px / math.sqrt(a * b) < 0.45
