@@ -416,7 +416,7 @@ class Pipeline:
         self._check_shapes(T, [fits[k] for k in range(len(fits)) if perm[k] != missing], K,
                            [k for k in range(len(fits)) if perm[k] != missing])
         # exactly determined by the centres, but the outlines checked it above
-        check_certain(unc, self.limits)
+        check_certain(unc, self._glare_limits())
         return T, centres, sol.rms_px, fits, unc
 
     def _arc_pose(self, T3: np.ndarray, fits: list[TargetFit], missing: int, K: np.ndarray,
@@ -541,8 +541,16 @@ class Pipeline:
         check_plausible(T, rms, self.plate, self.limits)
         self._check_sizes(T, fits, K)
         unc = pose_uncertainty(obj, T, K, centres, [_model_cov(f) for f in fits])
-        check_certain(unc, self.limits)
+        glared = any(f.saturated_frac > 0 for f in fits)
+        check_certain(unc, self._glare_limits() if glared else self.limits)
         return T, centres, rms, fits, unc
+
+    def _glare_limits(self) -> PoseLimits:
+        """The limits of a pose where glare took part of the plate (a target's edge partly
+        saturated, or one washed out): the translation σ limit ``GLARE_SIGMA_FACTOR`` times
+        the usual (on bench/localise.py's glare rows the usual 1.25 mm let a 2.4 mm pose
+        through with a plate twice as large, and raised the p95 from 0.8 to 1 mm)."""
+        return replace(self.limits, max_sigma_t_m=GLARE_SIGMA_FACTOR * self.limits.max_sigma_t_m)
 
     def _check_sizes(self, T: np.ndarray, fits: list[TargetFit], K: np.ndarray) -> None:
         """Each fitted ellipse must be about as large as the pose says the target appears."""
@@ -555,6 +563,11 @@ class Pipeline:
                 raise LocaliseError(f"target {i} appears {2 * math.sqrt(a * b):.1f} px across "
                                     f"but the pose predicts {2 * math.sqrt(a_pred * b_pred):.1f}"
                                     " px (wrong blob?)")
+
+
+#: A pose glare took part of is held to this fraction of the translation σ limit
+#: (:meth:`Pipeline._glare_limits`): the saturated rim's fit knows less than its covariance.
+GLARE_SIGMA_FACTOR = 0.8
 
 
 def _model_cov(fit: TargetFit) -> np.ndarray | None:

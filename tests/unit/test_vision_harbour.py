@@ -448,3 +448,25 @@ def test_a_blur_wide_against_the_target_counts_in_the_sigma() -> None:
     assert pose_distance(res.T_camera_plate, G)[0] > 2e-3
     a, b, _ = res.fits[0].ellipse.axes()
     assert 0.25 < res.fits[0].blur_px / math.sqrt(a * b) < 0.45
+
+
+def test_glare_on_a_target_holds_the_pose_to_a_tighter_sigma() -> None:
+    """bench/localise.py --plate-scale 2 --seed 1, glare: a highlight saturates 31 % of one
+    target's edge; the four centres pose the plate 2.4 mm off with σ 1.16 mm, inside the
+    usual 1.25 mm. Glare on the plate holds σ to 0.8 of the limit, and it is refused."""
+    big = replace(PLATE, target_diameter_m=2 * PLATE.target_diameter_m,
+                  targets_m=tuple((2 * x, 2 * y) for x, y in PLATE.targets_m))
+    G = np.array([[0.9658061, 0.25504314, -0.04660013, -0.20672646],
+                  [-0.251667, 0.96542865, 0.06790619, 0.34666518],
+                  [0.06230811, -0.0538565, 0.99660282, 1.49523692], [0.0, 0.0, 0.0, 1.0]])
+    spec = SceneSpec(T_camera_plate=G, seed=1736811972, blur_px=0.9409756237224536,
+                     noise_grey=3.2257574702964416, brightness_grey=0.6010895558651725,
+                     contrast=0.8521288793307653, distractors=9, glare_grey=338.52562379584293,
+                     glare_centre_px=(415.3912223807779, 551.1488930586477),
+                     glare_radius_px=8.124494671922513, fresh_noise=True)
+    img = render_scene(INTR, big, spec).image
+    with pytest.raises(LocaliseError, match=r"pose uncertainty σ 1\.1\d mm exceeds 1\.00 mm"):
+        Pipeline(big).run(img, INTR)
+    res = Pipeline(big, limits=PoseLimits(max_sigma_t_m=math.inf)).run(img, INTR)
+    assert max(f.saturated_frac for f in res.fits) > 0.2
+    assert pose_distance(res.T_camera_plate, G)[0] > 2e-3
