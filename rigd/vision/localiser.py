@@ -38,6 +38,7 @@ from rigd.vision.pose import (
     PoseLimits,
     PoseSolution,
     PoseUncertainty,
+    blur_model_px,
     canonical_symmetry,
     check_certain,
     check_plausible,
@@ -226,7 +227,7 @@ class Pipeline:
                 if self.photometric and threaded:
                     pf = fit_photometric(grey, fit.ellipse.C, K, D)
                     fit = replace(fit, centre_px=pf.centre_px, ellipse=pf.ellipse,
-                                  cov_px2=pf.cov_px2)
+                                  cov_px2=pf.cov_px2, blur_px=pf.blur_max_px)
                 return fit
             except LocaliseError as exc:
                 raise LocaliseError(f"target {i}: {exc}") from exc
@@ -242,7 +243,7 @@ class Pipeline:
             if self.photometric:  # all targets in one pass: the same figures, faster
                 pfs = fit_photometric_many(grey, [f.ellipse.C for f in fits], K, D)
                 fits = [replace(f, centre_px=pf.centre_px, ellipse=pf.ellipse,
-                                cov_px2=pf.cov_px2)
+                                cov_px2=pf.cov_px2, blur_px=pf.blur_max_px)
                         for f, pf in zip(fits, pfs, strict=True)]
         t3 = time.perf_counter()
         measured = np.array([f.centre_px for f in fits])
@@ -365,7 +366,7 @@ class Pipeline:
             fits.append(TargetFit(centre_px=pf.centre_px, ellipse=pf.ellipse,
                                   first_ellipse=((0.0, 0.0), (0.0, 0.0), 0.0),
                                   edges_px=np.zeros((0, 2)), fit_rms_px=pf.noise_grey,
-                                  cov_px2=pf.cov_px2, box=box,
+                                  cov_px2=pf.cov_px2, blur_px=pf.blur_max_px, box=box,
                                   saturated_frac=pf.saturated_frac))
         return fits, missing
 
@@ -398,7 +399,7 @@ class Pipeline:
         arc = self._arc_pose(sol.T, fits, missing, K, grey, D)
         if arc is not None:
             return arc
-        unc = pose_uncertainty(obj, sol.T, K, centres3, [fits[i].cov_px2 for i in keep])
+        unc = pose_uncertainty(obj, sol.T, K, centres3, [_model_cov(fits[i]) for i in keep])
         centres = project_ideal(K, sol.T, self.plate.points_m)
         centres[keep] = centres3
         C, _ = imaged_circle(K, sol.T, self.plate.targets_m[missing], self.plate.radius_m)
@@ -415,7 +416,7 @@ class Pipeline:
         self._check_shapes(T, [fits[k] for k in range(len(fits)) if perm[k] != missing], K,
                            [k for k in range(len(fits)) if perm[k] != missing])
         # exactly determined by the centres, but the outlines checked it above
-        check_certain(unc, self.limits)
+        check_certain(unc, self._glare_limits())
         return T, centres, sol.rms_px, fits, unc
 
     def _arc_pose(self, T3: np.ndarray, fits: list[TargetFit], missing: int, K: np.ndarray,
@@ -432,7 +433,8 @@ class Pipeline:
             return None
         fits = list(fits)
         fits[missing] = replace(fits[missing], centre_px=pf.centre_px, ellipse=pf.ellipse,
-                                cov_px2=pf.cov_px2, saturated_frac=pf.saturated_frac)
+                                cov_px2=pf.cov_px2, saturated_frac=pf.saturated_frac,
+                                blur_px=pf.blur_max_px)
         measured = np.array([f.centre_px for f in fits])
         sol = refine_lm(self.plate.points_m, measured, K, T3)
         try:
@@ -538,9 +540,17 @@ class Pipeline:
         fits = [fits[k] for k in perm]
         check_plausible(T, rms, self.plate, self.limits)
         self._check_sizes(T, fits, K)
-        unc = pose_uncertainty(obj, T, K, centres, [f.cov_px2 for f in fits])
-        check_certain(unc, self.limits)
+        unc = pose_uncertainty(obj, T, K, centres, [_model_cov(f) for f in fits])
+        glared = any(f.saturated_frac > 0 for f in fits)
+        check_certain(unc, self._glare_limits() if glared else self.limits)
         return T, centres, rms, fits, unc
+
+    def _glare_limits(self) -> PoseLimits:
+        """The limits of a pose where glare took part of the plate (a target's edge partly
+        saturated, or one washed out): the translation σ limit ``GLARE_SIGMA_FACTOR`` times
+        the usual (on bench/localise.py's glare rows the usual 1.25 mm let a 2.4 mm pose
+        through with a plate twice as large, and raised the p95 from 0.8 to 1 mm)."""
+        return replace(self.limits, max_sigma_t_m=GLARE_SIGMA_FACTOR * self.limits.max_sigma_t_m)
 
     def _check_sizes(self, T: np.ndarray, fits: list[TargetFit], K: np.ndarray) -> None:
         """Each fitted ellipse must be about as large as the pose says the target appears."""
@@ -553,6 +563,21 @@ class Pipeline:
                 raise LocaliseError(f"target {i} appears {2 * math.sqrt(a * b):.1f} px across "
                                     f"but the pose predicts {2 * math.sqrt(a_pred * b_pred):.1f}"
                                     " px (wrong blob?)")
+
+
+#: A pose glare took part of is held to this fraction of the translation σ limit
+#: (:meth:`Pipeline._glare_limits`): the saturated rim's fit knows less than its covariance.
+GLARE_SIGMA_FACTOR = 0.8
+
+
+def _model_cov(fit: TargetFit) -> np.ndarray | None:
+    """The covariance (px²) of ``fit``'s centre with the blur's model error added
+    (:func:`~rigd.vision.pose.blur_model_px`); None where the fit has none."""
+    if fit.cov_px2 is None:
+        return None
+    a, b, _ = fit.ellipse.axes()
+    m = blur_model_px(fit.blur_px, math.sqrt(a * b))
+    return np.asarray(fit.cov_px2, np.float64) + np.eye(2) * m * m
 
 
 def _angle(Ra: np.ndarray, Rb: np.ndarray) -> float:
