@@ -34,3 +34,23 @@ def web_data(tmp_path: Path, **web: Any) -> dict[str, Any]:
     data = fast_data(tmp_path)
     data["web"] = {"port": 0, **web}
     return data
+
+
+class Transport:
+    """A connection's transport as the guard sees it: closing or not, and abort()."""
+
+    def __init__(self) -> None:
+        self.aborted = False
+
+    def is_closing(self) -> bool:
+        return self.aborted
+
+    def abort(self) -> None:
+        self.aborted = True
+
+
+class Protocol:
+    """A connection's protocol as the guard sees it: its transport."""
+
+    def __init__(self) -> None:
+        self.transport = Transport()

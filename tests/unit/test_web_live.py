@@ -18,7 +18,7 @@ import pytest
 from rigd import config as cfgmod
 from rigd.web import live
 from tests.helpers.inproc import running
-from tests.helpers.web import Web, web_data
+from tests.helpers.web import Protocol, Web, web_data
 
 
 async def texts_until(ws: aiohttp.ClientWebSocketResponse, pred: Any,
@@ -147,28 +147,12 @@ async def test_a_slow_page_misses_frames_and_is_closed_past_its_backlog() -> Non
     assert stalled.overflow  # the write bound closed it
 
 
-class _Transport:
-    def __init__(self) -> None:
-        self.aborted = False
-
-    def is_closing(self) -> bool:
-        return self.aborted
-
-    def abort(self) -> None:
-        self.aborted = True
-
-
-class _Proto:
-    def __init__(self) -> None:
-        self.transport = _Transport()
-
-
 def test_the_guard_gives_a_stream_its_own_lifetime(monkeypatch: pytest.MonkeyPatch) -> None:
     from rigd.web import service
 
     now = [100.0]
     monkeypatch.setattr(service.time, "monotonic", lambda: now[0])
-    guard = service.ConnectionGuard(_Proto, limit=8, lifetime_s=10.0,  # type: ignore[arg-type]
+    guard = service.ConnectionGuard(Protocol, limit=8, lifetime_s=10.0,  # type: ignore[arg-type]
                                     stream_lifetime_s=100.0)
     plain, stream = guard(), guard()
     guard.streams.add(stream)

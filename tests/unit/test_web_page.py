@@ -19,7 +19,7 @@ from rigd.client import RigClient
 from rigd.errors import ConfigError
 from rigd.web import auth, plots
 from tests.helpers.inproc import running
-from tests.helpers.web import HASH, PASSWORD, Web, web_data
+from tests.helpers.web import HASH, PASSWORD, Protocol, Web, web_data
 
 
 def session() -> aiohttp.ClientSession:
@@ -229,28 +229,12 @@ async def test_a_hostile_client_cannot_keep_the_estop_out(tmp_path: Path) -> Non
         assert closed  # the server closed the slow connections, not the client
 
 
-class _Transport:
-    def __init__(self) -> None:
-        self.aborted = False
-
-    def is_closing(self) -> bool:
-        return self.aborted
-
-    def abort(self) -> None:
-        self.aborted = True
-
-
-class _Proto:
-    def __init__(self) -> None:
-        self.transport = _Transport()
-
-
 def test_the_guard_closes_the_oldest_and_the_old(monkeypatch: pytest.MonkeyPatch) -> None:
     from rigd.web import service
 
     now = [100.0]
     monkeypatch.setattr(service.time, "monotonic", lambda: now[0])
-    guard = service.ConnectionGuard(_Proto, limit=3, lifetime_s=10.0)  # type: ignore[arg-type]
+    guard = service.ConnectionGuard(Protocol, limit=3, lifetime_s=10.0)  # type: ignore[arg-type]
     a, b, c = guard(), guard(), guard()
     now[0] += 1
     d = guard()  # at the limit: the oldest (a) goes
