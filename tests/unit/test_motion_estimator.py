@@ -26,14 +26,19 @@ def sea(t: float) -> tuple[float, float]:
         2 * math.pi * t / 9.0)
 
 
+def seen(f, t: float, rng: np.random.Generator) -> np.ndarray:
+    """The pose of sea ``f`` at ``t`` as the localiser gives it (0.2 mm of noise)."""
+    z, r = f(t)
+    T = pose(z, r)
+    T[:3, 3] += rng.normal(0, 0.0002, 3)
+    return T
+
+
 def feed(est: MotionEstimator, seconds: float, rng: np.random.Generator,
          f=sea, t0: float = 0.0) -> float:
     t = t0
     while t < t0 + seconds:
-        z, r = f(t)
-        T = pose(z, r)
-        T[:3, 3] += rng.normal(0, 0.0002, 3)
-        est.update(t, T)
+        est.update(t, seen(f, t, rng))
         t += 1 / FPS
     return t
 
@@ -144,9 +149,7 @@ def test_a_sine_fit_predicts_only_once_it_out_predicts_the_filter() -> None:
     trusted, same = [], []
     t = 0.0
     while t < 16.0:
-        z, r = changed(t)
-        T = pose(z, r)
-        T[:3, 3] += rng.normal(0, 0.0002, 3)
+        T = seen(changed, t, rng)
         sine.update(t, T)
         ca.update(t, T)
         if t > 11.0:
@@ -197,9 +200,7 @@ def test_the_period_search_can_run_elsewhere() -> None:
                             search_inline=False)
     t = 0.0
     while t < 12.0:
-        z, r = sea(t)
-        T = pose(z, r)
-        T[:3, 3] += rng.normal(0, 0.0002, 3)
+        T = seen(sea, t, rng)
         inline.update(t, T)
         apart.update(t, T)
         inline.predict(t)

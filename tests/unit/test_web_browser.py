@@ -65,6 +65,16 @@ async def shown(page: Any, state: str, timeout_ms: float = 15000) -> None:
                    timeout=timeout_ms)
 
 
+async def back_to_idle(h: Any, page: Any) -> None:
+    """After an e-stop mid-cycle: reset, abort (the undo brings the plug home), the page
+    showing IDLE, and the pause hook armed again."""
+    await h.cmd("reset")
+    await h.cmd("abort")
+    await shown(page, "IDLE", 60000)
+    h.paused.clear()
+    h.resume.clear()
+
+
 async def test_the_page_in_chromium(browser: Any, tmp_path: Path) -> None:
     out = artefacts()
     data = web_data(tmp_path, password_hash=HASH)
@@ -189,11 +199,7 @@ async def test_the_latch_is_pushed_to_the_page_without_a_poll(browser: Any,
         await until_js(page,
             "() => document.getElementById('latch').textContent.startsWith('ESTOP')")
         assert not polled, polled
-        await h.cmd("reset")
-        await h.cmd("abort")
-        await shown(page, "IDLE", 60000)
-        h.paused.clear()
-        h.resume.clear()
+        await back_to_idle(h, page)
 
         # the E-STOP acts on the press, before the release; the release's click adds nothing
         await h.start_and_pause("APPROACH")
@@ -205,11 +211,7 @@ async def test_the_latch_is_pushed_to_the_page_without_a_poll(browser: Any,
         assert latch is not None and "web page" in latch.reason
         await page.mouse.up()
         assert await page.evaluate("window.__sent") == [ESTOP_SENT]  # on the open websocket
-        await h.cmd("reset")
-        await h.cmd("abort")
-        await shown(page, "IDLE", 60000)
-        h.paused.clear()
-        h.resume.clear()
+        await back_to_idle(h, page)
         # the keyboard's click (no press) stops too
         await h.start_and_pause("APPROACH")
         h.resume.set()
