@@ -24,7 +24,7 @@ from typing import Any, ClassVar, Self
 import numpy as np
 from pydantic import Field
 
-from rigd.errors import BackendUnavailable, StaleReading
+from rigd.errors import BackendUnavailable, ExposureUnsupported, StaleReading
 from rigd.settings import Settings
 
 
@@ -385,10 +385,34 @@ class Charger(Device):
         """Present charging state."""
 
 
+@dataclass(frozen=True, slots=True)
+class Exposure:
+    """A camera's exposure, as rigd asks for it (:meth:`Camera.set_exposure`).
+
+    ``auto`` true: the camera's own auto-exposure (``exposure_us`` / ``gain`` then unused).
+    Otherwise a manual exposure of ``exposure_us`` microseconds at ``gain`` (a factor: 1 is the
+    sensor's base sensitivity; None leaves the gain as it is). Frames say what they were
+    taken with, where the backend knows it: ``Frame.meta["exposure_us"]`` and
+    ``meta["gain"]``.
+    """
+
+    auto: bool = True
+    exposure_us: float | None = None
+    gain: float | None = None
+
+
 class Camera(Device):
     """A colour camera with optional aligned depth."""
 
     family = "camera"
+
+    async def set_exposure(self, exposure: Exposure) -> None:
+        """Ask for ``exposure``; it applies from a coming frame (frames say what they were
+        taken with, see :class:`Exposure`). Bounded like every device call.
+
+        Raises ExposureUnsupported when this camera (backend or device) has no exposure
+        control, ConfigError for a value the device refuses, DeviceTimeout/Disconnected."""
+        raise ExposureUnsupported(self.name, f"{type(self).__name__} has no exposure control")
 
     @abc.abstractmethod
     def intrinsics(self) -> CameraIntrinsics:

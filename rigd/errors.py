@@ -30,6 +30,12 @@ class DeviceError(RigError):
         self.reason = message
 
 
+class ExposureUnsupported(DeviceError):
+    """The camera (its backend or the device itself) cannot set its exposure."""
+
+    code = "exposure_unsupported"
+
+
 class DeviceTimeout(DeviceError, TimeoutError):
     """A device did not answer within its timeout."""
 
