@@ -50,8 +50,8 @@ from rigd.vision.pose import (
     reprojection_rms,
     solve_ippe,
 )
-from rigd.vision.subpixel import Ellipse as _Ellipse
 from rigd.vision.subpixel import (
+    SATURATED_GREY,
     TargetFit,
     centre_bias_px,
     conic_distance,
@@ -62,6 +62,7 @@ from rigd.vision.subpixel import (
     refine_target,
     undistort_px,
 )
+from rigd.vision.subpixel import Ellipse as _Ellipse
 from rigd.vision.window import (
     Window,
     check_in_windows,
@@ -248,7 +249,17 @@ class Pipeline:
         t3 = time.perf_counter()
         measured = np.array([f.centre_px for f in fits])
         sol = solve_ippe(self.plate.points_m, measured, K)[0]
-        T, centres, rms, fits, unc = self._pose(sol, measured, fits, K)
+        try:
+            T, centres, rms, fits, unc = self._pose(sol, measured, fits, K)
+        except LocaliseError as exc:
+            try:
+                T, centres, rms, fits, unc = self._without_glared(exc, sol.T, fits, K, grey, D)
+            except LocaliseError as exc2:
+                if "pose uncertainty" in str(exc):
+                    raise
+                # four that fit the layout but not one pose: a distractor may stand in for a
+                # target glare hid; three of the detections and the plate may still find it
+                return self._three_targets(image, intrinsics, dets, str(exc2))
         t4 = time.perf_counter()
         return LocaliseResult(
             T_camera_plate=T, centres_px=distort_px(centres, K, D),
@@ -308,7 +319,11 @@ class Pipeline:
         measured = np.array([f.centre_px for f in fits])
         if missing is None:
             sol = refine_lm(self.plate.points_m, measured, K, T_prior)
-            T, centres, rms, fits, unc = self._pose(sol, measured, fits, K, edges=False)
+            try:
+                T, centres, rms, fits, unc = self._pose(sol, measured, fits, K, edges=False)
+            except LocaliseError as exc:
+                T, centres, rms, fits, unc = self._without_glared(exc, T_prior, fits, K, grey,
+                                                                  D)
         else:
             T, centres, rms, fits, unc = self._pose_three(T_prior, fits, missing, K, grey, D)
         check_in_windows(K, T, self.plate, windows, margin_px)
@@ -369,6 +384,29 @@ class Pipeline:
                                   cov_px2=pf.cov_px2, blur_px=pf.blur_max_px, box=box,
                                   saturated_frac=pf.saturated_frac))
         return fits, missing
+
+    def _without_glared(self, exc: LocaliseError, T0: np.ndarray, fits: list[TargetFit],
+                        K: np.ndarray, grey: np.ndarray, D: np.ndarray,
+                        ) -> tuple[np.ndarray, np.ndarray, float, list[TargetFit],
+                                   PoseUncertainty]:
+        """The four targets (plate order ``fits``, pose near ``T0``) failed a check of
+        :meth:`_pose` with ``exc``: when glare touches exactly one of them (saturated pixels
+        on or near its edge, :func:`glare_touches`) that target's centre is the suspect — a
+        highlight on the plate beside a dark target's edge pulls the fitted edge outward
+        without saturating the edge band itself — so the pose is taken without it
+        (:meth:`_pose_three`, every check and the glare limits). A σ refusal is not retried
+        (three targets know less). Raises ``exc`` when nothing qualifies, else what the
+        three-target pose raised, naming both."""
+        if "pose uncertainty" in str(exc):
+            raise exc
+        touched = [i for i, f in enumerate(fits) if glare_touches(grey, f, K, D)]
+        if len(touched) != 1:
+            raise exc
+        try:
+            return self._pose_three(T0, fits, touched[0], K, grey, D)
+        except LocaliseError as exc3:
+            raise LocaliseError(f"{exc} (and without target {touched[0]}, which glare "
+                                f"touches: {exc3})") from exc3
 
     def _pose_three(self, T0: np.ndarray, fits: list[TargetFit], missing: int,
                     K: np.ndarray, grey: np.ndarray, D: np.ndarray,
@@ -563,6 +601,32 @@ class Pipeline:
                 raise LocaliseError(f"target {i} appears {2 * math.sqrt(a * b):.1f} px across "
                                     f"but the pose predicts {2 * math.sqrt(a_pred * b_pred):.1f}"
                                     " px (wrong blob?)")
+
+
+#: Share of the pixels within GLARE_NEAR_R target radii of a target's fitted centre that must
+#: be saturated for glare to count as touching it (:func:`glare_touches`).
+GLARE_TOUCH_FRAC = 0.01
+GLARE_NEAR_R = 1.6
+
+
+def glare_touches(grey: np.ndarray, fit: TargetFit, K: np.ndarray, D: np.ndarray) -> bool:
+    """Whether saturated pixels (≥ SATURATED_GREY) make up at least GLARE_TOUCH_FRAC of the
+    disc of GLARE_NEAR_R × the fitted semi-major axis about the target's centre: a highlight
+    on it or on the plate just beside its edge."""
+    if not math.isfinite(fit.centre_px[0]):
+        return False
+    (u, v), = distort_px(np.array([fit.centre_px]), K, D)
+    r = GLARE_NEAR_R * float(fit.ellipse.axes()[0])
+    h, w = grey.shape[:2]
+    x0, x1 = max(int(u - r), 0), min(int(u + r) + 2, w)
+    y0, y1 = max(int(v - r), 0), min(int(v + r) + 2, h)
+    if x1 <= x0 or y1 <= y0:
+        return False
+    yy, xx = np.mgrid[y0:y1, x0:x1]
+    disc = (xx - u) ** 2 + (yy - v) ** 2 <= r * r
+    if not disc.any():
+        return False
+    return float((grey[y0:y1, x0:x1][disc] >= SATURATED_GREY).mean()) >= GLARE_TOUCH_FRAC
 
 
 #: A pose glare took part of is held to this fraction of the translation σ limit

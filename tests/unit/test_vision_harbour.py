@@ -106,7 +106,7 @@ def test_hard_scenes() -> None:
 
 from rigd.devices import CameraIntrinsics, Frame  # noqa: E402
 from rigd.errors import LocaliseError  # noqa: E402
-from rigd.vision import subpixel  # noqa: E402
+from rigd.vision import localiser, subpixel  # noqa: E402
 from rigd.vision.localiser import MonoLocaliser, MonoLocaliserSettings, Pipeline  # noqa: E402
 from rigd.vision.pose import (  # noqa: E402
     PoseLimits,
@@ -470,3 +470,51 @@ def test_glare_on_a_target_holds_the_pose_to_a_tighter_sigma() -> None:
     res = Pipeline(big, limits=PoseLimits(max_sigma_t_m=math.inf)).run(img, INTR)
     assert max(f.saturated_frac for f in res.fits) > 0.2
     assert pose_distance(res.T_camera_plate, G)[0] > 2e-3
+
+
+# bench/localise.py --focal-scale 3 --seed 1, glare row: a highlight of 321 grey beside target
+# 2's edge at 2.27 m pulls its fitted edge out without saturating the edge band itself
+_PULLED = SceneSpec(
+    T_camera_plate=np.array([
+        [0.8678677113663298, 0.23880578872440597, 0.43563451520682256, -0.050433377249527296],
+        [-0.43750541460769343, 0.7828226157084411, 0.44246781185114986, 0.0591866901537067],
+        [-0.2353606758928076, -0.5745959864175076, 0.7838652975072772, 2.2670467546114352],
+        [0.0, 0.0, 0.0, 1.0]]),
+    seed=473084439, blur_px=1.1038107621653652, noise_grey=3.1794208309371115,
+    brightness_grey=-5.399709459657643, contrast=0.9345188928033453, distractors=7,
+    fresh_noise=True, glare_grey=321.1345404305888,
+    glare_centre_px=(668.3916764455196, 441.40343693493446), glare_radius_px=9.007451197927981)
+
+
+def test_a_centre_glare_pulled_is_left_out_and_three_find_the_plate(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The four centres do not fit one plate (χ²); glare touches only target 2, so the pose
+    is taken without it (three and its clean arc, every check): found within 0.5 mm. With
+    glare not seen near any target, the same frame is refused, never posed on four."""
+    intr = _longer_lens(3.0)
+    image = render_scene(intr, PLATE, _PULLED).image
+    res = Pipeline(PLATE).run(image, intr)
+    dt, dr = pose_distance(res.T_camera_plate, _PULLED.T_camera_plate)
+    assert dt < 0.5e-3 and math.degrees(dr) < 0.2
+    monkeypatch.setattr(localiser, "glare_touches", lambda *a: False)
+    with pytest.raises(LocaliseError, match="χ²"):
+        Pipeline(PLATE).run(image, intr)
+
+
+def test_glare_touches_only_the_target_beside_the_highlight() -> None:
+    """Saturated pixels near one target's edge touch that target alone; the same frame
+    without the highlight (noise, a bright plate) touches none."""
+    intr = _longer_lens(3.0)
+    K3 = np.asarray(intr.K, np.float64)
+    G = _PULLED.T_camera_plate
+    fits = []
+    for c in PLATE.targets_m:
+        C, _ = imaged_circle(K3, G, c, PLATE.radius_m)
+        e = subpixel.Ellipse(C / np.linalg.norm(C))
+        fits.append(subpixel.TargetFit(centre_px=tuple(e.centre), ellipse=e,
+                                       edges_px=np.zeros((0, 2)),
+                                       first_ellipse=((0.0, 0.0), (0.0, 0.0), 0.0),
+                                       fit_rms_px=0.0, box=(0.0, 0.0, 1.0, 1.0)))
+    for spec, want in ((_PULLED, [2]), (replace(_PULLED, glare_grey=0.0), [])):
+        grey = render_scene(intr, PLATE, spec).image[:, :, 1].copy()
+        assert [i for i, f in enumerate(fits) if localiser.glare_touches(grey, f, K3, D)] == want
