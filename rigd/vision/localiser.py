@@ -413,16 +413,17 @@ class Pipeline:
                     ) -> tuple[np.ndarray, np.ndarray, float, list[TargetFit], PoseUncertainty]:
         """The pose when target ``missing`` (plate order) was left out as washed out.
 
-        First the clean arc of the missing target: its shape is what the other three's pose
-        predicts, so its centre alone is fitted on what glare left of its edge
-        (:func:`~rigd.vision.subpixel.fit_photometric` ``fixed_shape``), and the four centres
-        pass every check of :meth:`_pose` (the χ² check among them: a centre glare pulled
-        does not fit the other three; the arc's covariance is the centre's given the shape,
-        so a short arc widens σ where it fixes the centre least). Failing that,
-        :meth:`_pose` on the three: exactly determined by their centres, so only the pose's
-        uncertainty, its plausibility and the ellipses' sizes and outlines check it (against
-        the plane's other tilt too), and the missing target's centre is reported where the
-        pose puts it. Raises LocaliseError."""
+        The three must first tell the plane's two tilts apart by their ellipses
+        (:meth:`_check_tilt_resolved`). Then the clean arc of the missing target: its shape
+        is what the other three's pose predicts, so its centre alone is fitted on what glare
+        left of its edge (:func:`~rigd.vision.subpixel.fit_photometric` ``fixed_shape``),
+        and the four centres pass every check of :meth:`_pose` (the χ² check among them: a
+        centre glare pulled does not fit the other three; the arc's covariance is the
+        centre's given the shape, so a short arc widens σ where it fixes the centre least).
+        Failing that, :meth:`_pose` on the three: exactly determined by their centres, so
+        only the pose's uncertainty, its plausibility and the ellipses' sizes and outlines
+        check it, and the missing target's centre is reported where the pose puts it.
+        Raises LocaliseError."""
         keep = [i for i in range(self.plate.n_targets) if i != missing]
         if any(fits[i].saturated_frac > 0 for i in keep):
             raise LocaliseError(f"target {missing} is washed out and glare touches another: "
@@ -434,6 +435,10 @@ class Pipeline:
         for _ in range(max(self.bias_iterations, 1)):
             centres3 = measured - centre_bias_px(K, sol.T, obj[:, :2], self.plate.radius_m)
             sol = refine_lm(obj, centres3, K, sol.T)
+        # the three clean ellipses must tell the plane's two tilts apart before the arc is
+        # fitted with the shape one of them predicts: near face-on an arc fitted with the
+        # other tilt's shape moves its centre to agree with it (χ² then passes a pose 2° off)
+        self._check_tilt_resolved(sol.T, fits, keep, centres3, K)
         arc = self._arc_pose(sol.T, fits, missing, K, grey, D)
         if arc is not None:
             return arc
@@ -445,7 +450,6 @@ class Pipeline:
         fits[missing] = replace(fits[missing], ellipse=_Ellipse(C / np.linalg.norm(C)),
                                 centre_px=(float(centres[missing, 0]),
                                            float(centres[missing, 1])))
-        self._check_tilt_resolved(sol.T, fits, keep, centres3, K)
         T, perm = canonical_symmetry(sol.T, self.plate, K)
         centres = centres[perm]
         fits = [fits[k] for k in perm]

@@ -518,3 +518,35 @@ def test_glare_touches_only_the_target_beside_the_highlight() -> None:
     for spec, want in ((_PULLED, [2]), (replace(_PULLED, glare_grey=0.0), [])):
         grey = render_scene(intr, PLATE, spec).image[:, :, 1].copy()
         assert [i for i, f in enumerate(fits) if localiser.glare_touches(grey, f, K3, D)] == want
+
+
+# bench/localise.py --focal-scale 3 --seed 1, glare row: a plate 2.5° from face-on at 1.39 m,
+# target 3 half washed out
+_FACE_ON_GLARE = SceneSpec(
+    T_camera_plate=np.array([
+        [0.9416744818636784, 0.3339921044533023, 0.041212187149278205, 0.014433076762139228],
+        [-0.33362093910704743, 0.9425752170817145, -0.015780656915677805, -0.01075124746479902],
+        [-0.04411620106156594, 0.0011109933451417843, 0.9990257887050177, 1.3876708626381775],
+        [0.0, 0.0, 0.0, 1.0]]),
+    seed=593377679, blur_px=1.1724908021199854, noise_grey=3.3896383314052914,
+    brightness_grey=6.863505359228132, contrast=1.053506927470504, distractors=5,
+    fresh_noise=True, glare_grey=291.3368295028005,
+    glare_centre_px=(611.9671424621625, 445.97000390731876), glare_radius_px=16.294904550685583)
+
+
+def test_an_arc_is_fitted_only_once_the_three_tell_the_tilts_apart(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Near face-on, an arc fitted with the shape the plane's other tilt predicts moves its
+    centre to agree with that tilt: four centres, χ² passed, the pose 2° off with σ_r 0.19°.
+    The three clean ellipses must first tell the tilts apart; then the pose is right."""
+    intr = _longer_lens(3.0)
+    image = render_scene(intr, PLATE, _FACE_ON_GLARE).image
+    G = _FACE_ON_GLARE.T_camera_plate
+    res = Pipeline(PLATE).run(image, intr)
+    dt, dr = pose_distance(res.T_camera_plate, G)
+    assert dt < 0.3e-3 and math.degrees(dr) < 0.3
+    # the check skipped for the arc (as before): a confident pose on the other tilt
+    monkeypatch.setattr(Pipeline, "_check_tilt_resolved", lambda *a: None)
+    res = Pipeline(PLATE).run(image, intr)
+    _, dr = pose_distance(res.T_camera_plate, G)
+    assert math.degrees(dr) > 1.0
