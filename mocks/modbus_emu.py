@@ -550,12 +550,15 @@ class _EmuRequestHandler(ServerRequestHandler):
     not answer, late replies (sampled on arrival, sent late; the unit hears nothing while it
     holds one, as a serial slave busy with a request), FC 8 diagnostics per unit.
 
-    The request and its address are taken when it arrives: pymodbus's own handler reads them
-    again after the datastore call, so a request arriving meanwhile relabels a held reply."""
+    The request and its address are taken when it arrives: pymodbus before 3.16 calls this
+    without them and its own handler reads them again after the datastore call, so a request
+    arriving meanwhile would relabel a held reply; from 3.16 they are passed in."""
 
-    async def handle_request(self) -> None:
-        """Answer the request that just arrived (or not)."""
-        pdu, addr = self.last_pdu, self.last_addr
+    async def handle_request(self, pdu: Any = None, addr: Any = None) -> None:
+        """Answer the request that just arrived (or not): ``pdu`` / ``addr`` as pymodbus
+        ≥ 3.16 passes them, else the handler's last ones."""
+        if pdu is None:
+            pdu, addr = self.last_pdu, self.last_addr
         ctx = self.server.context
         if pdu is None or not isinstance(ctx, EmuContext) or not await ctx.link.carry():
             return
