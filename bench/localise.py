@@ -13,7 +13,11 @@ distractor circles) and runs on each image:
 Then ``--hard`` scenes per harbour-light condition (:func:`rigd.mocks.render.hard_scene`,
 1.2–2.6 m, tilt ≤ 55°: ``glare`` a saturating highlight over a target's edge, ``blur`` linear
 motion blur 3–8 px, ``sun`` a 3–6× illumination gradient, ``far`` 2–3 m, tilt ≤ 60°, clear
-or fog), each its own row (``--hard 0`` skips them).
+or fog), each its own row (``--hard 0`` skips them). They are a berth's, seen through the
+berth camera (``--hard-camera berth``, the default: calibration/berth_camera.yaml, the same
+sensor behind a 3× longer lens); ``--hard-camera sim`` sees them through the close-range sim
+lens, whose poses reach the placing tolerance to about 1.5 m (the σ gate refuses the rest:
+"found by range" says where).
 
 ``--rows`` runs only the named rows (every scene is still drawn, so a row's scenes are the
 same as in a full run of that seed). ``--why`` adds, per row, a histogram of why a scene was
@@ -41,6 +45,7 @@ tilts).
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import pickle
 import re
@@ -51,7 +56,7 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
-from rigd.calibration.camera import SIM_CAMERA_FILE, load_camera_info
+from rigd.calibration.camera import BERTH_CAMERA_FILE, SIM_CAMERA_FILE, load_camera_info
 from rigd.calibration.plate import SIM_PLATE_FILE, Plate, load_plate
 from rigd.devices import CameraIntrinsics
 from rigd.errors import LocaliseError
@@ -255,6 +260,32 @@ def print_gates(swept: dict[str, list[tuple[float, float, float, float]]],
         print(f"  {row:9} " + " ".join(f"{c:>16}" for c in cells))
 
 
+def scaled(intr: CameraIntrinsics, focal_scale: float) -> CameraIntrinsics:
+    """``intr`` with a lens ``focal_scale`` times longer (fx, fy scaled; the same sensor)."""
+    if focal_scale == 1.0:
+        return intr
+    K = np.asarray(intr.K, np.float64).copy()
+    K[0, 0] *= focal_scale
+    K[1, 1] *= focal_scale
+    return replace(intr, K=K)
+
+
+RANGE_BANDS_M = (1.2, 1.6, 2.0, 2.4, 2.8, 3.2)
+
+
+def print_by_range(by_range: dict[str, list[tuple[float, bool]]]) -> None:
+    """Found % (of n) of each hard row by the plate's distance."""
+    bands = list(itertools.pairwise(RANGE_BANDS_M))
+    print("\nfound by range (m), % of n:")
+    print(f"  {'row':9} " + " ".join(f"{f'{a:.1f}–{b:.1f}':>12}" for a, b in bands))
+    for row, recs in by_range.items():
+        cells = []
+        for a, b in bands:
+            hit = [ok for d, ok in recs if a <= d < b]
+            cells.append(f"{100 * sum(hit) / len(hit):5.0f} of {len(hit):3d}" if hit else "-")
+        print(f"  {row:9} " + " ".join(f"{c:>12}" for c in cells))
+
+
 @dataclass
 class Tally:
     """Results of one method on a set of scenes."""
@@ -309,6 +340,9 @@ def main(argv: list[str] | None = None) -> int:
                          "drawn but not run, so each row sees its scenes of a full run)")
     ap.add_argument("--why", action="store_true",
                     help="print why scenes were not found, and error/σ, per row")
+    ap.add_argument("--hard-camera", default="berth", metavar="CAMERA",
+                    help="the camera of the hard rows: berth (default), sim, or a camera_info "
+                         "YAML file")
     ap.add_argument("--focal-scale", type=float, default=1.0,
                     help="another station: a lens this many times longer (fx, fy scaled; the "
                          "same sensor, so a narrower view)")
@@ -326,13 +360,11 @@ def main(argv: list[str] | None = None) -> int:
                          "centres, covariances, blur) to FILE, to try σ models offline")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
-    intr = load_camera_info(SIM_CAMERA_FILE)
+    cams = {"berth": BERTH_CAMERA_FILE, "sim": SIM_CAMERA_FILE}
+    intr = scaled(load_camera_info(SIM_CAMERA_FILE), args.focal_scale)
+    hard_intr = scaled(load_camera_info(cams.get(args.hard_camera, args.hard_camera)),
+                       args.focal_scale)
     plate = load_plate(SIM_PLATE_FILE)
-    if args.focal_scale != 1.0:
-        K = np.asarray(intr.K, np.float64).copy()
-        K[0, 0] *= args.focal_scale
-        K[1, 1] *= args.focal_scale
-        intr = replace(intr, K=K)
     if args.plate_scale != 1.0:
         plate = replace(plate, target_diameter_m=plate.target_diameter_m * args.plate_scale,
                         targets_m=tuple((x * args.plate_scale, y * args.plate_scale)
@@ -354,19 +386,21 @@ def main(argv: list[str] | None = None) -> int:
     t_start = time.perf_counter()
     scenes = [(WEATHERS[i % len(WEATHERS)], "all") for i in range(args.scenes)]
     scenes += [(c, "hard") for _ in range(max(args.hard, 0)) for c in HARD_CONDITIONS]
+    by_range: dict[str, list[tuple[float, bool]]] = {}
     for row, group in scenes:
-        spec = (random_scene(rng, intr, plate, weather=row) if group == "all"
-                else hard_scene(rng, intr, plate, row))
+        cam = intr if group == "all" else hard_intr
+        spec = (random_scene(rng, cam, plate, weather=row) if group == "all"
+                else hard_scene(rng, cam, plate, row))
         if args.rows and row not in args.rows:
             continue
         if args.plate_margin is not None:
             spec = replace(spec, plate_margin_d=args.plate_margin)
         why = whys.setdefault(row, Why())
-        view = render_scene(intr, plate, replace(spec, fresh_noise=True))
+        view = render_scene(cam, plate, replace(spec, fresh_noise=True))
         G = view.T_camera_plate
         T: np.ndarray | None
         try:
-            res = pipe.run(view.image, intr)
+            res = pipe.run(view.image, cam)
             T = res.T_camera_plate
             if group == "all":
                 for k, v in res.timing_ms.items():
@@ -377,28 +411,33 @@ def main(argv: list[str] | None = None) -> int:
                 note_ok(why, res, G)
         except LocaliseError as exc:
             T = None
-            key = f"{row}: " + str(exc).split("(")[0][:60].strip()
+            key = f"{row}: {reason_kind(str(exc))}"
             fails[key] = fails.get(key, 0) + 1
             if args.why:
-                diagnose(why, str(exc), view, intr, plate, pipe, open_pipe)
+                diagnose(why, str(exc), view, cam, plate, pipe, open_pipe)
         if args.gates:
-            sweep_scene(swept.setdefault(row, []), open_pipe, view, intr,
+            sweep_scene(swept.setdefault(row, []), open_pipe, view, cam,
                         dumped if args.dump else None, row)
         t0 = time.perf_counter()
         Tb: np.ndarray | None
         try:
-            Tb = baseline(view.image, intr, plate)
+            Tb = baseline(view.image, cam, plate)
         except LocaliseError:
             Tb = None
         if group == "all":
             timing.setdefault("baseline", []).append((time.perf_counter() - t0) * 1e3)
+        found_before = ours[row].found
         for w in (row, group):
             ours[w].add(T, G)
             base[w].add(Tb, G)
+        if group == "hard":
+            by_range.setdefault(row, []).append((float(np.linalg.norm(G[:3, 3])),
+                                                 ours[row].found > found_before))
     elapsed = time.perf_counter() - t_start
 
     print(f"rigd localise benchmark: {args.scenes} scenes + {args.hard} per hard condition, "
-          f"seed {args.seed}, 1280×720, fx {float(intr.K[0, 0]):.0f} px, targets "
+          f"seed {args.seed}, 1280×720, fx {float(intr.K[0, 0]):.0f} px (hard rows: "
+          f"{args.hard_camera}, fx {float(hard_intr.K[0, 0]):.0f} px), targets "
           f"{1e3 * plate.target_diameter_m:.0f} mm, {elapsed:.0f} s")
     print("translation of the plate origin in mm, rotation in degrees: median p95 max\n")
     hdr = f"{'weather':9} {'n':>4} | {'rigd det':>9} {'trans mm':>20} {'rot deg':>18} | " \
@@ -435,6 +474,8 @@ def main(argv: list[str] | None = None) -> int:
                       for c in HARD_CONDITIONS if ours[c].n)
         print(f"hard rows: found ≥ 98 %, p95 ≤ 0.8 mm / 0.3°, max ≤ 2 mm, none wrong: "
               f"{'met' if hard_ok else 'NOT met'}")
+    if by_range:
+        print_by_range(by_range)
     if args.gates:
         print_gates(swept, args.gates, pipe.limits.max_sigma_r_rad)
     if args.dump:

@@ -26,6 +26,8 @@ from rigd.settings import read_text
 
 #: The simulated camera shipped with rigd (1280×720, fx = fy = 910 px).
 SIM_CAMERA_FILE = Path(__file__).with_name("sim_camera.yaml")
+#: A berth's camera: the same sensor behind a 3× longer lens (for 1.2–3 m; see the file).
+BERTH_CAMERA_FILE = Path(__file__).with_name("berth_camera.yaml")
 
 SUPPORTED_MODELS = ("plumb_bob",)
 
