@@ -394,11 +394,10 @@ class Pipeline:
         on or near its edge, :func:`glare_touches`) that target's centre is the suspect — a
         highlight on the plate beside a dark target's edge pulls the fitted edge outward
         without saturating the edge band itself — so the pose is taken without it
-        (:meth:`_pose_three`, every check and the glare limits). A σ refusal is not retried
-        (three targets know less). Raises ``exc`` when nothing qualifies, else what the
-        three-target pose raised, naming both."""
-        if "pose uncertainty" in str(exc):
-            raise exc
+        (:meth:`_pose_three`, every check and the glare limits). A σ refusal is retried too:
+        a pulled centre raises the χ² that scales σ up, and three clean targets with the
+        suspect's arc refitted may know more than four with it. Raises ``exc`` when nothing
+        qualifies, else what the three-target pose raised, naming both."""
         touched = [i for i, f in enumerate(fits) if glare_touches(grey, f, K, D)]
         if len(touched) != 1:
             raise exc
