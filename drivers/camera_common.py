@@ -14,8 +14,17 @@ turns it into a :class:`rigd.devices.Camera`:
   :meth:`ThreadedCamera.capture` raise :class:`~rigd.errors.Disconnected` — a FAULT when it
   happens mid-cycle — until the thread has reopened the stream and frames flow again;
 * every call is bounded: ``open`` by ``open_timeout_s`` (waits for the first frame),
-  ``capture`` by ``timeout_s`` (:class:`~rigd.errors.DeviceTimeout`), ``close`` by
-  ``open_timeout_s``.
+  ``capture`` and ``set_exposure`` by ``timeout_s`` (:class:`~rigd.errors.DeviceTimeout`),
+  ``close`` by ``open_timeout_s``;
+* **exposure** (:meth:`ThreadedCamera.set_exposure`): the request goes into one slot (the
+  latest wins) that the capture thread empties between reads through
+  :meth:`StreamSource.set_exposure`, so the SDK is only ever called from that thread; the
+  caller gets the source's outcome. The last exposure applied is applied again after every
+  (re)open — a reopened device comes back in its own auto-exposure — and a request made while
+  the stream is reopening is applied once it is back. Each frame's ``meta`` says what it was
+  taken with: ``exposure_us`` / ``gain`` with ``exposure_source`` / ``gain_source`` =
+  ``"frame"`` where the SDK reports them per frame, else the last values applied, marked
+  ``"commanded"`` (``exposure_auto`` true while the camera's own auto-exposure runs).
 
 Optional SDKs are imported inside the backends' functions; :func:`require` turns a missing
 one into a :class:`~rigd.errors.BackendUnavailable` naming the pip extra.
@@ -26,6 +35,7 @@ from __future__ import annotations
 import abc
 import asyncio
 import collections
+import concurrent.futures
 import importlib
 import logging
 import threading
@@ -39,7 +49,15 @@ import numpy as np
 from pydantic import Field
 
 from rigd import devices as dev
-from rigd.errors import BackendUnavailable, DeviceError, DeviceTimeout, Disconnected, RigError
+from rigd.errors import (
+    BackendUnavailable,
+    DeviceError,
+    DeviceFault,
+    DeviceTimeout,
+    Disconnected,
+    ExposureUnsupported,
+    RigError,
+)
 
 log = logging.getLogger("rigd.camera")
 
@@ -89,6 +107,9 @@ class StreamEnded(RigError, EOFError):
 class StreamSource(abc.ABC):
     """One SDK stream. Called only from the capture thread; may block."""
 
+    #: The device (its config section) that errors name; backends set it.
+    name: str = "camera"
+
     @abc.abstractmethod
     def open(self) -> dev.CameraIntrinsics:
         """Start the stream; return the colour intrinsics. Raises Disconnected (no device),
@@ -102,6 +123,13 @@ class StreamSource(abc.ABC):
     @abc.abstractmethod
     def close(self) -> None:
         """Stop the stream and release the device; safe to call twice."""
+
+    def set_exposure(self, exposure: dev.Exposure) -> dev.Exposure:
+        """Apply ``exposure`` to the open stream; return what the device took (its values
+        after rounding to the device's steps, where it says). Raises ExposureUnsupported
+        (this backend or device has no such control), ConfigError (a value outside the
+        device's range), DeviceFault/Disconnected (the SDK call failed)."""
+        raise ExposureUnsupported(self.name, f"{type(self).__name__} has no exposure control")
 
 
 class TimestampMapper:
@@ -133,12 +161,56 @@ def wall_to_monotonic(wall_s: float, arrival_mono: float, wall_now: float | None
     return min(mn - (wn - wall_s), arrival_mono)
 
 
+def exposure_meta(raw_meta: dict[str, Any], commanded: dev.Exposure | None) -> dict[str, Any]:
+    """A frame's ``meta`` with its exposure keys: the source's per-frame ``exposure_us`` /
+    ``gain`` marked ``"frame"``, the others from ``commanded`` (the last exposure applied)
+    marked ``"commanded"``; ``exposure_auto`` when commanded is known."""
+    meta = dict(raw_meta)
+    for key, src_key in (("exposure_us", "exposure_source"), ("gain", "gain_source")):
+        if meta.get(key) is not None:
+            meta.setdefault(src_key, "frame")
+        elif commanded is not None and not commanded.auto \
+                and getattr(commanded, key) is not None:
+            meta[key] = getattr(commanded, key)
+            meta[src_key] = "commanded"
+    if commanded is not None:
+        meta["exposure_auto"] = commanded.auto
+    return meta
+
+
+def _settle(fut: concurrent.futures.Future[dev.Exposure], result: dev.Exposure | None = None,
+            exc: BaseException | None = None) -> None:
+    """Complete ``fut`` unless it already is (a superseded or failed request)."""
+    try:
+        if exc is not None:
+            fut.set_exception(exc)
+        else:
+            assert result is not None
+            fut.set_result(result)
+    except concurrent.futures.InvalidStateError:
+        log.debug("exposure request already settled")
+
+
+def _retrieve(fut: asyncio.Future[Any]) -> None:
+    """Take a late outcome nobody waits for any more (no 'never retrieved' warning)."""
+    if not fut.cancelled():
+        fut.exception()
+
+
+@dataclass
+class _ExposureRequest:
+    exposure: dev.Exposure
+    done: concurrent.futures.Future[dev.Exposure] = field(
+        default_factory=concurrent.futures.Future)
+
+
 class ThreadedCamera(dev.Camera):
     """A :class:`rigd.devices.Camera` over a :class:`StreamSource` read on its own thread.
 
     ``events`` keeps the last 100 reports ``(t, kind, message)`` with kind ``"stall"``,
-    ``"disconnect"``, ``"reopen"``, ``"recovered"``, ``"ended"``; ``on_event(kind, message)``
-    (if set) is called from the capture thread for each.
+    ``"disconnect"``, ``"reopen"``, ``"recovered"``, ``"ended"``, ``"exposure"`` (the
+    wanted exposure applied again after an open), ``"exposure_failed"`` (that failed);
+    ``on_event(kind, message)`` (if set) is called from the capture thread for each.
     """
 
     Settings: ClassVar[type[dev.DeviceSettings]] = CameraSettings
@@ -168,6 +240,15 @@ class ThreadedCamera(dev.Camera):
         #: monotonic second the present stall began (None while frames flow)
         self._stalled_since: float | None = None
         self._stopped: list[dev.StopCategory] = []
+        #: the exposure slot (one request; a newer one replaces it), guarded by ``_lock``
+        self._exp_request: _ExposureRequest | None = None
+        #: the exposure last asked for and applied: applied again after every (re)open
+        self._exp_wanted: dev.Exposure | None = None
+        #: what the device took for it (``Frame.meta`` "commanded"); None after a reopen
+        #: until it is applied again
+        self._exp_applied: dev.Exposure | None = None
+        #: set by every open: the wanted exposure must be applied to the new stream
+        self._exp_reapply = False
 
     @property
     def cs(self) -> CameraSettings:
@@ -183,7 +264,8 @@ class ThreadedCamera(dev.Camera):
     # -- the capture thread ----------------------------------------------------------------
     def _report(self, kind: str, message: str) -> None:
         self.events.append((time.monotonic(), kind, message))
-        (log.warning if kind in ("stall", "disconnect", "ended") else log.info)(
+        (log.warning if kind in ("stall", "disconnect", "ended", "exposure_failed")
+         else log.info)(
             "%s: %s: %s", self.name, kind, message)
         if self.on_event is not None:
             self.on_event(kind, message)
@@ -206,7 +288,47 @@ class ThreadedCamera(dev.Camera):
         intr = src.open()
         with self._lock:
             self._intr = intr
+            self._exp_reapply = True
+            self._exp_applied = None
         return src
+
+    def _service_exposure(self, src: StreamSource) -> None:
+        """Apply a queued exposure request, or the wanted exposure to a new stream (the
+        capture thread, between reads)."""
+        with self._lock:
+            req, self._exp_request = self._exp_request, None
+            wanted = self._exp_wanted if self._exp_reapply else None
+            self._exp_reapply = False
+        if req is not None:
+            try:
+                applied = src.set_exposure(req.exposure)
+            except Exception as exc:  # the caller gets it, whatever the SDK raised
+                _settle(req.done, exc=self._exposure_error(exc, req.exposure))
+                return
+            with self._lock:
+                self._exp_wanted, self._exp_applied = req.exposure, applied
+            _settle(req.done, applied)
+        elif wanted is not None:
+            try:
+                applied = src.set_exposure(wanted)
+            except Exception as exc:  # nobody waits: report it, frames go on in auto
+                self._report("exposure_failed", f"re-applying {wanted} after the open: "
+                                                f"{type(exc).__name__}: {exc}")
+                return
+            with self._lock:
+                self._exp_applied = applied
+            self._report("exposure", f"{wanted} applied again after the open")
+
+    def _exposure_error(self, exc: Exception, exposure: dev.Exposure) -> Exception:
+        if isinstance(exc, RigError):
+            return exc
+        return DeviceFault(self.name, f"set_exposure {exposure}: {type(exc).__name__}: {exc}")
+
+    def _fail_exposure_request(self, why: str) -> None:
+        with self._lock:
+            req, self._exp_request = self._exp_request, None
+        if req is not None:
+            _settle(req.done, exc=Disconnected(self.name, f"set_exposure: {why}"))
 
     def _close_source(self, src: StreamSource | None) -> None:
         if src is None:
@@ -239,6 +361,8 @@ class ThreadedCamera(dev.Camera):
                 self.reopens += 1
                 self._last_frame_mono = time.monotonic()
                 self._report("reopen", f"stream reopened (try #{self.reopens})")
+            if self._exp_reapply or self._exp_request is not None:
+                self._service_exposure(src)
             if self.lossless and self._latest is not None \
                     and self._latest.seq > self._returned_seq:
                 # waiting for the consumer is not a stall
@@ -284,7 +408,7 @@ class ThreadedCamera(dev.Camera):
             backoff = s.reopen_backoff_s
             self._seq += 1
             frame = dev.Frame(t=raw.t, seq=self._seq, color=raw.color, depth_m=raw.depth_m,
-                              meta=raw.meta)
+                              meta=exposure_meta(raw.meta, self._exp_applied))
             recovered = False
             with self._lock:
                 self._latest = frame
@@ -296,6 +420,7 @@ class ThreadedCamera(dev.Camera):
             self._notify()
         self._close_source(src)
         self._source = None
+        self._fail_exposure_request("the capture thread has ended")
 
     # -- the device interface --------------------------------------------------------------
     async def open(self) -> None:
@@ -333,6 +458,7 @@ class ThreadedCamera(dev.Camera):
         Safe to call twice. Raises DeviceTimeout if the thread does not end in time."""
         th = self._thread
         self._stop_flag.set()
+        self._fail_exposure_request("the camera is closing")
         if th is not None:
             await asyncio.to_thread(th.join, self.cs.open_timeout_s)
             if th.is_alive():
@@ -341,6 +467,42 @@ class ThreadedCamera(dev.Camera):
         elif self._source is not None:
             await asyncio.to_thread(self._close_source, self._source)
             self._source = None
+
+    async def set_exposure(self, exposure: dev.Exposure) -> None:
+        """Queue ``exposure`` for the capture thread (a newer request replaces one not yet
+        applied, whose caller then returns with nothing done) and wait for its outcome, up to
+        ``timeout_s``. It stays the camera's exposure across reopens (see the module
+        docstring).
+
+        Raises what the source raised (ExposureUnsupported, ConfigError, DeviceFault),
+        Disconnected (not open, or the thread ended), DeviceTimeout (not applied within
+        ``timeout_s``, e.g. while the stream is reopening: it is still applied once the
+        stream is back, unless a newer request replaced it)."""
+        if self._thread is None or not self._thread.is_alive():
+            raise Disconnected(self.name, "set_exposure: the camera is not open")
+        req = _ExposureRequest(exposure)
+        with self._lock:
+            old, self._exp_request = self._exp_request, req
+        if old is not None:
+            _settle(old.done, exposure)  # superseded: the camera follows the newer one
+        self._taken.set()  # wake a lossless thread waiting for its consumer
+        timeout_s = self.cs.timeout_s
+        # shielded: a timeout leaves the request in its slot, to be applied later
+        waiter = asyncio.wrap_future(req.done)
+        try:
+            async with asyncio.timeout(timeout_s):
+                await asyncio.shield(waiter)
+        except TimeoutError:
+            waiter.add_done_callback(_retrieve)
+            raise DeviceTimeout(self.name, f"set_exposure {exposure}: not applied within "
+                                           f"{timeout_s} s (it stays queued: it is applied "
+                                           f"once the stream is back)") from None
+
+    def exposure(self) -> dev.Exposure | None:
+        """What the device took for the last exposure applied to the present stream (None:
+        none applied since it was opened)."""
+        with self._lock:
+            return self._exp_applied
 
     async def stop(self, category: dev.StopCategory) -> None:
         """Nothing moves in a camera; the stop is recorded."""

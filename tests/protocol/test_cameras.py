@@ -37,7 +37,14 @@ from rigd.drivers.camera_common import (
 )
 from rigd.drivers.camera_replay import ReplayCamera, ReplaySettings, ReplaySource
 from rigd.drivers.camera_uvc import UvcCamera, UvcSettings
-from rigd.errors import BackendUnavailable, ConfigError, DeviceFault, DeviceTimeout, Disconnected
+from rigd.errors import (
+    BackendUnavailable,
+    ConfigError,
+    DeviceFault,
+    DeviceTimeout,
+    Disconnected,
+    ExposureUnsupported,
+)
 
 W, H = 64, 48
 INTR = dev.CameraIntrinsics(width=W, height=H, K=np.array([[60.0, 0, 31.5], [0, 60.0, 23.5],
@@ -96,6 +103,78 @@ async def test_replay_loops(tmp_path: Path) -> None:
     async with cam:
         got = [int((await cam.capture()).meta["index"]) for _ in range(7)]
     assert got[:3] == [0, 1, 2] and len(got) == 7 and set(got) == {0, 1, 2}
+
+
+class _Exposable(StreamSource):
+    """Wraps a recording's source with an exposure control that records what it applies (on
+    which thread) and, while ``hold`` is set, blocks in it until ``release``."""
+
+    def __init__(self, inner: StreamSource, log: list[tuple[dev.Exposure, str]],
+                 hold: threading.Event, release: threading.Event) -> None:
+        self.inner, self.log, self.hold, self.release = inner, log, hold, release
+        self.name = "camera"
+
+    def open(self) -> dev.CameraIntrinsics:
+        return self.inner.open()
+
+    def read(self, timeout_s: float) -> RawFrame | None:
+        return self.inner.read(timeout_s)
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def set_exposure(self, exposure: dev.Exposure) -> dev.Exposure:
+        self.log.append((exposure, threading.current_thread().name))
+        if self.hold.is_set():
+            assert self.release.wait(10.0)
+        return exposure
+
+
+async def test_exposure_requests_latest_wins_on_the_capture_thread(tmp_path: Path) -> None:
+    rec = _recording(tmp_path / "rec", 3)
+    log: list[tuple[dev.Exposure, str]] = []
+    hold, release = threading.Event(), threading.Event()
+
+    class Cam(ReplayCamera):
+        def make_source(self) -> StreamSource:
+            return _Exposable(super().make_source(), log, hold, release)
+
+    # lossless: the thread idles waiting for its consumer; a request must wake it
+    cam = Cam("camera", ReplaySettings(driver="replay", path=str(rec), fps=200, loop=True,
+                                       timeout_s=5.0))
+    a, b, c = (dev.Exposure(auto=False, exposure_us=us) for us in (1000.0, 2000.0, 3000.0))
+    async with cam:
+        hold.set()
+        ta = asyncio.create_task(cam.set_exposure(a))
+        await _until(lambda: len(log) == 1, "the thread applying a")
+        tb = asyncio.create_task(cam.set_exposure(b))
+        await asyncio.sleep(0)
+        tc = asyncio.create_task(cam.set_exposure(c))  # replaces b in the slot
+        await tb  # superseded: returns, b never reaches the device
+        assert not ta.done()
+        release.set()
+        await asyncio.gather(ta, tc)
+        assert [e for e, _ in log] == [a, c]
+        assert {t for _, t in log} == {"camera-camera"}  # the capture thread only
+        assert cam.exposure() == c
+        # a frame read before c was applied says nothing of it; the ones after say c
+        f = await _frame_where(cam, lambda f: "exposure_us" in f.meta, "an exposure")
+        assert (f.meta["exposure_us"], f.meta["exposure_source"]) == (3000.0, "commanded")
+
+
+async def test_replay_has_no_exposure_control(tmp_path: Path) -> None:
+    rec = _recording(tmp_path / "rec", 3)
+    cam = ReplayCamera("camera", ReplaySettings(driver="replay", path=str(rec), fps=200,
+                                                loop=True))
+    with pytest.raises(Disconnected, match="not open"):
+        await cam.set_exposure(dev.Exposure(auto=True))
+    async with cam:
+        for e in (dev.Exposure(auto=True), dev.Exposure(auto=False, exposure_us=3300.0)):
+            with pytest.raises(ExposureUnsupported,
+                               match="camera: ReplaySource has no exposure control"):
+                await cam.set_exposure(e)
+        f = await cam.capture()  # a recording's frames carry no exposure keys
+        assert not {"exposure_us", "exposure_source", "exposure_auto"} & set(f.meta)
 
 
 class _Gate(StreamSource):
@@ -234,12 +313,28 @@ async def test_uvc_disconnect_and_size_mismatch(tmp_path: Path) -> None:
 # -- RealSense over pyrealsense2.software_device -----------------------------------------------
 
 class _SoftRig:
-    """The 'hardware': a software device's frames pushed by a thread, its presence, a pause."""
+    """The 'hardware': a software device's frames pushed by a thread, its presence, a pause;
+    with ``exposure`` its colour sensor has a D400 colour sensor's exposure options (exposure
+    1–10000 × 100 µs, default 156; gain 0–128, default 64; auto-exposure on) and, with
+    ``metadata``, stamps each colour frame with them (``actual_exposure``, ``gain_level``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, exposure: bool = False, metadata: bool = False) -> None:
         self.present = True
         self.paused = threading.Event()
         self.sessions = 0
+        self.exposure = exposure
+        self.metadata = metadata
+        self.color_sensor: Any = None
+
+
+def _option_range(lo: float, hi: float, step: float, default: float) -> Any:
+    """An ``rs.option_range`` by attribute: pyrealsense2 2.59's positional constructor takes
+    its step and default the other way round from its signature."""
+    import pyrealsense2 as rs
+
+    r = rs.option_range()
+    r.min, r.max, r.step, r.default = lo, hi, step, default
+    return r
 
 
 def _soft_session_class() -> type:
@@ -276,6 +371,11 @@ def _soft_session_class() -> type:
             dp = ds.add_video_stream(stream(rs.stream.depth, 0, 50.0, 2, rs.format.z16))
             cp = cs.add_video_stream(stream(rs.stream.color, 1, 60.0, 3, rs.format.bgr8))
             ds.add_read_only_option(rs.option.depth_units, 0.001)
+            if self.rig.exposure:
+                cs.add_option(rs.option.enable_auto_exposure, _option_range(0, 1, 1, 1), True)
+                cs.add_option(rs.option.exposure, _option_range(1, 10000, 1, 156), True)
+                cs.add_option(rs.option.gain, _option_range(0, 128, 1, 64), True)
+            self.rig.color_sensor = cs
             ex = rs.extrinsics()
             ex.rotation, ex.translation = [1, 0, 0, 0, 1, 0, 0, 0, 1], [0.0, 0.0, 0.0]
             dp.register_extrinsics_to(cp, ex)
@@ -301,6 +401,10 @@ def _soft_session_class() -> type:
                     continue
                 k += 1
                 ts = time.time() * 1000.0
+                if self.rig.metadata:  # the firmware stamps what the sensor runs with
+                    md = rs.frame_metadata_value
+                    cs.set_metadata(md.actual_exposure, int(cs.get_option(rs.option.exposure)))
+                    cs.set_metadata(md.gain_level, int(cs.get_option(rs.option.gain)))
                 for sensor, prof, data, bpp in (
                         (ds, dp, np.full((H, W), 1000 + k % 100, np.uint16), 2),
                         (cs, cp, np.full((H, W, 3), k % 250, np.uint8), 3)):
@@ -318,6 +422,9 @@ def _soft_session_class() -> type:
 
         def connected(self) -> bool:
             return self.rig.present
+
+        def color_sensor(self) -> Any:
+            return self._sensors[1]
 
         def stop(self) -> None:
             self._stop.set()
@@ -374,6 +481,106 @@ async def test_realsense_stall_reopen_and_disconnect() -> None:
         await _until(lambda: "disconnect" in _kinds(cam), "the disconnect report")
         with pytest.raises(Disconnected, match=r"removed|No device"):
             await cam.capture()
+
+
+async def _frame_where(cam: ThreadedCamera, cond: Callable[[dev.Frame], bool], what: str,
+                       limit: int = 200) -> dev.Frame:
+    """The first captured frame meeting ``cond`` (a generous bound only against hanging)."""
+    for _ in range(limit):
+        f = await cam.capture()
+        if cond(f):
+            return f
+    raise AssertionError(f"no frame with {what} in {limit}")
+
+
+async def test_realsense_exposure_over_software_device() -> None:
+    import pyrealsense2 as rs
+
+    rig = _SoftRig(exposure=True, metadata=True)
+    cam = _soft_camera(rig, timeout_s=2.0)
+    o = rs.option
+    async with cam:
+        sensor = rig.color_sensor
+        assert sensor.get_option(o.exposure) == 156 and sensor.get_option(o.enable_auto_exposure)
+        await cam.set_exposure(dev.Exposure(auto=False, exposure_us=3300.0, gain=1.5))
+        # 3.3 ms in the D400 colour sensor's 100 µs units; gain 1.5 × the default 64
+        assert sensor.get_option(o.enable_auto_exposure) == 0
+        assert sensor.get_option(o.exposure) == 33
+        assert sensor.get_option(o.gain) == 96
+        assert cam.exposure() == dev.Exposure(auto=False, exposure_us=3300.0, gain=1.5)
+        f = await _frame_where(cam, lambda f: f.meta.get("exposure_us") == 3300.0,
+                               "the new exposure")
+        assert f.meta["exposure_source"] == "frame" and f.meta["exposure_auto"] is False
+        assert f.meta["gain"] == 1.5 and f.meta["gain_source"] == "frame"
+        # rounded to the option's step: 1.26 ms is 12.6 units → 13
+        await cam.set_exposure(dev.Exposure(auto=False, exposure_us=1260.0))
+        assert sensor.get_option(o.exposure) == 13 and sensor.get_option(o.gain) == 96
+        with pytest.raises(ConfigError, match=r"exposure_us 2e\+06.*20000 raw.*1–10000"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=2_000_000.0))
+        with pytest.raises(ConfigError, match=r"gain 3 .*192 raw.*gain range 0–128"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=3300.0, gain=3.0))
+        assert sensor.get_option(o.exposure) == 13  # a refused request changes nothing
+        await cam.set_exposure(dev.Exposure(auto=True))
+        assert sensor.get_option(o.enable_auto_exposure) == 1
+        f = await _frame_where(cam, lambda f: f.meta.get("exposure_auto") is True, "auto")
+        assert f.meta["exposure_source"] == "frame"  # this sensor reports it in auto too
+
+
+async def test_realsense_exposure_reapplied_after_reopen() -> None:
+    import pyrealsense2 as rs
+
+    rig = _SoftRig(exposure=True)
+    cam = _soft_camera(rig, stall_s=0.2, reopen_backoff_s=0.02, reopen_backoff_max_s=0.05,
+                       timeout_s=2.0)
+    o = rs.option
+    async with cam:
+        await cam.set_exposure(dev.Exposure(auto=False, exposure_us=800.0))
+        first = rig.color_sensor
+        f = await _frame_where(cam, lambda f: f.meta.get("exposure_us") == 800.0, "800 µs")
+        assert f.meta["exposure_source"] == "commanded"  # no per-frame metadata here
+        # the gain was left as it was, and read back: the default 64, factor 1
+        assert f.meta["gain"] == 1.0 and f.meta["gain_source"] == "commanded"
+        rig.paused.set()
+        await _until(lambda: cam.reopens >= 1, "a reopen")
+        await _until(lambda: rig.color_sensor is not first, "the new session")
+        rig.paused.clear()
+        # the reopened device came back in auto at its default; rigd applied 8 units again
+        await _until(lambda: "exposure" in _kinds(cam), "the exposure applied again")
+        assert rig.color_sensor.get_option(o.enable_auto_exposure) == 0
+        assert rig.color_sensor.get_option(o.exposure) == 8
+        assert (await cam.capture()).meta["exposure_us"] == 800.0
+
+
+async def test_realsense_exposure_asked_while_reopening_is_applied_once_back() -> None:
+    import pyrealsense2 as rs
+
+    rig = _SoftRig(exposure=True)
+    cam = _soft_camera(rig, stall_s=0.2, reopen_backoff_s=0.02, reopen_backoff_max_s=0.05,
+                       timeout_s=0.3)
+    async with cam:
+        await cam.capture()
+        rig.present = False  # unplugged: every reopen fails
+        await _until(lambda: "disconnect" in _kinds(cam), "the disconnect report")
+        with pytest.raises(DeviceTimeout, match="applied once the stream is back"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=500.0))
+        rig.present = True
+        await _until(lambda: cam.exposure() is not None, "the request applied")
+        assert rig.color_sensor.get_option(rs.option.exposure) == 5
+        assert rig.color_sensor.get_option(rs.option.enable_auto_exposure) == 0
+
+
+async def test_realsense_without_exposure_options_is_unsupported() -> None:
+    rig = _SoftRig(exposure=False)
+    cam = _soft_camera(rig, timeout_s=2.0)
+    async with cam:
+        with pytest.raises(ExposureUnsupported,
+                           match=r"camera: .*colour sensor has no enable_auto_exposure, "
+                                 r"exposure option"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=3300.0))
+        with pytest.raises(ExposureUnsupported, match="enable_auto_exposure option"):
+            await cam.set_exposure(dev.Exposure(auto=True))
+        f = await cam.capture()  # frames go on, with no exposure keys to report
+        assert "exposure_us" not in f.meta and "exposure_auto" not in f.meta
 
 
 def test_realsense_conversions_and_missing_sdk(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -495,3 +702,4 @@ async def test_depthai_missing_sdk_names_the_extra(monkeypatch: pytest.MonkeyPat
         await cam.open()
     with pytest.raises(Disconnected, match="not open"):
         await cam.capture()
+
