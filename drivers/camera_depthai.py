@@ -13,6 +13,17 @@ tested without a device: :func:`intrinsics_from_calibration`, :func:`depth_to_m`
 steady clock (``getTimestamp()``, a ``timedelta``), which on Linux is CLOCK_MONOTONIC, the
 clock of ``time.monotonic()``.
 
+**Exposure**: the colour camera's ``inputControl`` gets a host input queue
+(``cam.inputControl.createInputQueue()``, created before the pipeline starts: DepthAI v3 has
+no XLinkIn node for it); :meth:`DepthAiSource.set_exposure` sends a ``dai.CameraControl`` on
+it with ``setManualExposure(exposure_us, iso)`` or ``setAutoExposureEnable()``
+(:func:`camera_control`). ISO = 100 × gain, within the sensors' 100–1600; gain None keeps the
+ISO of the newest frame (what the auto-exposure chose; 100 before any frame). An exposure
+below 1 µs or longer than the frame interval at ``fps`` (33 333 µs at 30 fps; Luxonis' camera
+control example allows 1–33000 µs) is a ConfigError, as is an ISO outside the range. Each
+frame reports what it was taken with: ``ImgFrame.getExposureTime()`` (a ``timedelta``) and
+``getSensitivity()`` (ISO) → ``meta["exposure_us"]``, ``meta["gain"]`` = ISO / 100.
+
 Needs ``pip install rigd[depthai]``.
 """
 
@@ -62,6 +73,12 @@ class ImgFrameLike(Protocol):
 
     def getHeight(self) -> int:
         """Height (px)."""
+
+    def getExposureTime(self) -> datetime.timedelta:
+        """The exposure the frame was taken with."""
+
+    def getSensitivity(self) -> int:
+        """The sensitivity the frame was taken with (ISO)."""
 
 
 class CalibrationLike(Protocol):
@@ -136,7 +153,41 @@ def frame_from_messages(color: ImgFrameLike, depth: ImgFrameLike | None,
     if arrival_mono is not None:
         t = min(t, arrival_mono)
     return RawFrame(color=img, t=t, depth_m=depth_m,
-                    meta={"sequence": int(color.getSequenceNum())})
+                    meta={"sequence": int(color.getSequenceNum()),
+                          "exposure_us": color.getExposureTime().total_seconds() * 1e6,
+                          "gain": int(color.getSensitivity()) / ISO_PER_GAIN})
+
+
+#: ISO of gain factor 1, and the sensors' ISO range (Luxonis' camera control examples:
+#: "sensitivity iso: 100..1600").
+ISO_PER_GAIN = 100
+ISO_RANGE = (100, 1600)
+
+
+def camera_control(dai: Any, exposure: dev.Exposure, fps: float, iso_now: int | None,
+                   name: str) -> tuple[Any, dev.Exposure]:
+    """The ``dai.CameraControl`` that asks for ``exposure``, and the exposure it asks for
+    (µs, gain = ISO / 100). Raises ConfigError for an exposure below 1 µs or beyond the frame
+    interval, or an ISO outside :data:`ISO_RANGE`."""
+    ctrl = dai.CameraControl()
+    if exposure.auto:
+        ctrl.setAutoExposureEnable()
+        return ctrl, dev.Exposure(auto=True)
+    assert exposure.exposure_us is not None
+    us = round(exposure.exposure_us)
+    frame_us = 1e6 / fps
+    if not 1 <= us <= frame_us:
+        raise ConfigError(f"{name}: exposure_us {exposure.exposure_us:g} is outside 1–"
+                          f"{frame_us:.0f} µs (the frame interval at fps {fps:g})")
+    if exposure.gain is None:  # the device's own present ISO: not rigd's to refuse
+        iso = iso_now if iso_now is not None else ISO_RANGE[0]
+    else:
+        iso = round(exposure.gain * ISO_PER_GAIN)
+        if not ISO_RANGE[0] <= iso <= ISO_RANGE[1]:
+            raise ConfigError(f"{name}: gain {exposure.gain:g} is ISO {iso}, outside the "
+                              f"sensor's ISO range {ISO_RANGE[0]}–{ISO_RANGE[1]}")
+    ctrl.setManualExposure(us, iso)
+    return ctrl, dev.Exposure(auto=False, exposure_us=float(us), gain=iso / ISO_PER_GAIN)
 
 
 def map_error(name: str, exc: BaseException) -> DeviceError:
@@ -166,6 +217,8 @@ class DepthAiSource(StreamSource):
         self.s = s
         self._pipeline: Any = None
         self._queue: Any = None
+        self._control: Any = None
+        self._iso: int | None = None
 
     def open(self) -> dev.CameraIntrinsics:
         """Build and start the pipeline. Raises Disconnected (no device), DeviceFault,
@@ -177,6 +230,7 @@ class DepthAiSource(StreamSource):
             pipeline = dai.Pipeline(device)
             cam = pipeline.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_A)
             rgb = cam.requestOutput((s.width, s.height), dai.ImgFrame.Type.BGR888i, fps=s.fps)
+            control = cam.inputControl.createInputQueue()
             sync = pipeline.create(dai.node.Sync)
             rgb.link(sync.inputs["rgb"])
             if s.depth:
@@ -195,8 +249,21 @@ class DepthAiSource(StreamSource):
             pipeline.start()
         except RuntimeError as exc:
             raise map_error(self.name, exc) from exc
-        self._pipeline = pipeline
+        self._pipeline, self._control = pipeline, control
         return intr
+
+    def set_exposure(self, exposure: dev.Exposure) -> dev.Exposure:
+        """Send the colour camera a CameraControl for ``exposure`` (see the module
+        docstring); returns what it asked for (frames report what the sensor did). Raises
+        ConfigError, Disconnected/DeviceFault (the send failed)."""
+        if self._control is None:
+            raise Disconnected(self.name, "set_exposure: the DepthAI pipeline is not started")
+        ctrl, asked = camera_control(dai_module(), exposure, self.s.fps, self._iso, self.name)
+        try:
+            self._control.send(ctrl)
+        except RuntimeError as exc:
+            raise map_error(self.name, exc) from exc
+        return asked
 
     def read(self, timeout_s: float) -> RawFrame | None:
         """The next synchronised group or None. Raises Disconnected when the link is gone."""
@@ -211,10 +278,13 @@ class DepthAiSource(StreamSource):
             depth = group["depth"] if self.s.depth else None
         except RuntimeError as exc:
             raise map_error(self.name, exc) from exc
-        return frame_from_messages(color, depth, time.monotonic())
+        raw = frame_from_messages(color, depth, time.monotonic())
+        self._iso = round(raw.meta["gain"] * ISO_PER_GAIN)
+        return raw
 
     def close(self) -> None:
         """Stop the pipeline."""
+        self._control = None
         if self._pipeline is not None:
             p, self._pipeline = self._pipeline, None
             p.stop()

@@ -617,8 +617,10 @@ def test_timestamp_helpers() -> None:
 # -- DepthAI: pure conversions on depthai-shaped objects ---------------------------------------
 
 class FakeImgFrame:
-    def __init__(self, data: np.ndarray, ts_s: float, seq: int = 7) -> None:
+    def __init__(self, data: np.ndarray, ts_s: float, seq: int = 7, exposure_us: int = 10000,
+                 iso: int = 100) -> None:
         self.data, self.ts, self.seq = data, ts_s, seq
+        self.exposure_us, self.iso = exposure_us, iso
 
     def getCvFrame(self) -> np.ndarray:
         return self.data
@@ -637,6 +639,12 @@ class FakeImgFrame:
 
     def getHeight(self) -> int:
         return int(self.data.shape[0])
+
+    def getExposureTime(self) -> datetime.timedelta:
+        return datetime.timedelta(microseconds=self.exposure_us)
+
+    def getSensitivity(self) -> int:
+        return self.iso
 
 
 class FakeCalibration:
@@ -674,10 +682,12 @@ def test_depthai_intrinsics_from_calibration() -> None:
 def test_depthai_frame_conversion_and_errors() -> None:
     from rigd.drivers.camera_depthai import depth_to_m, frame_from_messages, map_error
 
-    color = FakeImgFrame(np.zeros((H, W, 3), np.uint8), ts_s=123.25, seq=9)
+    color = FakeImgFrame(np.zeros((H, W, 3), np.uint8), ts_s=123.25, seq=9, exposure_us=4500,
+                         iso=250)
     depth = FakeImgFrame(np.full((H, W), 750, np.uint16), ts_s=123.25)
     raw = frame_from_messages(color, depth, arrival_mono=200.0)
     assert raw.t == 123.25 and raw.meta["sequence"] == 9
+    assert raw.meta["exposure_us"] == 4500.0 and raw.meta["gain"] == 2.5
     assert raw.depth_m is not None and raw.depth_m[3, 3] == pytest.approx(0.75)
     assert frame_from_messages(color, None, arrival_mono=100.0).t == 100.0
     with pytest.raises(DeviceFault, match="not aligned"):
@@ -703,3 +713,154 @@ async def test_depthai_missing_sdk_names_the_extra(monkeypatch: pytest.MonkeyPat
     with pytest.raises(Disconnected, match="not open"):
         await cam.capture()
 
+
+# -- DepthAI exposure: the pipeline and its control queue on a depthai-shaped module -----------
+
+class FakeCameraControl:
+    """``dai.CameraControl``: records the calls made on it."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[Any, ...]] = []
+
+    def setManualExposure(self, exposureTimeUs: int, sensitivityIso: int) -> None:
+        self.calls.append(("setManualExposure", exposureTimeUs, sensitivityIso))
+
+    def setAutoExposureEnable(self) -> None:
+        self.calls.append(("setAutoExposureEnable",))
+
+
+class _FakeOak:
+    """One OAK's state: the colour sensor's exposure (its AE runs at 20 ms, ISO 400), what
+    the pipelines sent on their control queues, and a switch that stops the running one."""
+
+    def __init__(self) -> None:
+        self.exposure = (20000, 400)
+        self.pipelines: list[Any] = []
+        self.seq = 0
+
+
+def _fake_dai(oak: _FakeOak) -> Any:
+    """A module shaped like depthai v3 where rigd's DepthAiSource uses it (depth off)."""
+    import types
+
+    class InputQueue:
+        def __init__(self, pipeline: Any) -> None:
+            self.pipeline, self.sent = pipeline, []
+
+        def send(self, msg: Any) -> None:
+            assert isinstance(msg, FakeCameraControl)
+            self.sent.append(msg.calls)
+            for call in msg.calls:  # the firmware follows the control
+                oak.exposure = (call[1], call[2]) if call[0] == "setManualExposure" \
+                    else (20000, 400)
+
+    class Input:
+        def __init__(self, pipeline: Any, owner: str) -> None:
+            self.pipeline, self.owner = pipeline, owner
+
+        def createInputQueue(self) -> Any:
+            assert not self.pipeline.running, "an input queue is made before start()"
+            q = InputQueue(self.pipeline)
+            self.pipeline.control_queues.append((self.owner, q))
+            return q
+
+    class OutputQueue:
+        def __init__(self) -> None:
+            self.last = 0.0
+
+        def tryGet(self) -> Any:
+            if time.monotonic() - self.last < 0.01:  # ~100 fps, not a busy loop
+                return None
+            self.last = time.monotonic()
+            oak.seq += 1
+            us, iso = oak.exposure
+            return {"rgb": FakeImgFrame(np.zeros((H, W, 3), np.uint8), time.monotonic(),
+                                        oak.seq, exposure_us=us, iso=iso)}
+
+    class Output:
+        def link(self, dest: Any) -> None:
+            pass
+
+        def createOutputQueue(self) -> Any:
+            return OutputQueue()
+
+    class Camera:
+        def __init__(self, pipeline: Any) -> None:
+            self.pipeline = pipeline
+
+        def build(self, socket: str) -> Any:
+            self.inputControl = Input(self.pipeline, socket)
+            return self
+
+        def requestOutput(self, size: tuple[int, int], type: Any = None, fps: float = 30.0
+                          ) -> Any:
+            return Output()
+
+    class Sync:
+        def __init__(self, pipeline: Any) -> None:
+            self.inputs: dict[str, Any] = {"rgb": None, "depth": None}
+            self.out = Output()
+
+    class Pipeline:
+        def __init__(self, device: Any) -> None:
+            self.running, self.control_queues = False, []
+            oak.pipelines.append(self)
+
+        def create(self, node: Any) -> Any:
+            return node(self)
+
+        def start(self) -> None:
+            self.running = True
+
+        def isRunning(self) -> bool:
+            return self.running
+
+        def stop(self) -> None:
+            self.running = False
+
+    class Device:
+        def readCalibration(self) -> Any:
+            return FakeCalibration([0.0] * 14)
+
+    return types.SimpleNamespace(
+        Device=Device, Pipeline=Pipeline, CameraControl=FakeCameraControl,
+        node=types.SimpleNamespace(Camera=Camera, Sync=Sync),
+        CameraBoardSocket=types.SimpleNamespace(CAM_A="CAM_A", CAM_B="CAM_B", CAM_C="CAM_C"),
+        ImgFrame=types.SimpleNamespace(Type=types.SimpleNamespace(BGR888i="BGR888i")))
+
+
+async def test_depthai_exposure_through_the_control_queue(monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    from rigd.drivers.camera_depthai import DepthAiCamera, DepthAiSettings
+
+    oak = _FakeOak()
+    monkeypatch.setitem(sys.modules, "depthai", _fake_dai(oak))
+    cam = DepthAiCamera("camera", DepthAiSettings(
+        driver="depthai", depth=False, fps=30.0, timeout_s=2.0, stall_s=0.2,
+        reopen_backoff_s=0.02, reopen_backoff_max_s=0.05))
+    async with cam:
+        f = await cam.capture()
+        assert (f.meta["exposure_us"], f.meta["gain"], f.meta["exposure_source"]) \
+            == (20000.0, 4.0, "frame")
+        (owner, q), = oak.pipelines[0].control_queues
+        assert owner == "CAM_A" and q.sent == []
+        await cam.set_exposure(dev.Exposure(auto=False, exposure_us=3300.0, gain=2.0))
+        assert q.sent == [[("setManualExposure", 3300, 200)]]
+        f = await _frame_where(cam, lambda f: f.meta["exposure_us"] == 3300.0, "3.3 ms")
+        assert f.meta["gain"] == 2.0 and f.meta["gain_source"] == "frame"
+        # gain None keeps the ISO the newest frame was taken with
+        await cam.set_exposure(dev.Exposure(auto=False, exposure_us=1000.0))
+        assert q.sent[-1] == [("setManualExposure", 1000, 200)]
+        with pytest.raises(ConfigError, match=r"gain 20 is ISO 2000, outside .* 100–1600"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=1000.0, gain=20.0))
+        with pytest.raises(ConfigError, match=r"exposure_us 40000 is outside 1–33333 µs"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=40000.0))
+        assert len(q.sent) == 2  # refused requests send nothing
+        await cam.set_exposure(dev.Exposure(auto=True))
+        assert q.sent[-1] == [("setAutoExposureEnable",)]
+        await cam.set_exposure(dev.Exposure(auto=False, exposure_us=2500.0, gain=1.0))
+        oak.pipelines[0].running = False  # the link drops: Disconnected, then a reopen
+        await _until(lambda: len(oak.pipelines) >= 2 and oak.pipelines[-1].running
+                     and oak.pipelines[-1].control_queues[0][1].sent, "the reopened pipeline")
+        assert oak.pipelines[-1].control_queues[0][1].sent == [[("setManualExposure", 2500,
+                                                                 100)]]
