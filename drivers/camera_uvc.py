@@ -6,10 +6,24 @@ gives no usable capture timestamp through OpenCV). A failed grab with the captur
 counts as "no frame" (a stall after ``stall_s``, then a reopen); a capture that is no longer
 open, or cannot be reopened, is a disconnect. A V4L2 read blocks inside OpenCV; where the
 backend supports it, ``CAP_PROP_READ_TIMEOUT_MSEC`` bounds it by ``stall_s``.
+
+**Exposure** (:meth:`UvcSource.set_exposure`), on the V4L2 backend only (other backends give
+these properties other meanings: DirectShow reads ``CAP_PROP_AUTO_EXPOSURE`` 1 as auto):
+OpenCV's V4L2 backend maps ``CAP_PROP_AUTO_EXPOSURE`` to ``V4L2_CID_EXPOSURE_AUTO``
+(``V4L2_EXPOSURE_MANUAL`` = 1, ``V4L2_EXPOSURE_APERTURE_PRIORITY`` = 3, the UVC auto mode),
+``CAP_PROP_EXPOSURE`` to ``V4L2_CID_EXPOSURE_ABSOLUTE`` (units of 100 µs, the kernel's
+camera-control reference) and ``CAP_PROP_GAIN`` to ``V4L2_CID_GAIN`` (raw, device-defined),
+and passes raw values unless ``OPENCV_VIDEOIO_V4L_RANGE_NORMALIZED`` is set (then exposure
+control is refused). Manual: mode 1, then the exposure rounded to 100 µs, then the gain as
+``gain × gain_unity_raw`` (a gain without that key is a ConfigError: V4L2 gives the gain no
+unit). A ``set`` that returns False — the control is missing, or the driver refused the
+value — is ExposureUnsupported naming the device and the property. What is reported per
+frame is what was applied (read back with ``get``): OpenCV gives no per-frame exposure.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any, Literal
 
@@ -18,7 +32,7 @@ from pydantic import Field
 
 from rigd import devices as dev
 from rigd.drivers.camera_common import CameraSettings, RawFrame, StreamSource, ThreadedCamera
-from rigd.errors import ConfigError, Disconnected
+from rigd.errors import ConfigError, Disconnected, ExposureUnsupported
 
 #: ``api`` key → OpenCV VideoCaptureAPIs.
 APIS: dict[str, int] = {
@@ -27,6 +41,12 @@ APIS: dict[str, int] = {
     "gstreamer": cv2.CAP_GSTREAMER,
     "ffmpeg": cv2.CAP_FFMPEG,
 }
+
+#: V4L2 exposure controls (linux/v4l2-controls.h; the kernel's camera control reference):
+#: V4L2_CID_EXPOSURE_AUTO menu values and V4L2_CID_EXPOSURE_ABSOLUTE's unit.
+V4L2_EXPOSURE_MANUAL = 1
+V4L2_EXPOSURE_APERTURE_PRIORITY = 3
+V4L2_EXPOSURE_UNIT_US = 100.0
 
 
 class UvcSettings(CameraSettings):
@@ -41,6 +61,10 @@ class UvcSettings(CameraSettings):
     height: int | None = Field(default=None, gt=0)
     fps: float | None = Field(default=None, gt=0, le=1000)
     fourcc: str | None = Field(default=None, min_length=4, max_length=4)
+    #: The raw ``CAP_PROP_GAIN`` (V4L2_CID_GAIN) that is gain factor 1; None: gain requests
+    #: are refused (V4L2 gives the gain no unit: read the device's range with
+    #: ``v4l2-ctl --list-ctrls``).
+    gain_unity_raw: float | None = Field(default=None, gt=0, le=100_000)
 
 
 class UvcSource(StreamSource):
@@ -97,6 +121,53 @@ class UvcSource(StreamSource):
         if not ok or img is None:
             return None
         return RawFrame(color=img, t=t, meta={"device": self.s.device})
+
+    def set_exposure(self, exposure: dev.Exposure) -> dev.Exposure:
+        """Set the V4L2 exposure controls (see the module docstring); returns what the
+        device reads back. Raises ExposureUnsupported (not V4L2, or a property refused),
+        ConfigError (below 100 µs, or a gain without ``gain_unity_raw``), Disconnected."""
+        cap = self._cap
+        if cap is None or not cap.isOpened():
+            raise Disconnected(self.name, f"video device {self.s.device!r} closed")
+        backend = cap.getBackendName()
+        if backend != "V4L2":
+            raise ExposureUnsupported(self.name, f"{self.s.device!r} is read through OpenCV's "
+                                                 f"{backend} backend; exposure control is "
+                                                 f"mapped for V4L2 only")
+        if os.environ.get("OPENCV_VIDEOIO_V4L_RANGE_NORMALIZED", "").lower() in (
+                "1", "true", "on", "yes"):
+            raise ExposureUnsupported(self.name, "OPENCV_VIDEOIO_V4L_RANGE_NORMALIZED is set: "
+                                                 "V4L2 values would be rescaled")
+        if exposure.auto:
+            self._set(cv2.CAP_PROP_AUTO_EXPOSURE, "CAP_PROP_AUTO_EXPOSURE",
+                      V4L2_EXPOSURE_APERTURE_PRIORITY)
+            return dev.Exposure(auto=True)
+        assert exposure.exposure_us is not None
+        units = round(exposure.exposure_us / V4L2_EXPOSURE_UNIT_US)
+        if units < 1:
+            raise ConfigError(f"{self.name}: exposure_us {exposure.exposure_us:g} is below "
+                              f"V4L2's unit of {V4L2_EXPOSURE_UNIT_US:g} µs")
+        unity = self.s.gain_unity_raw
+        if exposure.gain is not None and unity is None:
+            raise ConfigError(f"{self.name}: gain {exposure.gain:g} asked for, but "
+                              f"[{self.name}] gain_unity_raw is not set (V4L2 gains are raw)")
+        self._set(cv2.CAP_PROP_AUTO_EXPOSURE, "CAP_PROP_AUTO_EXPOSURE", V4L2_EXPOSURE_MANUAL)
+        self._set(cv2.CAP_PROP_EXPOSURE, "CAP_PROP_EXPOSURE", units)
+        if exposure.gain is not None:
+            assert unity is not None
+            self._set(cv2.CAP_PROP_GAIN, "CAP_PROP_GAIN", round(exposure.gain * unity))
+        got = float(cap.get(cv2.CAP_PROP_EXPOSURE))
+        gain = float(cap.get(cv2.CAP_PROP_GAIN)) if unity is not None else -1.0
+        return dev.Exposure(auto=False,
+                            exposure_us=(got if got >= 0 else units) * V4L2_EXPOSURE_UNIT_US,
+                            gain=gain / unity if unity is not None and gain >= 0 else None)
+
+    def _set(self, prop: int, prop_name: str, value: float) -> None:
+        if not self._cap.set(prop, value):
+            raise ExposureUnsupported(self.name, f"video device {self.s.device!r} refuses "
+                                                 f"{prop_name} = {value:g} (VideoCapture.set "
+                                                 f"returned False: no such control, or the "
+                                                 f"value is outside its range)")
 
     def close(self) -> None:
         """Release the capture."""

@@ -289,6 +289,94 @@ async def test_uvc_frames_then_stall_at_end_and_reopen(tmp_path: Path) -> None:
         assert (await cam.capture()).color is not None
 
 
+async def test_uvc_video_file_has_no_exposure_control(tmp_path: Path) -> None:
+    vid = _video(tmp_path / "cam.avi")
+    save_camera_info(tmp_path / "cam.yaml", INTR)
+    s = UvcSettings(driver="opencv", device=str(vid), camera_file=str(tmp_path / "cam.yaml"),
+                    stall_s=0.15, reopen_backoff_s=0.02, timeout_s=1.0)
+    cam = UvcCamera("camera", s)
+    async with cam:
+        with pytest.raises(ExposureUnsupported,
+                           match=r"camera: .*cam\.avi' is read through OpenCV's FFMPEG "
+                                 r"backend; exposure control is mapped for V4L2 only"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=3300.0))
+        assert (await cam.capture()).color is not None  # the stream goes on
+
+
+class _V4l2Capture:
+    """A stand-in for a ``cv2.VideoCapture`` on the V4L2 backend, ONLY for the property
+    mapping (no V4L2 device here, and no vivid module to load): it records ``set`` and reads
+    back what was set; properties in ``refuse`` return False, as OpenCV does when the control
+    is missing or VIDIOC_S_CTRL fails."""
+
+    refuse: frozenset[int] = frozenset()
+
+    def __init__(self, device: Any, api: int) -> None:
+        self.props: dict[int, float] = {}
+        self.calls: list[tuple[int, float]] = []
+
+    def isOpened(self) -> bool:
+        return True
+
+    def getBackendName(self) -> str:
+        return "V4L2"
+
+    def set(self, prop: int, value: float) -> bool:
+        if prop in self.refuse:
+            return False
+        self.calls.append((prop, value))
+        self.props[prop] = float(round(value))  # VIDIOC_S_CTRL takes an integer
+        return True
+
+    def get(self, prop: int) -> float:
+        return self.props.get(prop, 0.0 if prop in (cv2.CAP_PROP_FRAME_WIDTH,
+                                                    cv2.CAP_PROP_FRAME_HEIGHT) else -1.0)
+
+    def release(self) -> None:
+        pass
+
+
+def test_uvc_exposure_property_mapping(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                       ) -> None:
+    from rigd.drivers import camera_uvc
+
+    save_camera_info(tmp_path / "cam.yaml", INTR)
+    made: list[_V4l2Capture] = []
+
+    def capture(device: Any, api: int) -> _V4l2Capture:
+        made.append(_V4l2Capture(device, api))
+        return made[-1]
+
+    monkeypatch.setattr(camera_uvc.cv2, "VideoCapture", capture)
+    s = UvcSettings(driver="opencv", device="/dev/video0", camera_file=str(tmp_path / "cam.yaml"),
+                    api="v4l2", gain_unity_raw=32)
+    src = camera_uvc.UvcSource("camera", s)
+    src.open()
+    cap = made[0]
+    cap.calls.clear()
+    got = src.set_exposure(dev.Exposure(auto=False, exposure_us=3300.0, gain=1.5))
+    assert cap.calls == [(cv2.CAP_PROP_AUTO_EXPOSURE, 1), (cv2.CAP_PROP_EXPOSURE, 33),
+                         (cv2.CAP_PROP_GAIN, 48)]
+    assert got == dev.Exposure(auto=False, exposure_us=3300.0, gain=1.5)
+    cap.calls.clear()
+    assert src.set_exposure(dev.Exposure(auto=True)) == dev.Exposure(auto=True)
+    assert cap.calls == [(cv2.CAP_PROP_AUTO_EXPOSURE, 3)]
+    with pytest.raises(ConfigError, match="exposure_us 40 is below V4L2's unit of 100 µs"):
+        src.set_exposure(dev.Exposure(auto=False, exposure_us=40.0))
+    _V4l2Capture.refuse = frozenset({cv2.CAP_PROP_EXPOSURE})
+    try:
+        with pytest.raises(ExposureUnsupported,
+                           match="camera: video device '/dev/video0' refuses CAP_PROP_EXPOSURE "
+                                 "= 12"):
+            src.set_exposure(dev.Exposure(auto=False, exposure_us=1200.0))
+    finally:
+        _V4l2Capture.refuse = frozenset()
+    src_no_unit = camera_uvc.UvcSource("camera", s.model_copy(update={"gain_unity_raw": None}))
+    src_no_unit.open()
+    with pytest.raises(ConfigError, match=r"gain 2 asked for, but \[camera\] gain_unity_raw"):
+        src_no_unit.set_exposure(dev.Exposure(auto=False, exposure_us=1000.0, gain=2.0))
+
+
 async def test_uvc_disconnect_and_size_mismatch(tmp_path: Path) -> None:
     vid = _video(tmp_path / "cam.avi", 4)
     save_camera_info(tmp_path / "cam.yaml", INTR)
