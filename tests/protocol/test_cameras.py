@@ -632,10 +632,12 @@ async def test_realsense_exposure_reapplied_after_reopen() -> None:
         await _until(lambda: cam.reopens >= 1, "a reopen")
         await _until(lambda: rig.color_sensor is not first, "the new session")
         rig.paused.clear()
-        # the reopened device came back in auto at its default; rigd applied 8 units again
-        await _until(lambda: "exposure" in _kinds(cam), "the exposure applied again")
-        assert rig.color_sensor.get_option(o.enable_auto_exposure) == 0
-        assert rig.color_sensor.get_option(o.exposure) == 8
+        # the reopened device came back in auto at its default (156); rigd applies 8 units
+        # again (polled: a reopen during the pause may have made a newer session still)
+        await _until(lambda: rig.color_sensor.get_option(o.exposure) == 8
+                     and rig.color_sensor.get_option(o.enable_auto_exposure) == 0,
+                     "the exposure applied again to the reopened device")
+        assert "exposure" in _kinds(cam)
         assert (await cam.capture()).meta["exposure_us"] == 800.0
 
 
