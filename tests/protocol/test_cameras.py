@@ -37,7 +37,14 @@ from rigd.drivers.camera_common import (
 )
 from rigd.drivers.camera_replay import ReplayCamera, ReplaySettings, ReplaySource
 from rigd.drivers.camera_uvc import UvcCamera, UvcSettings
-from rigd.errors import BackendUnavailable, ConfigError, DeviceFault, DeviceTimeout, Disconnected
+from rigd.errors import (
+    BackendUnavailable,
+    ConfigError,
+    DeviceFault,
+    DeviceTimeout,
+    Disconnected,
+    ExposureUnsupported,
+)
 
 W, H = 64, 48
 INTR = dev.CameraIntrinsics(width=W, height=H, K=np.array([[60.0, 0, 31.5], [0, 60.0, 23.5],
@@ -96,6 +103,78 @@ async def test_replay_loops(tmp_path: Path) -> None:
     async with cam:
         got = [int((await cam.capture()).meta["index"]) for _ in range(7)]
     assert got[:3] == [0, 1, 2] and len(got) == 7 and set(got) == {0, 1, 2}
+
+
+class _Exposable(StreamSource):
+    """Wraps a recording's source with an exposure control that records what it applies (on
+    which thread) and, while ``hold`` is set, blocks in it until ``release``."""
+
+    def __init__(self, inner: StreamSource, log: list[tuple[dev.Exposure, str]],
+                 hold: threading.Event, release: threading.Event) -> None:
+        self.inner, self.log, self.hold, self.release = inner, log, hold, release
+        self.name = "camera"
+
+    def open(self) -> dev.CameraIntrinsics:
+        return self.inner.open()
+
+    def read(self, timeout_s: float) -> RawFrame | None:
+        return self.inner.read(timeout_s)
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def set_exposure(self, exposure: dev.Exposure) -> dev.Exposure:
+        self.log.append((exposure, threading.current_thread().name))
+        if self.hold.is_set():
+            assert self.release.wait(10.0)
+        return exposure
+
+
+async def test_exposure_requests_latest_wins_on_the_capture_thread(tmp_path: Path) -> None:
+    rec = _recording(tmp_path / "rec", 3)
+    log: list[tuple[dev.Exposure, str]] = []
+    hold, release = threading.Event(), threading.Event()
+
+    class Cam(ReplayCamera):
+        def make_source(self) -> StreamSource:
+            return _Exposable(super().make_source(), log, hold, release)
+
+    # lossless: the thread idles waiting for its consumer; a request must wake it
+    cam = Cam("camera", ReplaySettings(driver="replay", path=str(rec), fps=200, loop=True,
+                                       timeout_s=5.0))
+    a, b, c = (dev.Exposure(auto=False, exposure_us=us) for us in (1000.0, 2000.0, 3000.0))
+    async with cam:
+        hold.set()
+        ta = asyncio.create_task(cam.set_exposure(a))
+        await _until(lambda: len(log) == 1, "the thread applying a")
+        tb = asyncio.create_task(cam.set_exposure(b))
+        await asyncio.sleep(0)
+        tc = asyncio.create_task(cam.set_exposure(c))  # replaces b in the slot
+        await tb  # superseded: returns, b never reaches the device
+        assert not ta.done()
+        release.set()
+        await asyncio.gather(ta, tc)
+        assert [e for e, _ in log] == [a, c]
+        assert {t for _, t in log} == {"camera-camera"}  # the capture thread only
+        assert cam.exposure() == c
+        # a frame read before c was applied says nothing of it; the ones after say c
+        f = await _frame_where(cam, lambda f: "exposure_us" in f.meta, "an exposure")
+        assert (f.meta["exposure_us"], f.meta["exposure_source"]) == (3000.0, "commanded")
+
+
+async def test_replay_has_no_exposure_control(tmp_path: Path) -> None:
+    rec = _recording(tmp_path / "rec", 3)
+    cam = ReplayCamera("camera", ReplaySettings(driver="replay", path=str(rec), fps=200,
+                                                loop=True))
+    with pytest.raises(Disconnected, match="not open"):
+        await cam.set_exposure(dev.Exposure(auto=True))
+    async with cam:
+        for e in (dev.Exposure(auto=True), dev.Exposure(auto=False, exposure_us=3300.0)):
+            with pytest.raises(ExposureUnsupported,
+                               match="camera: ReplaySource has no exposure control"):
+                await cam.set_exposure(e)
+        f = await cam.capture()  # a recording's frames carry no exposure keys
+        assert not {"exposure_us", "exposure_source", "exposure_auto"} & set(f.meta)
 
 
 class _Gate(StreamSource):
@@ -210,6 +289,94 @@ async def test_uvc_frames_then_stall_at_end_and_reopen(tmp_path: Path) -> None:
         assert (await cam.capture()).color is not None
 
 
+async def test_uvc_video_file_has_no_exposure_control(tmp_path: Path) -> None:
+    vid = _video(tmp_path / "cam.avi")
+    save_camera_info(tmp_path / "cam.yaml", INTR)
+    s = UvcSettings(driver="opencv", device=str(vid), camera_file=str(tmp_path / "cam.yaml"),
+                    stall_s=0.15, reopen_backoff_s=0.02, timeout_s=1.0)
+    cam = UvcCamera("camera", s)
+    async with cam:
+        with pytest.raises(ExposureUnsupported,
+                           match=r"camera: .*cam\.avi' is read through OpenCV's FFMPEG "
+                                 r"backend; exposure control is mapped for V4L2 only"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=3300.0))
+        assert (await cam.capture()).color is not None  # the stream goes on
+
+
+class _V4l2Capture:
+    """A stand-in for a ``cv2.VideoCapture`` on the V4L2 backend, ONLY for the property
+    mapping (no V4L2 device here, and no vivid module to load): it records ``set`` and reads
+    back what was set; properties in ``refuse`` return False, as OpenCV does when the control
+    is missing or VIDIOC_S_CTRL fails."""
+
+    refuse: frozenset[int] = frozenset()
+
+    def __init__(self, device: Any, api: int) -> None:
+        self.props: dict[int, float] = {}
+        self.calls: list[tuple[int, float]] = []
+
+    def isOpened(self) -> bool:
+        return True
+
+    def getBackendName(self) -> str:
+        return "V4L2"
+
+    def set(self, prop: int, value: float) -> bool:
+        if prop in self.refuse:
+            return False
+        self.calls.append((prop, value))
+        self.props[prop] = float(round(value))  # VIDIOC_S_CTRL takes an integer
+        return True
+
+    def get(self, prop: int) -> float:
+        return self.props.get(prop, 0.0 if prop in (cv2.CAP_PROP_FRAME_WIDTH,
+                                                    cv2.CAP_PROP_FRAME_HEIGHT) else -1.0)
+
+    def release(self) -> None:
+        pass
+
+
+def test_uvc_exposure_property_mapping(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                       ) -> None:
+    from rigd.drivers import camera_uvc
+
+    save_camera_info(tmp_path / "cam.yaml", INTR)
+    made: list[_V4l2Capture] = []
+
+    def capture(device: Any, api: int) -> _V4l2Capture:
+        made.append(_V4l2Capture(device, api))
+        return made[-1]
+
+    monkeypatch.setattr(camera_uvc.cv2, "VideoCapture", capture)
+    s = UvcSettings(driver="opencv", device="/dev/video0", camera_file=str(tmp_path / "cam.yaml"),
+                    api="v4l2", gain_unity_raw=32)
+    src = camera_uvc.UvcSource("camera", s)
+    src.open()
+    cap = made[0]
+    cap.calls.clear()
+    got = src.set_exposure(dev.Exposure(auto=False, exposure_us=3300.0, gain=1.5))
+    assert cap.calls == [(cv2.CAP_PROP_AUTO_EXPOSURE, 1), (cv2.CAP_PROP_EXPOSURE, 33),
+                         (cv2.CAP_PROP_GAIN, 48)]
+    assert got == dev.Exposure(auto=False, exposure_us=3300.0, gain=1.5)
+    cap.calls.clear()
+    assert src.set_exposure(dev.Exposure(auto=True)) == dev.Exposure(auto=True)
+    assert cap.calls == [(cv2.CAP_PROP_AUTO_EXPOSURE, 3)]
+    with pytest.raises(ConfigError, match="exposure_us 40 is below V4L2's unit of 100 µs"):
+        src.set_exposure(dev.Exposure(auto=False, exposure_us=40.0))
+    _V4l2Capture.refuse = frozenset({cv2.CAP_PROP_EXPOSURE})
+    try:
+        with pytest.raises(ExposureUnsupported,
+                           match="camera: video device '/dev/video0' refuses CAP_PROP_EXPOSURE "
+                                 "= 12"):
+            src.set_exposure(dev.Exposure(auto=False, exposure_us=1200.0))
+    finally:
+        _V4l2Capture.refuse = frozenset()
+    src_no_unit = camera_uvc.UvcSource("camera", s.model_copy(update={"gain_unity_raw": None}))
+    src_no_unit.open()
+    with pytest.raises(ConfigError, match=r"gain 2 asked for, but \[camera\] gain_unity_raw"):
+        src_no_unit.set_exposure(dev.Exposure(auto=False, exposure_us=1000.0, gain=2.0))
+
+
 async def test_uvc_disconnect_and_size_mismatch(tmp_path: Path) -> None:
     vid = _video(tmp_path / "cam.avi", 4)
     save_camera_info(tmp_path / "cam.yaml", INTR)
@@ -234,12 +401,28 @@ async def test_uvc_disconnect_and_size_mismatch(tmp_path: Path) -> None:
 # -- RealSense over pyrealsense2.software_device -----------------------------------------------
 
 class _SoftRig:
-    """The 'hardware': a software device's frames pushed by a thread, its presence, a pause."""
+    """The 'hardware': a software device's frames pushed by a thread, its presence, a pause;
+    with ``exposure`` its colour sensor has a D400 colour sensor's exposure options (exposure
+    1–10000 × 100 µs, default 156; gain 0–128, default 64; auto-exposure on) and, with
+    ``metadata``, stamps each colour frame with them (``actual_exposure``, ``gain_level``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, exposure: bool = False, metadata: bool = False) -> None:
         self.present = True
         self.paused = threading.Event()
         self.sessions = 0
+        self.exposure = exposure
+        self.metadata = metadata
+        self.color_sensor: Any = None
+
+
+def _option_range(lo: float, hi: float, step: float, default: float) -> Any:
+    """An ``rs.option_range`` by attribute: pyrealsense2 2.59's positional constructor takes
+    its step and default the other way round from its signature."""
+    import pyrealsense2 as rs
+
+    r = rs.option_range()
+    r.min, r.max, r.step, r.default = lo, hi, step, default
+    return r
 
 
 def _soft_session_class() -> type:
@@ -276,6 +459,11 @@ def _soft_session_class() -> type:
             dp = ds.add_video_stream(stream(rs.stream.depth, 0, 50.0, 2, rs.format.z16))
             cp = cs.add_video_stream(stream(rs.stream.color, 1, 60.0, 3, rs.format.bgr8))
             ds.add_read_only_option(rs.option.depth_units, 0.001)
+            if self.rig.exposure:
+                cs.add_option(rs.option.enable_auto_exposure, _option_range(0, 1, 1, 1), True)
+                cs.add_option(rs.option.exposure, _option_range(1, 10000, 1, 156), True)
+                cs.add_option(rs.option.gain, _option_range(0, 128, 1, 64), True)
+            self.rig.color_sensor = cs
             ex = rs.extrinsics()
             ex.rotation, ex.translation = [1, 0, 0, 0, 1, 0, 0, 0, 1], [0.0, 0.0, 0.0]
             dp.register_extrinsics_to(cp, ex)
@@ -301,6 +489,10 @@ def _soft_session_class() -> type:
                     continue
                 k += 1
                 ts = time.time() * 1000.0
+                if self.rig.metadata:  # the firmware stamps what the sensor runs with
+                    md = rs.frame_metadata_value
+                    cs.set_metadata(md.actual_exposure, int(cs.get_option(rs.option.exposure)))
+                    cs.set_metadata(md.gain_level, int(cs.get_option(rs.option.gain)))
                 for sensor, prof, data, bpp in (
                         (ds, dp, np.full((H, W), 1000 + k % 100, np.uint16), 2),
                         (cs, cp, np.full((H, W, 3), k % 250, np.uint8), 3)):
@@ -318,6 +510,9 @@ def _soft_session_class() -> type:
 
         def connected(self) -> bool:
             return self.rig.present
+
+        def color_sensor(self) -> Any:
+            return self._sensors[1]
 
         def stop(self) -> None:
             self._stop.set()
@@ -376,6 +571,108 @@ async def test_realsense_stall_reopen_and_disconnect() -> None:
             await cam.capture()
 
 
+async def _frame_where(cam: ThreadedCamera, cond: Callable[[dev.Frame], bool], what: str,
+                       limit: int = 200) -> dev.Frame:
+    """The first captured frame meeting ``cond`` (a generous bound only against hanging)."""
+    for _ in range(limit):
+        f = await cam.capture()
+        if cond(f):
+            return f
+    raise AssertionError(f"no frame with {what} in {limit}")
+
+
+async def test_realsense_exposure_over_software_device() -> None:
+    import pyrealsense2 as rs
+
+    rig = _SoftRig(exposure=True, metadata=True)
+    cam = _soft_camera(rig, timeout_s=2.0)
+    o = rs.option
+    async with cam:
+        sensor = rig.color_sensor
+        assert sensor.get_option(o.exposure) == 156 and sensor.get_option(o.enable_auto_exposure)
+        await cam.set_exposure(dev.Exposure(auto=False, exposure_us=3300.0, gain=1.5))
+        # 3.3 ms in the D400 colour sensor's 100 µs units; gain 1.5 × the default 64
+        assert sensor.get_option(o.enable_auto_exposure) == 0
+        assert sensor.get_option(o.exposure) == 33
+        assert sensor.get_option(o.gain) == 96
+        assert cam.exposure() == dev.Exposure(auto=False, exposure_us=3300.0, gain=1.5)
+        f = await _frame_where(cam, lambda f: f.meta.get("exposure_us") == 3300.0,
+                               "the new exposure")
+        assert f.meta["exposure_source"] == "frame" and f.meta["exposure_auto"] is False
+        assert f.meta["gain"] == 1.5 and f.meta["gain_source"] == "frame"
+        # rounded to the option's step: 1.26 ms is 12.6 units → 13
+        await cam.set_exposure(dev.Exposure(auto=False, exposure_us=1260.0))
+        assert sensor.get_option(o.exposure) == 13 and sensor.get_option(o.gain) == 96
+        with pytest.raises(ConfigError, match=r"exposure_us 2e\+06.*20000 raw.*1–10000"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=2_000_000.0))
+        with pytest.raises(ConfigError, match=r"gain 3 .*192 raw.*gain range 0–128"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=3300.0, gain=3.0))
+        assert sensor.get_option(o.exposure) == 13  # a refused request changes nothing
+        await cam.set_exposure(dev.Exposure(auto=True))
+        assert sensor.get_option(o.enable_auto_exposure) == 1
+        f = await _frame_where(cam, lambda f: f.meta.get("exposure_auto") is True, "auto")
+        assert f.meta["exposure_source"] == "frame"  # this sensor reports it in auto too
+
+
+async def test_realsense_exposure_reapplied_after_reopen() -> None:
+    import pyrealsense2 as rs
+
+    rig = _SoftRig(exposure=True)
+    cam = _soft_camera(rig, stall_s=0.2, reopen_backoff_s=0.02, reopen_backoff_max_s=0.05,
+                       timeout_s=2.0)
+    o = rs.option
+    async with cam:
+        await cam.set_exposure(dev.Exposure(auto=False, exposure_us=800.0))
+        first = rig.color_sensor
+        f = await _frame_where(cam, lambda f: f.meta.get("exposure_us") == 800.0, "800 µs")
+        assert f.meta["exposure_source"] == "commanded"  # no per-frame metadata here
+        # the gain was left as it was, and read back: the default 64, factor 1
+        assert f.meta["gain"] == 1.0 and f.meta["gain_source"] == "commanded"
+        rig.paused.set()
+        await _until(lambda: cam.reopens >= 1, "a reopen")
+        await _until(lambda: rig.color_sensor is not first, "the new session")
+        rig.paused.clear()
+        # the reopened device came back in auto at its default (156); rigd applies 8 units
+        # again (polled: a reopen during the pause may have made a newer session still)
+        await _until(lambda: rig.color_sensor.get_option(o.exposure) == 8
+                     and rig.color_sensor.get_option(o.enable_auto_exposure) == 0,
+                     "the exposure applied again to the reopened device")
+        assert "exposure" in _kinds(cam)
+        assert (await cam.capture()).meta["exposure_us"] == 800.0
+
+
+async def test_realsense_exposure_asked_while_reopening_is_applied_once_back() -> None:
+    import pyrealsense2 as rs
+
+    rig = _SoftRig(exposure=True)
+    cam = _soft_camera(rig, stall_s=0.2, reopen_backoff_s=0.02, reopen_backoff_max_s=0.05,
+                       timeout_s=0.3)
+    async with cam:
+        await cam.capture()
+        rig.present = False  # unplugged: every reopen fails
+        await _until(lambda: "disconnect" in _kinds(cam), "the disconnect report")
+        with pytest.raises(DeviceTimeout, match="applied once the stream is back"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=500.0))
+        rig.present = True
+        await _until(lambda: cam.exposure() is not None, "the request applied")
+        assert rig.color_sensor.get_option(rs.option.exposure) == 5
+        assert rig.color_sensor.get_option(rs.option.enable_auto_exposure) == 0
+
+
+async def test_realsense_without_exposure_options_is_unsupported() -> None:
+    rig = _SoftRig(exposure=False)
+    cam = _soft_camera(rig, timeout_s=2.0)
+    async with cam:
+        with pytest.raises(ExposureUnsupported,
+                           match=r"camera: .*colour sensor has no enable_auto_exposure, "
+                                 r"exposure option"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=3300.0))
+        with pytest.raises(ExposureUnsupported, match="enable_auto_exposure option"):
+            await cam.set_exposure(dev.Exposure(auto=True))
+        f = await cam.capture()  # frames go on, with no exposure keys to report
+        assert "exposure_us" not in f.meta and "exposure_auto" not in f.meta
+
+
 def test_realsense_conversions_and_missing_sdk(monkeypatch: pytest.MonkeyPatch) -> None:
     from rigd.drivers import camera_realsense as crs
 
@@ -410,8 +707,10 @@ def test_timestamp_helpers() -> None:
 # -- DepthAI: pure conversions on depthai-shaped objects ---------------------------------------
 
 class FakeImgFrame:
-    def __init__(self, data: np.ndarray, ts_s: float, seq: int = 7) -> None:
+    def __init__(self, data: np.ndarray, ts_s: float, seq: int = 7, exposure_us: int = 10000,
+                 iso: int = 100) -> None:
         self.data, self.ts, self.seq = data, ts_s, seq
+        self.exposure_us, self.iso = exposure_us, iso
 
     def getCvFrame(self) -> np.ndarray:
         return self.data
@@ -430,6 +729,12 @@ class FakeImgFrame:
 
     def getHeight(self) -> int:
         return int(self.data.shape[0])
+
+    def getExposureTime(self) -> datetime.timedelta:
+        return datetime.timedelta(microseconds=self.exposure_us)
+
+    def getSensitivity(self) -> int:
+        return self.iso
 
 
 class FakeCalibration:
@@ -467,10 +772,12 @@ def test_depthai_intrinsics_from_calibration() -> None:
 def test_depthai_frame_conversion_and_errors() -> None:
     from rigd.drivers.camera_depthai import depth_to_m, frame_from_messages, map_error
 
-    color = FakeImgFrame(np.zeros((H, W, 3), np.uint8), ts_s=123.25, seq=9)
+    color = FakeImgFrame(np.zeros((H, W, 3), np.uint8), ts_s=123.25, seq=9, exposure_us=4500,
+                         iso=250)
     depth = FakeImgFrame(np.full((H, W), 750, np.uint16), ts_s=123.25)
     raw = frame_from_messages(color, depth, arrival_mono=200.0)
     assert raw.t == 123.25 and raw.meta["sequence"] == 9
+    assert raw.meta["exposure_us"] == 4500.0 and raw.meta["gain"] == 2.5
     assert raw.depth_m is not None and raw.depth_m[3, 3] == pytest.approx(0.75)
     assert frame_from_messages(color, None, arrival_mono=100.0).t == 100.0
     with pytest.raises(DeviceFault, match="not aligned"):
@@ -495,3 +802,155 @@ async def test_depthai_missing_sdk_names_the_extra(monkeypatch: pytest.MonkeyPat
         await cam.open()
     with pytest.raises(Disconnected, match="not open"):
         await cam.capture()
+
+
+# -- DepthAI exposure: the pipeline and its control queue on a depthai-shaped module -----------
+
+class FakeCameraControl:
+    """``dai.CameraControl``: records the calls made on it."""
+
+    def __init__(self) -> None:
+        self.calls: list[tuple[Any, ...]] = []
+
+    def setManualExposure(self, exposureTimeUs: int, sensitivityIso: int) -> None:
+        self.calls.append(("setManualExposure", exposureTimeUs, sensitivityIso))
+
+    def setAutoExposureEnable(self) -> None:
+        self.calls.append(("setAutoExposureEnable",))
+
+
+class _FakeOak:
+    """One OAK's state: the colour sensor's exposure (its AE runs at 20 ms, ISO 400), what
+    the pipelines sent on their control queues, and a switch that stops the running one."""
+
+    def __init__(self) -> None:
+        self.exposure = (20000, 400)
+        self.pipelines: list[Any] = []
+        self.seq = 0
+
+
+def _fake_dai(oak: _FakeOak) -> Any:
+    """A module shaped like depthai v3 where rigd's DepthAiSource uses it (depth off)."""
+    import types
+
+    class InputQueue:
+        def __init__(self, pipeline: Any) -> None:
+            self.pipeline, self.sent = pipeline, []
+
+        def send(self, msg: Any) -> None:
+            assert isinstance(msg, FakeCameraControl)
+            self.sent.append(msg.calls)
+            for call in msg.calls:  # the firmware follows the control
+                oak.exposure = (call[1], call[2]) if call[0] == "setManualExposure" \
+                    else (20000, 400)
+
+    class Input:
+        def __init__(self, pipeline: Any, owner: str) -> None:
+            self.pipeline, self.owner = pipeline, owner
+
+        def createInputQueue(self) -> Any:
+            assert not self.pipeline.running, "an input queue is made before start()"
+            q = InputQueue(self.pipeline)
+            self.pipeline.control_queues.append((self.owner, q))
+            return q
+
+    class OutputQueue:
+        def __init__(self) -> None:
+            self.last = 0.0
+
+        def tryGet(self) -> Any:
+            if time.monotonic() - self.last < 0.01:  # ~100 fps, not a busy loop
+                return None
+            self.last = time.monotonic()
+            oak.seq += 1
+            us, iso = oak.exposure
+            return {"rgb": FakeImgFrame(np.zeros((H, W, 3), np.uint8), time.monotonic(),
+                                        oak.seq, exposure_us=us, iso=iso)}
+
+    class Output:
+        def link(self, dest: Any) -> None:
+            pass
+
+        def createOutputQueue(self) -> Any:
+            return OutputQueue()
+
+    class Camera:
+        def __init__(self, pipeline: Any) -> None:
+            self.pipeline = pipeline
+
+        def build(self, socket: str) -> Any:
+            self.inputControl = Input(self.pipeline, socket)
+            return self
+
+        def requestOutput(self, size: tuple[int, int], type: Any = None, fps: float = 30.0
+                          ) -> Any:
+            return Output()
+
+    class Sync:
+        def __init__(self, pipeline: Any) -> None:
+            self.inputs: dict[str, Any] = {"rgb": None, "depth": None}
+            self.out = Output()
+
+    class Pipeline:
+        def __init__(self, device: Any) -> None:
+            self.running, self.control_queues = False, []
+            oak.pipelines.append(self)
+
+        def create(self, node: Any) -> Any:
+            return node(self)
+
+        def start(self) -> None:
+            self.running = True
+
+        def isRunning(self) -> bool:
+            return self.running
+
+        def stop(self) -> None:
+            self.running = False
+
+    class Device:
+        def readCalibration(self) -> Any:
+            return FakeCalibration([0.0] * 14)
+
+    return types.SimpleNamespace(
+        Device=Device, Pipeline=Pipeline, CameraControl=FakeCameraControl,
+        node=types.SimpleNamespace(Camera=Camera, Sync=Sync),
+        CameraBoardSocket=types.SimpleNamespace(CAM_A="CAM_A", CAM_B="CAM_B", CAM_C="CAM_C"),
+        ImgFrame=types.SimpleNamespace(Type=types.SimpleNamespace(BGR888i="BGR888i")))
+
+
+async def test_depthai_exposure_through_the_control_queue(monkeypatch: pytest.MonkeyPatch
+                                                          ) -> None:
+    from rigd.drivers.camera_depthai import DepthAiCamera, DepthAiSettings
+
+    oak = _FakeOak()
+    monkeypatch.setitem(sys.modules, "depthai", _fake_dai(oak))
+    cam = DepthAiCamera("camera", DepthAiSettings(
+        driver="depthai", depth=False, fps=30.0, timeout_s=2.0, stall_s=0.2,
+        reopen_backoff_s=0.02, reopen_backoff_max_s=0.05))
+    async with cam:
+        f = await cam.capture()
+        assert (f.meta["exposure_us"], f.meta["gain"], f.meta["exposure_source"]) \
+            == (20000.0, 4.0, "frame")
+        (owner, q), = oak.pipelines[0].control_queues
+        assert owner == "CAM_A" and q.sent == []
+        await cam.set_exposure(dev.Exposure(auto=False, exposure_us=3300.0, gain=2.0))
+        assert q.sent == [[("setManualExposure", 3300, 200)]]
+        f = await _frame_where(cam, lambda f: f.meta["exposure_us"] == 3300.0, "3.3 ms")
+        assert f.meta["gain"] == 2.0 and f.meta["gain_source"] == "frame"
+        # gain None keeps the ISO the newest frame was taken with
+        await cam.set_exposure(dev.Exposure(auto=False, exposure_us=1000.0))
+        assert q.sent[-1] == [("setManualExposure", 1000, 200)]
+        with pytest.raises(ConfigError, match=r"gain 20 is ISO 2000, outside .* 100–1600"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=1000.0, gain=20.0))
+        with pytest.raises(ConfigError, match=r"exposure_us 40000 is outside 1–33333 µs"):
+            await cam.set_exposure(dev.Exposure(auto=False, exposure_us=40000.0))
+        assert len(q.sent) == 2  # refused requests send nothing
+        await cam.set_exposure(dev.Exposure(auto=True))
+        assert q.sent[-1] == [("setAutoExposureEnable",)]
+        await cam.set_exposure(dev.Exposure(auto=False, exposure_us=2500.0, gain=1.0))
+        oak.pipelines[0].running = False  # the link drops: Disconnected, then a reopen
+        await _until(lambda: len(oak.pipelines) >= 2 and oak.pipelines[-1].running
+                     and oak.pipelines[-1].control_queues[0][1].sent, "the reopened pipeline")
+        assert oak.pipelines[-1].control_queues[0][1].sent == [[("setManualExposure", 2500,
+                                                                 100)]]
