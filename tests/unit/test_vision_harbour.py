@@ -450,10 +450,13 @@ def test_a_blur_wide_against_the_target_counts_in_the_sigma() -> None:
     assert 0.25 < res.fits[0].blur_px / math.sqrt(a * b) < 0.45
 
 
-def test_glare_on_a_target_holds_the_pose_to_a_tighter_sigma() -> None:
+def test_glare_on_a_target_holds_the_pose_to_a_tighter_sigma(
+        monkeypatch: pytest.MonkeyPatch) -> None:
     """bench/localise.py --plate-scale 2 --seed 1, glare: a highlight saturates 31 % of one
     target's edge; the four centres pose the plate 2.4 mm off with σ 1.16 mm, inside the
-    usual 1.25 mm. Glare on the plate holds σ to 0.8 of the limit, and it is refused."""
+    usual 1.25 mm. Glare on the plate holds σ to 0.8 of the limit, and the four are refused;
+    posed again without the glared target (its arc refitted with the shape the three
+    predict), the plate is found 0.04 mm off with σ 0.26 mm."""
     big = replace(PLATE, target_diameter_m=2 * PLATE.target_diameter_m,
                   targets_m=tuple((2 * x, 2 * y) for x, y in PLATE.targets_m))
     G = np.array([[0.9658061, 0.25504314, -0.04660013, -0.20672646],
@@ -465,6 +468,10 @@ def test_glare_on_a_target_holds_the_pose_to_a_tighter_sigma() -> None:
                      glare_centre_px=(415.3912223807779, 551.1488930586477),
                      glare_radius_px=8.124494671922513, fresh_noise=True)
     img = render_scene(INTR, big, spec).image
+    res = Pipeline(big).run(img, INTR)
+    assert res.uncertainty is not None and res.uncertainty.sigma_t_m < 0.5e-3
+    assert pose_distance(res.T_camera_plate, G)[0] < 0.2e-3
+    monkeypatch.setattr(localiser, "glare_touches", lambda *a: False)  # the four alone
     with pytest.raises(LocaliseError, match=r"pose uncertainty σ 1\.1\d mm exceeds 1\.00 mm"):
         Pipeline(big).run(img, INTR)
     res = Pipeline(big, limits=PoseLimits(max_sigma_t_m=math.inf)).run(img, INTR)
