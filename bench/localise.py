@@ -33,6 +33,15 @@ medians, not single frames.
     python bench/localise.py --scenes 0 --hard 50 --rows glare sun --why
     python bench/localise.py --scenes 0 --hard 50 --focal-scale 2   # a 2× longer lens
 
+``--exposure plate`` meters each scene on the plate first (:mod:`rigd.vision.exposure`, its
+defaults): from the nominal exposure (``NOMINAL_US``, at which the grey levels are given),
+render → locate the plate (the pose found, else the coarse boxes) → meter → render again, up to
+``--meter-frames`` times, then localise that last frame as every row does. ``--tracking`` meters
+with the tracking cap (a short exposure, gain making up). The rows then show the metered
+scenes; run once with and once without to compare.
+
+    python bench/localise.py --scenes 0 --hard 50 --seed 1 --rows glare sun --why --exposure plate
+
 ``--focal-scale``, ``--plate-scale`` and ``--plate-margin`` try another station (lens, plate,
 the plate's border beyond its targets) on the same scenes (drawn at the same ranges and
 tilts).
@@ -53,25 +62,80 @@ import numpy as np
 
 from rigd.calibration.camera import SIM_CAMERA_FILE, load_camera_info
 from rigd.calibration.plate import SIM_PLATE_FILE, Plate, load_plate
-from rigd.devices import CameraIntrinsics
+from rigd.devices import CameraIntrinsics, Exposure
 from rigd.errors import LocaliseError
 from rigd.geometry import pose_distance
 from rigd.mocks.render import (
     HARD_CONDITIONS,
     WEATHERS,
     RenderedView,
+    SceneSpec,
     hard_scene,
     project_points,
     random_scene,
     render_scene,
 )
 from rigd.vision.detect import Detection
+from rigd.vision.exposure import ExposureMeter, ExposureSettings, plate_region
 from rigd.vision.localiser import LocaliseResult, Pipeline
 from rigd.vision.pose import PoseLimits, canonical_symmetry, match_targets, to_T
 from rigd.vision.subpixel import undistort_px
 
 WRONG_M = 0.010
 WRONG_RAD = math.radians(5.0)
+#: The exposure the renderer's grey levels are given at (µs; exposure_scale 1).
+NOMINAL_US = 8000.0
+
+
+@dataclass
+class MeterLog:
+    """What metering did over the scenes: updates, frames it could not place the plate in,
+    and the final exposures and gains."""
+
+    updates: int = 0
+    no_region: int = 0
+    exposures_us: list[float] = field(default_factory=list)
+    gains: list[float] = field(default_factory=list)
+
+
+def metered(spec: SceneSpec, intr: CameraIntrinsics, plate: Plate, pipe: Pipeline,
+            meter: ExposureMeter, frames: int, tracking: bool, log: MeterLog) -> SceneSpec:
+    """``spec`` at the exposure the meter reaches from the nominal one in up to ``frames``
+    updates (each on a rendered frame: the plate's region from the pose found in it, else the
+    coarse stage's boxes; a frame with neither ends the metering there)."""
+    e = Exposure(auto=False, exposure_us=NOMINAL_US, gain=1.0)
+    for _ in range(frames):
+        view = render_scene(intr, plate, replace(spec, fresh_noise=True))
+        region = frame_region(view.image, intr, plate, pipe)
+        if region is None:
+            log.no_region += 1
+            break
+        step = meter.update(view.image, region, e, tracking=tracking)
+        if step.exposure is None:
+            break
+        log.updates += 1
+        e = step.exposure
+        assert e.exposure_us is not None and e.gain is not None
+        spec = replace(spec, exposure_scale=e.exposure_us / NOMINAL_US, gain=e.gain)
+    log.exposures_us.append(spec.exposure_scale * NOMINAL_US)
+    log.gains.append(spec.gain)
+    return spec
+
+
+def frame_region(image: np.ndarray, intr: CameraIntrinsics, plate: Plate,
+                 pipe: Pipeline) -> np.ndarray | None:
+    """The plate's region in ``image`` as the vision loop knows it: the outline of the pose
+    found, else the coarse boxes, else None."""
+    try:
+        res = pipe.run(image, intr)
+        return plate_region(intr, plate, T_camera_plate=res.T_camera_plate)
+    except LocaliseError:
+        pass
+    dets = pipe.detector.detect(image)
+    if not dets:
+        return None
+    best = sorted(dets, key=lambda d: -d.score)[:plate.n_targets]
+    return plate_region(intr, plate, boxes_px=[d.box for d in best])
 
 
 def baseline(image: np.ndarray, intr: CameraIntrinsics, plate: Plate) -> np.ndarray:
@@ -324,6 +388,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dump", metavar="FILE",
                     help="with --gates: pickle each scene's open-gate pose (row, errors, T, "
                          "centres, covariances, blur) to FILE, to try σ models offline")
+    ap.add_argument("--exposure", choices=("camera", "plate"), default="camera",
+                    help="plate: meter each scene on the plate before localising it "
+                         "(camera: the nominal exposure, as before)")
+    ap.add_argument("--meter-frames", type=int, default=4,
+                    help="with --exposure plate: metering updates at most (default 4)")
+    ap.add_argument("--meter", nargs="+", metavar="KEY=VALUE", default=[],
+                    help="with --exposure plate: [exposure] keys other than the defaults "
+                         "(target_grey=180 max_saturated_frac=0.01 …)")
+    ap.add_argument("--tracking", action="store_true",
+                    help="with --exposure plate: meter with the tracking exposure cap")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     intr = load_camera_info(SIM_CAMERA_FILE)
@@ -344,6 +418,9 @@ def main(argv: list[str] | None = None) -> int:
     #: per row, (σ_t m, σ_r rad, error m, error rad) of each scene posed with the σ gates open
     swept: dict[str, list[tuple[float, float, float, float]]] = {}
     dumped: list[dict[str, object]] = []
+    meter = ExposureMeter(ExposureSettings.model_validate(
+        {k: float(v) for k, v in (kv.split("=", 1) for kv in args.meter)}))
+    meter_log = MeterLog()
     rng = np.random.default_rng(args.seed)
     rows = (*WEATHERS, "all", *HARD_CONDITIONS, "hard")
     ours: dict[str, Tally] = {w: Tally() for w in rows}
@@ -362,6 +439,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.plate_margin is not None:
             spec = replace(spec, plate_margin_d=args.plate_margin)
         why = whys.setdefault(row, Why())
+        if args.exposure == "plate":
+            spec = metered(spec, intr, plate, pipe, meter, args.meter_frames, args.tracking,
+                           meter_log)
         view = render_scene(intr, plate, replace(spec, fresh_noise=True))
         G = view.T_camera_plate
         T: np.ndarray | None
@@ -400,6 +480,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"rigd localise benchmark: {args.scenes} scenes + {args.hard} per hard condition, "
           f"seed {args.seed}, 1280×720, fx {float(intr.K[0, 0]):.0f} px, targets "
           f"{1e3 * plate.target_diameter_m:.0f} mm, {elapsed:.0f} s")
+    if args.exposure == "plate":
+        ex = np.asarray(meter_log.exposures_us)
+        print(f"exposure metered on the plate (from {NOMINAL_US:.0f} µs, ≤ {args.meter_frames} "
+              f"updates{', tracking cap' if args.tracking else ''}"
+              f"{', ' + ' '.join(args.meter) if args.meter else ''}): {meter_log.updates} "
+              f"updates, {meter_log.no_region} frames without a plate region; exposure µs "
+              f"p5/p50/p95 {np.percentile(ex, 5):.0f} / {np.median(ex):.0f} / "
+              f"{np.percentile(ex, 95):.0f}, gain max {max(meter_log.gains):.2f}")
     print("translation of the plate origin in mm, rotation in degrees: median p95 max\n")
     hdr = f"{'weather':9} {'n':>4} | {'rigd det':>9} {'trans mm':>20} {'rot deg':>18} | " \
           f"{'base det':>9} {'trans mm':>20} {'rot deg':>18}"

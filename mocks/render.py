@@ -68,10 +68,20 @@ class SceneSpec:
     #: ``sun_direction_rad`` (from image +u): gain 1/√f at one side to √f at the other.
     sun_gradient: float = 1.0
     sun_direction_rad: float = 0.0
-    #: Linear motion blur during the exposure: a line kernel this long (px) along
-    #: ``motion_blur_rad`` (from image +u).
+    #: Linear motion blur during the exposure: a line kernel this long (px) at the nominal
+    #: exposure along ``motion_blur_rad`` (from image +u); the rendered line is
+    #: ``motion_blur_px × exposure_scale`` long (velocity × exposure time).
     motion_blur_px: float = 0.0
     motion_blur_rad: float = 0.0
+    #: The exposure, relative to the nominal one the grey levels are given at (1), and the
+    #: sensor's gain (1: base sensitivity). The scene's radiance (plate, targets, background,
+    #: weather, sun, glare) is multiplied by ``exposure_scale × gain`` before the sensor's 255
+    #: clip; the noise is a read-noise part × gain plus shot noise, whose σ grows as the
+    #: square root of the light collected (× gain): ``noise_grey`` is the total σ at scale 1,
+    #: gain 1, ``read_noise_frac`` (0..1) the read noise's share of its variance there.
+    exposure_scale: float = 1.0
+    gain: float = 1.0
+    read_noise_frac: float = 0.5
     #: The plate's border beyond the targets' outer edges, in target diameters.
     plate_margin_d: float = PLATE_MARGIN_D
 
@@ -382,10 +392,31 @@ def _harbour_light(img: np.ndarray, spec: SceneSpec) -> np.ndarray:
         v = np.arange(h, dtype=np.float32) - np.float32(gv)
         img = img + np.float32(spec.glare_grey) * np.exp(
             -(v[:, None] ** 2 + u[None, :] ** 2) / np.float32(2 * r * r))
-    if spec.motion_blur_px > 0:
-        img = cv2.filter2D(img, -1, motion_kernel(spec.motion_blur_px, spec.motion_blur_rad),
+    blur = motion_blur_length_px(spec)
+    if blur > 0:
+        img = cv2.filter2D(img, -1, motion_kernel(blur, spec.motion_blur_rad),
                            borderType=cv2.BORDER_REFLECT)
     return img.astype(np.float32, copy=False)
+
+
+def motion_blur_length_px(spec: SceneSpec) -> float:
+    """The motion blur ``spec`` renders (px): its nominal length × the exposure."""
+    return spec.motion_blur_px * spec.exposure_scale
+
+
+def noise_sigma_grey(spec: SceneSpec) -> float:
+    """The noise σ (grey levels) of ``spec``'s image: read noise × gain and shot noise
+    (√(light collected) × gain), ``noise_grey`` at scale 1, gain 1 (see :class:`SceneSpec`)."""
+    g, s, f = spec.gain, spec.exposure_scale, spec.read_noise_frac
+    if g == 1.0 and s == 1.0:
+        return spec.noise_grey
+    return spec.noise_grey * math.sqrt(f * g * g + (1.0 - f) * g * g * s)
+
+
+def _expose(img: np.ndarray, spec: SceneSpec) -> np.ndarray:
+    """The light the sensor collects during the exposure, amplified by its gain."""
+    k = spec.exposure_scale * spec.gain
+    return img if k == 1.0 else img * np.float32(k)
 
 
 _BANK_MARGIN = 128
@@ -424,9 +455,11 @@ def render_scene(intrinsics: CameraIntrinsics, plate: Plate, spec: SceneSpec) ->
         raise ConfigError(f"render: unknown weather {spec.weather!r} (choices: "
                           f"{', '.join(WEATHERS)})")
     if (spec.supersample < 1 or spec.blur_px < 0 or spec.noise_grey < 0 or spec.contrast <= 0
-            or spec.plate_margin_d < 0):
+            or spec.plate_margin_d < 0 or spec.exposure_scale <= 0 or spec.gain <= 0
+            or not 0 <= spec.read_noise_frac <= 1):
         raise ConfigError("render: supersample >= 1, blur_px >= 0, noise_grey >= 0, "
-                          "contrast > 0 and plate_margin_d >= 0 are required")
+                          "contrast > 0, plate_margin_d >= 0, exposure_scale > 0, gain > 0 "
+                          "and 0 <= read_noise_frac <= 1 are required")
     if spec.jpeg_quality is not None and not 1 <= spec.jpeg_quality <= 100:
         raise ConfigError(f"render: jpeg_quality must be 1..100, got {spec.jpeg_quality}")
     T = np.asarray(spec.T_camera_plate, np.float64)
@@ -440,17 +473,18 @@ def render_scene(intrinsics: CameraIntrinsics, plate: Plate, spec: SceneSpec) ->
     _render_plate(img, depth, intrinsics, plate, T, rng, spec.supersample,
                   flat_light=spec.weather in ("overcast", "fog"), margin_d=spec.plate_margin_d)
     img = _weather(img, depth, spec.weather, rng)
-    img = _harbour_light(img, spec)
+    img = _expose(_harbour_light(img, spec), spec)
     if spec.blur_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), spec.blur_px)
     img = img * np.float32(spec.contrast) + np.float32(128.0 * (1 - spec.contrast)
                                                       + spec.brightness_grey)
     tint = _TINTS[spec.weather]
     bgr = cv2.merge([img * np.float32(tint[0]), img, img * np.float32(tint[2])])
-    if spec.noise_grey > 0:
+    sigma = noise_sigma_grey(spec)
+    if sigma > 0:
         noise = (rng.standard_normal(bgr.shape, dtype=np.float32) if spec.fresh_noise
                  else _noise_view(rng, h, w))
-        bgr = cv2.scaleAdd(np.asarray(noise), float(spec.noise_grey), bgr)
+        bgr = cv2.scaleAdd(np.asarray(noise), float(sigma), bgr)
     out = cv2.convertScaleAbs(cv2.max(bgr, 0.0))
     if spec.jpeg_quality is not None:
         ok, buf = cv2.imencode(".jpg", out, [cv2.IMWRITE_JPEG_QUALITY, int(spec.jpeg_quality)])
@@ -460,7 +494,9 @@ def render_scene(intrinsics: CameraIntrinsics, plate: Plate, spec: SceneSpec) ->
         if decoded is None:
             raise ConfigError("render: JPEG decoding failed")
         out = decoded
-    return RenderedView(image=out, T_camera_plate=T.copy(), spec=spec)
+    return RenderedView(image=out, T_camera_plate=T.copy(), spec=spec,
+                        extra={"motion_blur_px": motion_blur_length_px(spec),
+                               "noise_sigma_grey": sigma})
 
 
 def render_plate_view(
