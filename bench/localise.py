@@ -128,14 +128,9 @@ def frame_region(image: np.ndarray, intr: CameraIntrinsics, plate: Plate,
     found, else the coarse boxes, else None."""
     try:
         res = pipe.run(image, intr)
-        return plate_region(intr, plate, T_camera_plate=res.T_camera_plate)
-    except LocaliseError:
-        pass
-    dets = pipe.detector.detect(image)
-    if not dets:
-        return None
-    best = sorted(dets, key=lambda d: -d.score)[:plate.n_targets]
-    return plate_region(intr, plate, boxes_px=[d.box for d in best])
+    except LocaliseError as exc:
+        return plate_region(intr, plate, boxes_px=exc.boxes_px)
+    return plate_region(intr, plate, T_camera_plate=res.T_camera_plate)
 
 
 def baseline(image: np.ndarray, intr: CameraIntrinsics, plate: Plate) -> np.ndarray:

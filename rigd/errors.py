@@ -99,9 +99,16 @@ class MotionHeld(CycleError):
 
 
 class LocaliseError(RigError, ValueError):
-    """The vision stage found no valid pose: the message says why."""
+    """The vision stage found no valid pose: the message says why. ``boxes_px`` are the
+    coarse stage's detection boxes (u0, v0, u1, v1, px) where it ran before the pose failed
+    (where the plate probably is: the exposure meter's region), else empty."""
 
     code = "localise"
+
+    def __init__(self, message: str,
+                 boxes_px: tuple[tuple[float, float, float, float], ...] = ()) -> None:
+        super().__init__(message)
+        self.boxes_px = boxes_px
 
 
 class CalibrationError(RigError, ValueError):

@@ -201,12 +201,26 @@ class Pipeline:
     def run(self, image: np.ndarray, intrinsics: CameraIntrinsics) -> LocaliseResult:
         """The whole pipeline on one image (H×W×3 BGR or H×W grey uint8).
 
-        Raises LocaliseError saying why no valid pose was found."""
+        Raises LocaliseError saying why no valid pose was found (with the coarse stage's
+        boxes, the best ``n_targets`` by score, where it ran)."""
+        seen: list[Detection] = []
+        try:
+            return self._run(image, intrinsics, seen)
+        except LocaliseError as exc:
+            if seen and not exc.boxes_px:
+                best = sorted(seen, key=lambda d: -d.score)[:self.plate.n_targets]
+                exc.boxes_px = tuple((float(d.box[0]), float(d.box[1]), float(d.box[2]),
+                                      float(d.box[3])) for d in best)
+            raise
+
+    def _run(self, image: np.ndarray, intrinsics: CameraIntrinsics,
+             seen: list[Detection]) -> LocaliseResult:
         t0 = time.perf_counter()
         grey = check_image(image, intrinsics)
         K = np.asarray(intrinsics.K, np.float64)
         D = np.asarray(intrinsics.D, np.float64)
         dets = self.detector.detect(image)
+        seen.extend(dets)
         t1 = time.perf_counter()
         n = self.plate.n_targets
         if len(dets) < n:
@@ -514,7 +528,8 @@ class Pipeline:
         try:
             res = self.run(image, intrinsics)
         except LocaliseError as exc:
-            raise LocaliseError(f"{exc} (and the windowed pass: {reason})") from exc
+            raise LocaliseError(f"{exc} (and the windowed pass: {reason})",
+                                exc.boxes_px) from exc
         return replace(res, path="fallback", fallback_reason=reason)
 
     def _pose(self, sol: PoseSolution, measured: np.ndarray, fits: list[TargetFit],

@@ -245,3 +245,28 @@ def test_settings_keep_their_ranges() -> None:
         ExposureSettings(tracking_max_exposure_us=30000.0)
     with pytest.raises(ValidationError, match="start_exposure_us"):
         ExposureSettings(start_exposure_us=10.0)
+
+
+def test_a_refused_pose_says_where_the_coarse_stage_saw_the_plate() -> None:
+    """A LocaliseError after the coarse stage carries its best boxes: where the plate's
+    region is for the meter when no pose is known yet (the glare that hides a target is the
+    case that needs metering most)."""
+    from rigd.errors import LocaliseError
+    from rigd.vision.localiser import Pipeline
+
+    wrong = replace(PLATE, targets_m=tuple((2 * x, 2 * y) for x, y in PLATE.targets_m))
+    T = plate_pose(1.2)
+    view = render_scene(INTR, PLATE, flat(T_camera_plate=T, noise_grey=1.0))
+    with pytest.raises(LocaliseError) as exc:
+        Pipeline(wrong).run(view.image, INTR)
+    boxes = exc.value.boxes_px
+    assert 0 < len(boxes) <= PLATE.n_targets
+    uv = project_points(INTR, T, PLATE.points_m)
+    for u0, v0, u1, v1 in boxes:  # each box is around one of the plate's targets
+        c = np.array([(u0 + u1) / 2, (v0 + v1) / 2])
+        assert np.min(np.hypot(*(uv - c).T)) < 5.0
+    region = plate_region(INTR, PLATE, boxes_px=boxes)
+    assert region is not None and len(region_pixels(grey(view.image), region)) > 100
+    with pytest.raises(LocaliseError) as blank:
+        Pipeline(PLATE).run(np.zeros((INTR.height, INTR.width, 3), np.uint8), INTR)
+    assert blank.value.boxes_px == ()
