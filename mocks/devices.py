@@ -25,7 +25,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -34,13 +34,18 @@ from scipy.spatial.transform import Rotation
 from rigd import devices as dev
 from rigd.errors import (
     BackendUnavailable,
+    ConfigError,
     DeviceFault,
     DeviceTimeout,
     Disconnected,
+    ExposureUnsupported,
     LocaliseError,
 )
 from rigd.mocks.world import World
 from rigd.mocks.world_link import WorldLink, as_link
+
+if TYPE_CHECKING:  # the renderer (OpenCV) is imported when a camera renders
+    from rigd.mocks.render import SceneSpec
 
 FaultKind = Literal["none", "timeout", "disconnect", "error", "stale"]
 
@@ -623,13 +628,36 @@ class MockCameraSettings(MockSettings):
     weather: Literal["clear", "rain", "snow", "overcast", "fog", "frost"] = "clear"
     blur_px: float = Field(default=0.8, ge=0, le=5)
     noise_grey: float = Field(default=2.0, ge=0, le=50)
+    #: The nominal exposure (µs): the one the rendered grey levels are given at, and what the
+    #: camera's own auto-exposure (``Exposure(auto=True)``) gives. A set exposure renders
+    #: ``exposure_us / this`` times as bright (× its gain), with the noise of that light.
+    exposure_us: float = Field(default=8000.0, gt=0, le=1e6)
+    #: Whether it takes ``set_exposure`` (false: ExposureUnsupported, as a camera without).
+    exposure_control: bool = True
+    #: Render the blur the plate's motion makes during the exposure (its image at the frame's
+    #: time and an exposure later); none on still water.
+    motion_blur: bool = True
+    #: Harbour light (mocks/render.py): a specular highlight of this peak (grey levels at the
+    #: nominal exposure; 0: none) and Gaussian radius, at ``glare_centre_px`` (default: on
+    #: the first target's edge, where the plate is in each frame) ...
+    glare_grey: float = Field(default=0.0, ge=0, le=5000)
+    glare_radius_px: float = Field(default=12.0, gt=0, le=2000)
+    glare_centre_px: tuple[float, float] | None = None
+    #: ... and a low sun: the illumination changing by this factor across the image along
+    #: ``sun_direction_rad`` (1: none).
+    sun_gradient: float = Field(default=1.0, gt=0, le=100)
+    sun_direction_rad: float = 0.0
 
 
 class MockCamera(MockDevice, dev.Camera):
     """A camera looking at the world's plate: renders it (off the event loop) at ``fps``.
 
     Each frame also carries the true plate pose in ``meta`` for the simulation's truth
-    localiser and for measuring the vision stage's error; the real localiser ignores it."""
+    localiser and for measuring the vision stage's error; the real localiser ignores it.
+    ``set_exposure`` is honoured from the next frame: it renders at the exposure and gain set
+    (relative to the nominal ``exposure_us``), with the motion blur of the plate during that
+    exposure; ``meta`` says ``exposure_us``, ``gain``, ``auto`` and the ``motion_blur_px``
+    rendered. Fault injection on ``set_exposure`` as on every call."""
 
     Settings = MockCameraSettings
 
@@ -645,6 +673,7 @@ class MockCamera(MockDevice, dev.Camera):
         here = Path(__file__).resolve().parent.parent / "calibration"
         self._intr = load_camera_info(s.camera_file or _packaged("sim_camera.yaml", here))
         self._plate = load_plate(s.plate_file or _packaged("sim_plate.toml", here))
+        self._exposure = dev.Exposure(auto=True)
 
     @property
     def s(self) -> MockCameraSettings:
@@ -673,6 +702,28 @@ class MockCamera(MockDevice, dev.Camera):
         """Intrinsics of the simulated lens (from its camera_info file)."""
         return self._intr
 
+    async def set_exposure(self, exposure: dev.Exposure) -> None:
+        """Render from the next frame at ``exposure`` (auto: the nominal ``exposure_us``,
+        gain 1). Raises ExposureUnsupported with ``exposure_control = false``, ConfigError
+        for an exposure or gain ≤ 0, and the injected faults."""
+        await self._call("set_exposure")
+        if not self.s.exposure_control:
+            raise ExposureUnsupported(self.name, "exposure_control = false: no exposure "
+                                      "control")
+        if not exposure.auto:
+            for key, v in (("exposure_us", exposure.exposure_us), ("gain", exposure.gain)):
+                if v is not None and not (math.isfinite(v) and v > 0):
+                    raise ConfigError(f"{self.name}: set_exposure {key} {v!r}: must be > 0")
+        self._exposure = exposure
+
+    def exposure_now(self) -> tuple[float, float]:
+        """The exposure (µs) and gain the next frame is taken with."""
+        e = self._exposure
+        if e.auto:
+            return self.s.exposure_us, 1.0
+        return (e.exposure_us if e.exposure_us is not None else self.s.exposure_us,
+                e.gain if e.gain is not None else 1.0)
+
     async def capture(self) -> dev.Frame:
         """Wait for the next frame time, render the world's plate then, return the frame."""
         await self._call("capture")
@@ -684,16 +735,61 @@ class MockCamera(MockDevice, dev.Camera):
         self._next_t = t + period
         self._seq += 1
         T = await self.link.plate_pose(t)
+        exposure_us, gain = self.exposure_now()
+        meta: dict[str, Any] = {"T_camera_plate": T, "sim": True, "exposure_us": exposure_us,
+                                "gain": gain, "auto": self._exposure.auto}
         image = None
         if self.s.render:
-            from rigd.mocks.render import render_plate_view
+            from rigd.mocks.render import render_scene
 
-            s = self.s
-            image = await asyncio.to_thread(
-                render_plate_view, self._intr, self._plate, T, seed=self._seq,
-                weather=s.weather, blur_px=s.blur_px, noise_grey=s.noise_grey)
+            spec = await self._scene(T, t, exposure_us, gain)
+            view = await asyncio.to_thread(render_scene, self._intr, self._plate, spec)
+            image = view.image
+            meta["motion_blur_px"] = view.extra["motion_blur_px"]
         return dev.Frame(t=t - 10.0 if self._active("read") == "stale" else t, seq=self._seq,
-                         color=image, meta={"T_camera_plate": T, "sim": True})
+                         color=image, meta=meta)
+
+    async def _scene(self, T: np.ndarray, t: float, exposure_us: float,
+                     gain: float) -> SceneSpec:
+        """What the frame at ``t`` renders: the settings' look, the exposure, the harbour
+        light, and the plate's motion from ``t`` to an exposure later."""
+        from rigd.mocks.render import SceneSpec
+
+        s = self.s
+        scale = exposure_us / s.exposure_us
+        blur_px, blur_rad = 0.0, 0.0
+        if s.motion_blur:
+            T_end = await self.link.plate_pose(t + exposure_us * 1e-6)
+            blur_px, blur_rad = self._motion_px(T, T_end)
+        centre = s.glare_centre_px
+        if s.glare_grey > 0 and centre is None:
+            centre = self._glare_spot(T)
+        return SceneSpec(T_camera_plate=np.asarray(T, np.float64), seed=self._seq,
+                         weather=s.weather, blur_px=s.blur_px, noise_grey=s.noise_grey,
+                         exposure_scale=scale, gain=gain,
+                         motion_blur_px=blur_px / scale, motion_blur_rad=blur_rad,
+                         glare_grey=s.glare_grey, glare_radius_px=s.glare_radius_px,
+                         glare_centre_px=centre or (0.0, 0.0), sun_gradient=s.sun_gradient,
+                         sun_direction_rad=s.sun_direction_rad)
+
+    def _motion_px(self, T0: np.ndarray, T1: np.ndarray) -> tuple[float, float]:
+        """How far (px) and in which direction (rad from +u) the plate's targets move in the
+        image from pose ``T0`` to ``T1`` (their mean displacement)."""
+        from rigd.mocks.render import project_points
+
+        pts = self._plate.points_m
+        d = project_points(self._intr, T1, pts) - project_points(self._intr, T0, pts)
+        du, dv = (float(x) for x in d.mean(axis=0))
+        return math.hypot(du, dv), math.atan2(dv, du)
+
+    def _glare_spot(self, T: np.ndarray) -> tuple[float, float]:
+        """The image of the first target's upper-left edge at pose ``T`` (px)."""
+        from rigd.mocks.render import project_points
+
+        (cx, cy), r = self._plate.targets_m[0], self._plate.radius_m
+        edge = np.array([[cx - r * math.sqrt(0.5), cy - r * math.sqrt(0.5), 0.0]])
+        u, v = project_points(self._intr, T, edge)[0]
+        return float(u), float(v)
 
 
 def _packaged(name: str, fallback_dir: Path) -> Path:

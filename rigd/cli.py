@@ -253,6 +253,8 @@ async def _demo_cycle(cfg: Any, tmp: str, sim_endpoints: str | None, csms: Any) 
                 if ev["event"] == "state":
                     print(f"  {time.monotonic() - t0:7.2f} s  {ev['state']:<9} "
                           f"{'' if ev.get('reason') == 'done' else ev.get('reason', '')}")
+                elif ev["event"] == "exposure":  # plate metering met a camera problem
+                    print(f"  exposure: {ev['camera']}: {ev['reason']}")
                 elif ev["event"] == "closed":  # the daemon is stopping (a signal)
                     print("rigd demo: the daemon closed the connection", file=sys.stderr)
                     return EXIT_REFUSED
@@ -275,6 +277,12 @@ async def _demo_cycle(cfg: Any, tmp: str, sim_endpoints: str | None, csms: Any) 
                 target = "port" if last.get("profile") == "ugv" else "plate"
                 print(f"{target} localised within {last['vision_error_mm']:.3f} mm / "
                       f"{last['vision_error_deg']:.3f}° of the simulated truth")
+            exposure = (await c.call("status")).get("exposure") or {}
+            if exposure.get("updates"):
+                print(f"exposure metered on the plate ({exposure['updates']} set), the last "
+                      f"{exposure['exposure_us']:g} µs at gain {exposure['gain']:g} (plate "
+                      f"{exposure['level_grey']} grey, {exposure['saturated_frac']:.2%} "
+                      "saturated); the camera's own since the cycle ended")
             if last.get("profile", "ship") == "ship" and "motion" in last:
                 status = await c.call("status")
                 # the simulated world's truth, as the daemon's own mocks reach it

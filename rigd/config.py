@@ -9,10 +9,10 @@ what was expected — before any device is touched. Units sit in the key names (
 Device tables: ``[arm]``, ``[gripper]``, ``[base]``, ``[camera]``, ``[localiser]``,
 ``[linear_axis]``, ``[displacement]``, ``[charger]`` and any number of
 ``[servo_drives.NAME]``. Other tables: ``[daemon]``, ``[server]``, ``[cycle]`` (the engine's,
-:class:`rigd.cycle.CycleSettings`), the tables of the chosen cycle profile (``[plan]`` and
-``[platform]`` for ``ship``, ``[ugv]`` for ``ugv``: each profile's own models, see
-:mod:`rigd.profiles`) and ``[sim]`` (the simulated world; present only in simulation configs,
-validated by the simulator's own model, imported only then).
+:class:`rigd.cycle.CycleSettings`), the tables of the chosen cycle profile (``[plan]``,
+``[platform]``, ``[motion]`` and ``[exposure]`` for ``ship``, ``[ugv]`` for ``ugv``: each
+profile's own models, see :mod:`rigd.profiles`) and ``[sim]`` (the simulated world; present
+only in simulation configs, validated by the simulator's own model, imported only then).
 """
 
 from __future__ import annotations

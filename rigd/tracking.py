@@ -62,8 +62,10 @@ from rigd.errors import (
 )
 from rigd.geometry import backed_off
 from rigd.geometry import pose_distance as pose_error
+from rigd.metering import PlateMetering
 from rigd.motion import EstimatorSettings, MotionEstimator
 from rigd.settings import Settings
+from rigd.vision.exposure import ExposureSettings
 
 if TYPE_CHECKING:
     from rigd.profiles.ship import Ship as Cycle
@@ -243,8 +245,11 @@ class Watch:
                     self.lost += 1
                     self.last_problem = str(exc)
                     prior = None
+                    boxes = exc.boxes_px if isinstance(exc, LocaliseError) else ()
+                    self._meter(frame, intr, None, boxes)
                     continue
                 prior = est
+                self._meter(frame, intr, est.T_camera_plate)
                 c.view.localised(est)
                 if not self._alive(rec):
                     return
@@ -263,6 +268,21 @@ class Watch:
         except Exception as exc:  # a bug must surface in the state that waits on the watch
             log.exception("motion watch failed")
             self.error = exc
+        finally:
+            # the camera's own exposure again (in a task of its own: a latch waits for nothing)
+            self.ctx.metering.finish(c)
+
+    def _meter(self, frame: dev.Frame, intr: dev.CameraIntrinsics, T: np.ndarray | None,
+               boxes_px: tuple[tuple[float, float, float, float], ...] = ()) -> None:
+        """Hand the frame and the plate's pose in it (for a frame the localiser could not
+        read, the estimator's prediction, else the coarse boxes it saw) to the plate
+        metering; it never waits."""
+        m = self.ctx.metering
+        if not m.enabled:
+            return
+        if T is None and self.ctx.estimator.ready:
+            T = self.ctx.estimator.predict(frame.t).T
+        m.feed(self.c, frame, intr, T, self.c.state in TRACK_STATES, boxes_px)
 
     def _search_periods(self, estimator: MotionEstimator) -> None:
         """Start the estimator's period search on a worker thread when it is due (one at a
@@ -521,8 +541,11 @@ class ShipMotion:
     context: the latest estimate outlives the cycle (``start`` judges it; ``status`` and the
     journal carry it). The watch and the tracker run for one cycle record at a time."""
 
-    def __init__(self, cfg: MotionTable) -> None:
+    def __init__(self, cfg: MotionTable, metering: PlateMetering | None = None) -> None:
         self.cfg = cfg
+        #: ``[exposure]``: the plate metering the watch feeds (mode camera: never sets).
+        self.metering = metering if metering is not None else PlateMetering(
+            ExposureSettings(), None)
         self.estimator = MotionEstimator(self.cfg.estimator, search_inline=False)
         self.watch: Watch | None = None
         self.tracker: Tracker | None = None

@@ -11,8 +11,10 @@ APPROACH; with the plug still in the gripper the arm stows it; with the plug on 
 the arm takes it back; with the platform forward it withdraws first. :data:`HINTS` says what
 is physically true if the daemon dies in each state.
 
-Settings: ``[plan]`` (:class:`PlanSettings`, required) and ``[platform]``
-(:class:`PlatformSettings`); the steady and jump bounds of LOCALISE are in ``[cycle]``. The
+Settings: ``[plan]`` (:class:`PlanSettings`, required), ``[platform]``
+(:class:`PlatformSettings`), ``[motion]`` (:class:`rigd.tracking.MotionTable`) and
+``[exposure]`` (:class:`rigd.vision.exposure.ExposureSettings`: plate-metered exposure in the
+vision watch, :mod:`rigd.metering`). The
 per-cycle context (:class:`ShipContext`) holds the planner (built once per daemon, when the
 config is prepared), the localised pose and the joint plan of the cycle.
 """
@@ -32,8 +34,10 @@ from rigd import steps, tracking
 from rigd.cycle import IDLE, Cycle, Handler, Profile
 from rigd.errors import ConfigError, CycleError, DeviceFault, LocaliseError
 from rigd.geometry import T_from_xyz_rpy as pose
+from rigd.metering import PlateMetering
 from rigd.planner import Planner, load_arm_for, resolve_file
 from rigd.settings import Settings
+from rigd.vision.exposure import ExposureSettings
 
 ACQUIRE, LOCALISE, PLAN, APPROACH, PLACE, RELEASE, RETRACT = (
     "ACQUIRE", "LOCALISE", "PLAN", "APPROACH", "PLACE", "RELEASE", "RETRACT")
@@ -194,8 +198,25 @@ def prepare(config: Any) -> Callable[[], ShipContext]:
     Raises ConfigError as :func:`make_planner`."""
     planner = make_planner(config)
     plan, platform = config.tables["plan"], config.tables["platform"]
-    motion = tracking.ShipMotion(config.tables["motion"])
+    motion = tracking.ShipMotion(config.tables["motion"], metering(config))
     return lambda: ShipContext(planner, plan, platform, motion)
+
+
+def metering(config: Any) -> PlateMetering:
+    """The plate metering of ``[exposure]`` (its plate loaded in mode plate: the table's
+    ``plate_file``, else the ``[localiser]``'s, else the packaged one). Raises ConfigError
+    (plate file missing or bad)."""
+    s: ExposureSettings = config.tables["exposure"]
+    if s.mode != "plate":
+        return PlateMetering(s, None)
+    from rigd.calibration.plate import SIM_PLATE_FILE, load_plate
+
+    loc = config.devices.get("localiser")
+    name, key = s.plate_file, "[exposure] plate_file"
+    if name is None and loc is not None and "plate_file" in type(loc.settings).model_fields:
+        name, key = loc.settings.plate_file, "[localiser] plate_file"  # the localiser's plate
+    path = resolve_file(name, config.path, "rigd.calibration", key) if name else SIM_PLATE_FILE
+    return PlateMetering(s, load_plate(path))
 
 
 def check(config: Any) -> None:
@@ -409,10 +430,10 @@ SHIP: Profile[ShipContext] = Profile(
     devices=("arm", "gripper", "camera", "localiser", "linear_axis", "displacement", "charger"),
     hints=HINTS,
     tables={"plan": PlanSettings, "platform": PlatformSettings,
-            "motion": tracking.MotionTable},
+            "motion": tracking.MotionTable, "exposure": ExposureSettings},
     required=("plan",),
     prepare=prepare,
     check=check,
     admit=lambda x: x.motion.check_start(),
-    status=lambda x: {"motion": x.motion.status()},
+    status=lambda x: {"motion": x.motion.status(), "exposure": x.motion.metering.status()},
 )
