@@ -36,6 +36,7 @@ medians, not single frames.
     python bench/localise.py --scenes 240 --hard 60 --seed 1
     python bench/localise.py --scenes 0 --hard 50 --rows glare sun --why
     python bench/localise.py --scenes 0 --hard 50 --focal-scale 2   # a 2× longer lens
+    python bench/localise.py --scenes 0 --hard 50 --seeds 1 2 3 4 5 6 7 8   # 400 per row
 
 ``--exposure plate`` meters each scene on the plate first (:mod:`rigd.vision.exposure`, its
 defaults): from the nominal exposure (``NOMINAL_US``, at which the grey levels are given),
@@ -390,6 +391,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", type=int, default=240, help="number of scenes (≥ 200 asked)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seeds", type=int, nargs="+", metavar="SEED",
+                    help="pool the scenes of these seeds (each drawn as a run of that seed)")
     ap.add_argument("--hard", type=int, default=30,
                     help="scenes per harbour-light condition (0: none)")
     ap.add_argument("--edge-refine", action="store_true",
@@ -448,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
     meter = ExposureMeter(ExposureSettings.model_validate(
         {k: float(v) for k, v in (kv.split("=", 1) for kv in args.meter)}))
     meter_log = MeterLog()
-    rng = np.random.default_rng(args.seed)
+    seeds = args.seeds or [args.seed]
     rows = (*WEATHERS, "all", *HARD_CONDITIONS, "hard")
     ours: dict[str, Tally] = {w: Tally() for w in rows}
     base: dict[str, Tally] = {w: Tally() for w in rows}
@@ -456,10 +459,13 @@ def main(argv: list[str] | None = None) -> int:
     hard_ms: list[float] = []
     fails: dict[str, int] = {}
     t_start = time.perf_counter()
-    scenes = [(WEATHERS[i % len(WEATHERS)], "all") for i in range(args.scenes)]
-    scenes += [(c, "hard") for _ in range(max(args.hard, 0)) for c in HARD_CONDITIONS]
+    one = [(WEATHERS[i % len(WEATHERS)], "all") for i in range(args.scenes)]
+    one += [(c, "hard") for _ in range(max(args.hard, 0)) for c in HARD_CONDITIONS]
+    # each seed's scenes from its own generator, so a seed's are the same as in a run of it
+    scenes = [(row, group, rng) for rng in map(np.random.default_rng, seeds)
+              for row, group in one]
     by_range: dict[str, list[tuple[float, bool]]] = {}
-    for row, group in scenes:
+    for row, group, rng in scenes:
         cam = intr if group == "all" else hard_intr
         spec = (random_scene(rng, cam, plate, weather=row) if group == "all"
                 else hard_scene(rng, cam, plate, row))
@@ -511,7 +517,7 @@ def main(argv: list[str] | None = None) -> int:
     elapsed = time.perf_counter() - t_start
 
     print(f"rigd localise benchmark: {args.scenes} scenes + {args.hard} per hard condition, "
-          f"seed {args.seed}, 1280×720, fx {float(intr.K[0, 0]):.0f} px (hard rows: "
+          f"seed{'s' if len(seeds) > 1 else ''} {' '.join(map(str, seeds))}, 1280×720, fx {float(intr.K[0, 0]):.0f} px (hard rows: "
           f"{args.hard_camera}, fx {float(hard_intr.K[0, 0]):.0f} px), targets "
           f"{1e3 * plate.target_diameter_m:.0f} mm, {elapsed:.0f} s")
     if args.exposure == "plate":
