@@ -516,8 +516,9 @@ def main(argv: list[str] | None = None) -> int:
                                                  ours[row].found > found_before))
     elapsed = time.perf_counter() - t_start
 
+    seed_s = f"seed{'s' if len(seeds) > 1 else ''} {' '.join(map(str, seeds))}"
     print(f"rigd localise benchmark: {args.scenes} scenes + {args.hard} per hard condition, "
-          f"seed{'s' if len(seeds) > 1 else ''} {' '.join(map(str, seeds))}, 1280×720, fx {float(intr.K[0, 0]):.0f} px (hard rows: "
+          f"{seed_s}, 1280×720, fx {float(intr.K[0, 0]):.0f} px (hard rows: "
           f"{args.hard_camera}, fx {float(hard_intr.K[0, 0]):.0f} px), targets "
           f"{1e3 * plate.target_diameter_m:.0f} mm, {elapsed:.0f} s")
     if args.exposure == "plate":

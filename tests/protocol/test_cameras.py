@@ -273,12 +273,17 @@ def _video(path: Path, n: int = 12) -> Path:
     return path
 
 
-async def test_uvc_frames_then_stall_at_end_and_reopen(tmp_path: Path) -> None:
+def _uvc_on_a_video_file(tmp_path: Path) -> UvcCamera:
+    """The opencv backend on a short video file written here, with its camera_info."""
     vid = _video(tmp_path / "cam.avi")
     save_camera_info(tmp_path / "cam.yaml", INTR)
     s = UvcSettings(driver="opencv", device=str(vid), camera_file=str(tmp_path / "cam.yaml"),
                     stall_s=0.15, reopen_backoff_s=0.02, timeout_s=1.0)
-    cam = UvcCamera("camera", s)
+    return UvcCamera("camera", s)
+
+
+async def test_uvc_frames_then_stall_at_end_and_reopen(tmp_path: Path) -> None:
+    cam = _uvc_on_a_video_file(tmp_path)
     async with cam:
         assert cam.intrinsics().width == W
         f1, f2 = await cam.capture(), await cam.capture()
@@ -290,11 +295,7 @@ async def test_uvc_frames_then_stall_at_end_and_reopen(tmp_path: Path) -> None:
 
 
 async def test_uvc_video_file_has_no_exposure_control(tmp_path: Path) -> None:
-    vid = _video(tmp_path / "cam.avi")
-    save_camera_info(tmp_path / "cam.yaml", INTR)
-    s = UvcSettings(driver="opencv", device=str(vid), camera_file=str(tmp_path / "cam.yaml"),
-                    stall_s=0.15, reopen_backoff_s=0.02, timeout_s=1.0)
-    cam = UvcCamera("camera", s)
+    cam = _uvc_on_a_video_file(tmp_path)
     async with cam:
         with pytest.raises(ExposureUnsupported,
                            match=r"camera: .*cam\.avi' is read through OpenCV's FFMPEG "

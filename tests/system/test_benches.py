@@ -99,3 +99,21 @@ def test_the_ship_motion_bench_counts_faults_per_row() -> None:
     row = next(line for line in out.splitlines() if line.startswith("still "))
     assert row.split()[1:7] == ["1", "0", "0", "0", "1", "0"], row  # N ok ref safe FAULT hung
     assert "still: fault: charger: start_charge: injected fault (×1)" in out
+
+
+@pytest.mark.timeout(240)
+def test_the_localise_bench_pools_seeds_and_meters_the_berth_rows() -> None:
+    """bench/localise.py as the user runs it: two seeds' hard scenes pooled, seen through the
+    berth camera and metered on the plate; it prints each row's n, the found rate by range
+    and the metering it did, and ends by itself with status 0."""
+    proc = bench("localise.py", "--scenes", "0", "--hard", "1", "--seeds", "1", "2",
+                 "--exposure", "plate", "--meter-frames", "2")
+    out, err = proc.communicate(timeout=200)
+    assert proc.returncode == 0, err[-2000:]
+    assert "seeds 1 2" in out and "hard rows: berth, fx 2730 px" in out
+    assert "exposure metered on the plate" in out
+    rows = {line.split()[0]: line for line in out.splitlines() if line[:5] in
+            ("glare", "blur ", "sun  ", "far  ")}
+    assert set(rows) == {"glare", "blur", "sun", "far"}
+    assert all(line.split()[1] == "2" for line in rows.values())  # one scene a seed
+    assert "found by range (m)" in out
