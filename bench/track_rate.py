@@ -12,12 +12,19 @@ over 6 s, sway ±15 mm over 9 s, surge ±10 mm over 11 s, roll ±1° over 7 s, p
 
 Each frame carries the motion blur the plate's image motion makes during ``--exposure-ms``.
 
+``--glare PEAK`` adds a sun's specular highlight on the plate (peak grey, Gaussian radius
+0.6 target radius): a mirror reflection stays where it is in the image while the plate moves
+in its own plane, so the highlight sits where target 0's edge was at the sequence's start and
+the targets slide under it with the heave and sway (the windowed pass then has the previous
+pose where the full pipeline has only the frame).
+
 It prints the median time per frame (wall clock and CPU time of this process, ms) and the
 frames/s they make, the ratio of the two paths, how often each path ran, and the pose error
 of both against the truth (translation of the plate origin mm, rotation degrees: median, p95,
 max). A LocaliseError counts as a miss. The machine may be shared: read the CPU-time figures.
 
     python bench/track_rate.py --sequences 3 --frames 60
+    python bench/track_rate.py --sequences 6 --frames 90 --glare 450
 """
 
 from __future__ import annotations
@@ -136,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--exposure-ms", type=float, default=8.0,
                     help="exposure: the plate's image motion during it blurs the frame")
+    ap.add_argument("--glare", type=float, default=0.0, metavar="PEAK",
+                    help="a specular highlight of this peak (grey) fixed in the image on "
+                         "target 0's starting edge")
     args = ap.parse_args(argv)
     if args.sequences < 1 or args.frames < 2 or args.fps <= 0:
         ap.error("need --sequences >= 1, --frames >= 2, --fps > 0")
@@ -154,6 +164,13 @@ def main(argv: list[str] | None = None) -> int:
         base = random_scene(rng, intr, plate, weather="clear", fresh_noise=False)
         phase = float(rng.uniform(0, 2 * math.pi))
         prior: np.ndarray | None = None
+        if args.glare > 0:
+            (cx, cy), r_m = plate.targets_m[0], plate.radius_m
+            edge = np.array([[cx + r_m * math.cos(phase), cy + r_m * math.sin(phase), 0.0]])
+            gu, gv = project_points(intr, base.T_camera_plate, edge)[0]
+            r_px = float(intr.K[0, 0]) * r_m / float(base.T_camera_plate[2, 3])
+            base = replace(base, glare_grey=args.glare, glare_centre_px=(float(gu), float(gv)),
+                           glare_radius_px=0.6 * r_px)
         for k in range(args.frames):
             T = moving_pose(base.T_camera_plate, k / args.fps, phase)
             blur_px, blur_rad = exposure_blur(intr, base.T_camera_plate, k / args.fps, phase,
@@ -177,7 +194,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"rigd tracking benchmark: {args.sequences} sequences × {args.frames} frames at "
           f"{args.fps:g} frames/s, 1280×720, one thread, {elapsed:.0f} s")
     print(f"exposure {args.exposure_ms:g} ms: motion blur median {np.median(blurs):.2f} px, "
-          f"max {max(blurs):.2f} px")
+          f"max {max(blurs):.2f} px" + (f"; glare peak {args.glare:g} grey fixed in the image"
+                                        if args.glare > 0 else ""))
     print("times: median per frame; errors: translation mm, rotation deg (median p95 max)\n")
     hdr = (f"{'path':9} {'wall ms':>8} {'fps':>7} {'cpu ms':>8} {'fps':>7} {'misses':>6} | "
            f"{'trans mm':>20} | {'rot deg':>20}")
