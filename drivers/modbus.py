@@ -27,9 +27,12 @@ of the wrong shape), its next request on RTU is preceded by a resynchronisation
 accepts only its echo (or an exception to FC 8, from a unit without diagnostics): a serial unit
 answers in order, so every earlier reply of it has arrived by then; "guard" keeps the line
 silent for ``resync_guard_s`` after the failure, which is sound only for replies less late
-than that (measured in ``bench/late_reply_bench.py``). Replies of other units are told apart by
-their unit id. A reading is stamped with the time its answered request was sent, so its age is
-never understated. Errors (rigd/errors.py):
+than that (measured in ``bench/late_reply_bench.py``). From pymodbus 3.16 the client itself
+drops a reply of another function code than the waiting request's (a late reply meeting the
+resync or a stop: ``SharedLine.dropped``); before, the request gets it and rigd rejects it
+(``SharedLine.resyncs``). Replies of other units are told apart by their unit id. A reading
+is stamped with the time its answered request was sent, so its age is never understated.
+Errors (rigd/errors.py):
 
 - no reply within the attempts → :class:`~rigd.errors.DeviceTimeout`;
 - the line cannot be opened / the TCP connection is gone → :class:`~rigd.errors.Disconnected`;
@@ -90,14 +93,15 @@ import struct
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pymodbus import FramerType
 from pymodbus.client import AsyncModbusSerialClient, AsyncModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
+from pymodbus.pdu import ModbusPDU
 
 from rigd import devices as dev
 from rigd.drivers.line import Line
@@ -541,6 +545,31 @@ class ModbusSensorSettings(ModbusSettings):
 # Shared lines
 
 
+class ReplyCount:
+    """The client's ``trace_pdu`` hook: counts the replies pymodbus decodes off the line while
+    a request of rigd waits (``asking``), before pymodbus decides whether that request takes
+    the reply; a reply arriving when none waits is not counted."""
+
+    def __init__(self) -> None:
+        self.met = 0
+        self._asking = False
+
+    def __call__(self, sending: bool, pdu: ModbusPDU) -> ModbusPDU:
+        """pymodbus's trace_pdu: called with each PDU sent or decoded; returns it unchanged."""
+        if not sending and self._asking:
+            self.met += 1
+        return pdu
+
+    @contextlib.contextmanager
+    def asking(self) -> Iterator[None]:
+        """Around one client call (the line's turn-taking makes it the only one)."""
+        self._asking = True
+        try:
+            yield
+        finally:
+            self._asking = False
+
+
 @dataclass
 class SharedLine:
     """One pymodbus client for one RS-485 line or TCP endpoint, shared by its devices."""
@@ -551,10 +580,20 @@ class SharedLine:
     #: The turn-taking of the line's devices (stops ahead of queued transactions).
     line: Line
     users: int = 0
-    #: Transactions done and their total time (s), for the benchmark.
+    #: Client calls that returned a reply, and their total time (s), for the benchmark.
     transactions: int = 0
-    #: Late replies detected and recovered from (see ModbusDevice._transact).
+    #: Late replies a request took and rigd rejected (see ModbusDevice._attempt, _resync).
     resyncs: int = 0
+    #: Replies decoded while a request waited (the client's trace_pdu).
+    replies: ReplyCount = field(default_factory=ReplyCount)
+
+    @property
+    def dropped(self) -> int:
+        """Replies that met a waiting request and that pymodbus did not give it: from pymodbus
+        3.16, one of another function code than the request's (on RTU a late reply meeting a
+        resync or a stop). Frames of another unit (or TCP transaction id) pymodbus's framer
+        skips before decoding on every version: they are not counted."""
+        return self.replies.met - self.transactions
 
 
 #: Modbus function codes of the client calls rigd makes (Modbus Application Protocol v1.1b3
@@ -568,7 +607,8 @@ _LINES: dict[tuple[Any, ...], SharedLine] = {}
 _LINES_LOCK = threading.Lock()
 
 
-def _make_client(s: ModbusSettings) -> AsyncModbusTcpClient | AsyncModbusSerialClient:
+def _make_client(s: ModbusSettings, replies: ReplyCount
+                 ) -> AsyncModbusTcpClient | AsyncModbusSerialClient:
     # retries 0: rigd repeats a request itself (ModbusDevice._exchange), so it knows which
     # attempt a reply answers and can resynchronise the line between attempts.
     # reconnect_delay 0 disables pymodbus's background reconnect: rigd reconnects on demand.
@@ -576,11 +616,11 @@ def _make_client(s: ModbusSettings) -> AsyncModbusTcpClient | AsyncModbusSerialC
         host, port = s.tcp_address()
         return AsyncModbusTcpClient(
             host, port=port, framer=FramerType.SOCKET, timeout=s.response_timeout_s,
-            retries=0, reconnect_delay=0, name=f"tcp:{host}:{port}")
+            retries=0, reconnect_delay=0, name=f"tcp:{host}:{port}", trace_pdu=replies)
     return AsyncModbusSerialClient(
         s.serial_port, framer=FramerType.RTU, baudrate=s.baudrate, parity=s.parity,
         stopbits=s.stopbits, bytesize=8, timeout=s.response_timeout_s, retries=0,
-        reconnect_delay=0, name=f"rtu:{s.serial_port}")
+        reconnect_delay=0, name=f"rtu:{s.serial_port}", trace_pdu=replies)
 
 
 async def acquire_line(s: ModbusSettings, device: str) -> SharedLine:
@@ -592,8 +632,9 @@ async def acquire_line(s: ModbusSettings, device: str) -> SharedLine:
         key = (id(asyncio.get_running_loop()), *s.endpoint())
         line = _LINES.get(key)
         if line is None:
-            line = SharedLine(key, _make_client(s), s.line_params(),
-                              Line(":".join(s.endpoint())))
+            replies = ReplyCount()
+            line = SharedLine(key, _make_client(s, replies), s.line_params(),
+                              Line(":".join(s.endpoint())), replies=replies)
             _LINES[key] = line
         elif line.params != s.line_params():
             for k, v in s.line_params().items():
@@ -764,7 +805,8 @@ class ModbusDevice(dev.Device):
             return None, None  # the unit stays silent: that was this attempt
         self.sent_t = time.monotonic()
         try:
-            reply = await getattr(line.client, fn)(*args, device_id=s.unit_id, **kwargs)
+            with line.replies.asking():
+                reply = await getattr(line.client, fn)(*args, device_id=s.unit_id, **kwargs)
         except ModbusIOException:
             self._out_of_step()
             return None, None
@@ -793,7 +835,8 @@ class ModbusDevice(dev.Device):
         while True:  # bounded by the caller's timeout_s
             token = secrets.token_bytes(2)
             try:
-                r = await line.client.diag_query_data(token, device_id=s.unit_id)
+                with line.replies.asking():
+                    r = await line.client.diag_query_data(token, device_id=s.unit_id)
             except ModbusIOException:
                 return False
             line.transactions += 1
