@@ -803,6 +803,8 @@ class ModbusDevice(dev.Device):
         # register holds the value. The unit stays out of step for the next request.
         if self._unsynced and fn != "write_register" and not await self._resync(line):
             return None, None  # the unit stays silent: that was this attempt
+        if fn == "write_register":
+            self._not_held_by_cancelled(line)
         self.sent_t = time.monotonic()
         try:
             with line.replies.asking():
@@ -818,6 +820,16 @@ class ModbusDevice(dev.Device):
         log.warning("%s: %s: %s; resynchronising the line", self.name, what, wrong)
         self._out_of_step()
         return None, wrong
+
+    def _not_held_by_cancelled(self, line: SharedLine) -> None:
+        """pymodbus ≥ 3.16 holds an RTU request of the unit and function code of a cancelled
+        one (the cycle's write cancelled by an e-stop latch) until that one's reply, up to the
+        response timeout. A single-register write (a stop) is not held: its reply must echo its
+        address and value (write_register's check), so a late reply of another write is
+        refused and the write repeated, as on pymodbus < 3.16, which has no such hold."""
+        held = getattr(line.client.ctx, "cancelled_requests", None)
+        if isinstance(held, dict):
+            held.pop((self.ms.unit_id, _FUNCTION_CODES["write_register"]), None)
 
     async def _resync(self, line: SharedLine) -> bool:
         """Bring the unit back in step (``resync``); True when it is.

@@ -414,6 +414,32 @@ async def test_late_replies_never_answer_another_request(
         assert line.dropped >= 0  # every reply a client call returned was decoded while it waited
 
 
+async def test_stop_right_after_a_cancelled_write_is_not_held_back(
+        emu: tuple[World, ModbusEmulator]) -> None:
+    """The cycle's write is cancelled in flight (an e-stop latch), its frame lost. pymodbus
+    ≥ 3.16 holds the next RTU request of that unit and function code until the cancelled one's
+    reply, up to response_timeout_s from the cancel; the stop, sent after the cancel with a
+    timeout_s of one response timeout, would time out. It is not held: its reply must echo its
+    own address and value."""
+    _, e = emu
+    s = drive_settings(e, 1, response_timeout_s=0.4, retries=0, timeout_s=0.4,
+                       offline_backoff_s=0.0)
+    async with ModbusServoDrive("feed_x", s) as d:
+        assert isinstance(d, ModbusServoDrive)
+        e.link.inject("down")  # the write's request is lost: no reply will come
+        write = asyncio.create_task(d.write_register(d.map.mode, 1, "mode"))
+        async def sent() -> bool:
+            return e.link.dropped >= 1
+
+        await wait_for(sent, "the write's request lost on the link")
+        write.cancel()
+        e.link.clear()
+        await d.stop(dev.StopCategory.CONTROLLED_HOLD)  # DeviceTimeout if held back
+        with contextlib.suppress(asyncio.CancelledError, DeviceTimeout):
+            await write  # cancelled (pymodbus < 3.16 turns the cancel into a no-reply)
+        assert (await d.status()).alarm is None
+
+
 async def test_late_reply_to_the_same_request_is_never_taken_as_fresh(
         emu: tuple[World, ModbusEmulator]) -> None:
     """Issue 12, item 2: a status read times out; its reply comes 0.25 s late, while the next
