@@ -557,3 +557,37 @@ def test_an_arc_is_fitted_only_once_the_three_tell_the_tilts_apart(
     res = Pipeline(PLATE).run(image, intr)
     _, dr = pose_distance(res.T_camera_plate, G)
     assert math.degrees(dr) > 1.0
+
+
+# bench/localise.py --focal-scale 3 --seed 1, glare row: target 3 half washed out at 1.30 m; a
+# distractor circle fits the layout in its place, so the four matched fit no one pose
+_STAND_IN = SceneSpec(
+    T_camera_plate=np.array([
+        [0.8367787386190373, 0.47108895846565985, 0.2790636769751177, 0.17224591593942917],
+        [-0.3221502473372432, 0.8356999590228985, -0.4447749955086042, 0.06352190284232838],
+        [-0.44274209279860205, 0.2822778271506031, 0.8510573820627186, 1.300605906198712],
+        [0.0, 0.0, 0.0, 1.0]]),
+    seed=1024026125, blur_px=1.0724120504422268, noise_grey=1.641420581902624,
+    brightness_grey=-15.858804510950261, contrast=0.896624541506624, distractors=7,
+    fresh_noise=True, glare_grey=501.15971842990865,
+    glare_centre_px=(914.0067079091787, 571.3412550357182), glare_radius_px=18.63589538327994)
+
+
+def test_four_that_fit_the_layout_but_no_pose_fall_back_to_three_detections(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The matched four give a reprojection RMS of 6.5 px (a stand-in for the glared
+    target); three of the detections and the plate find it, its arc a fourth centre."""
+    intr = _longer_lens(3.0)
+    image = render_scene(intr, PLATE, _STAND_IN).image
+    res = Pipeline(PLATE).run(image, intr)
+    dt, dr = pose_distance(res.T_camera_plate, _STAND_IN.T_camera_plate)
+    assert dt < 0.1e-3 and math.degrees(dr) < 0.1
+    assert max(f.saturated_frac for f in res.fits) > subpixel.MAX_SATURATED_FRAC  # the arc
+
+    def refuse(self: Pipeline, image: np.ndarray, intr: CameraIntrinsics,
+               dets: list[object], reason: str) -> None:
+        raise LocaliseError(reason)
+
+    monkeypatch.setattr(Pipeline, "_three_targets", refuse)
+    with pytest.raises(LocaliseError, match="reprojection RMS"):
+        Pipeline(PLATE).run(image, intr)
